@@ -1,0 +1,2 @@
+"""Leafbot cli"""
+def main(): print("hi")

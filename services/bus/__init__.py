@@ -1,0 +1,1 @@
+"""Zenoh session, typed pub/sub, request/reply and liveliness for every service."""
