@@ -1,1 +1,19 @@
 """Zenoh session, typed pub/sub, request/reply and liveliness for every service."""
+
+from .bus import Bus, BusStats, Latest, TypedPublisher
+from .errors import BusConfigError, BusError, RequestError, RequestTimeout
+from .session import ZenohSettings, open_session, zenoh_config
+
+__all__ = [
+    "Bus",
+    "BusConfigError",
+    "BusError",
+    "BusStats",
+    "Latest",
+    "RequestError",
+    "RequestTimeout",
+    "TypedPublisher",
+    "ZenohSettings",
+    "open_session",
+    "zenoh_config",
+]

@@ -1,0 +1,219 @@
+"""Configuration: the shipped TOML defaults, a user file, the environment, then `--set` flags.
+
+The merged result is validated into typed sections when it is loaded, so a typo or a value
+out of range stops a service at start-up with the offending key named, not at its first
+message. Precedence (last wins): ``config/default.toml``, ``--config FILE``,
+``LEAFBOT_<SECTION>__<KEY>=value`` environment variables, ``--set section.key=value``.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import msgspec
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+CONFIG_DIR = Path(os.environ.get("LEAFBOT_CONFIG_DIR", REPO_ROOT / "config"))
+DEFAULT_FILE = CONFIG_DIR / "default.toml"
+ENV_PREFIX = "LEAFBOT_"
+
+Positive = Annotated[float, msgspec.Meta(gt=0)]
+NonNegative = Annotated[float, msgspec.Meta(ge=0)]
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+
+class ConfigError(Exception):
+    """A configuration file, override or value that cannot be used; the message names it."""
+
+
+class _Section(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    pass
+
+
+class ZenohSection(_Section, frozen=True):
+    config_file: str = ""
+    mode: Literal["peer", "client", "router"] = "client"
+    connect: list[str] = []
+    listen: list[str] = []
+    multicast_scouting: bool = False
+
+
+class SimSection(_Section, frozen=True):
+    time_scale: Annotated[float, msgspec.Meta(gt=0, le=1000)] = 1.0
+
+
+class WorldSection(_Section, frozen=True):
+    seed: Annotated[int, msgspec.Meta(ge=0, lt=2**31)] = 1
+    crop: Literal["avocado", "clementine", "lemon", "grapefruit"] = "avocado"
+    outdoor: bool = False
+    distance_m: Annotated[float, msgspec.Meta(ge=0.15, le=2.0)] = 0.30
+    truth_rate_hz: Positive = 2.0
+
+
+class CameraSection(_Section, frozen=True):
+    backend: Literal["synthetic", "realsense"] = "synthetic"
+    width: Literal[848, 640] = 848
+    rate_hz: Annotated[float, msgspec.Meta(gt=0, le=90)] = 30.0
+    mount_position_m: Vec3 = (0.0, 0.07, 0.03)
+    mount_orientation: Quat = (0.0, 0.0, 0.0, 1.0)
+
+
+class PerceptionSection(_Section, frozen=True):
+    method: Literal["paper", "default"] = "paper"
+    max_points: Annotated[int, msgspec.Meta(gt=0)] = 2_000_000
+    paper: dict[str, Any] = {}
+
+
+class ArmSection(_Section, frozen=True):
+    backend: Literal["sim"] = "sim"
+    variant: Literal["j2n6s300", "j2s6s300"] = "j2n6s300"
+    speed: Literal["maximum", "driver_default"] = "maximum"
+    state_rate_hz: Annotated[float, msgspec.Meta(ge=20, le=500)] = 25.0
+    cutter_offset_m: Annotated[float, msgspec.Meta(ge=0, le=0.5)] = 0.205
+    linear_speed_m_s: Annotated[float, msgspec.Meta(gt=0, le=0.5)] = 0.2
+
+
+class CutterSection(_Section, frozen=True):
+    backend: Literal["emulator", "serial"] = "emulator"
+    port: str = ""
+    status_rate_hz: Annotated[float, msgspec.Meta(ge=10, le=200)] = 10.0
+    heartbeat_timeout_s: Annotated[float, msgspec.Meta(gt=0, le=5)] = 0.3
+    close_time_s: Positive = 0.25
+    switch_armed: bool = True
+
+
+class OrchestratorSection(_Section, frozen=True):
+    auto_start: bool = False
+    command_timeout_s: Positive = 30.0
+    perception_timeout_s: Positive = 20.0
+    max_attempts: Annotated[int, msgspec.Meta(ge=1)] = 20
+    min_leaf_length_m: NonNegative = 0.04
+    max_leaf_length_m: Positive = 0.175
+    petiole_margin_m: NonNegative = 0.008
+    verify: bool = True
+
+
+class RecorderSection(_Section, frozen=True):
+    out: str = "runs/session.mcap"
+    keys: list[str] = msgspec.field(default_factory=lambda: ["leafbot/**"])
+    exclude: list[str] = []
+    compression: Literal["zstd", "lz4", "none"] = "zstd"
+    chunk_size_bytes: Annotated[int, msgspec.Meta(ge=1024)] = 4 * 1024 * 1024
+
+
+class Config(_Section, frozen=True):
+    robot: str = "r1"
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+    zenoh: ZenohSection = ZenohSection()
+    sim: SimSection = SimSection()
+    world: WorldSection = WorldSection()
+    camera: CameraSection = CameraSection()
+    perception: PerceptionSection = PerceptionSection()
+    arm: ArmSection = ArmSection()
+    cutter: CutterSection = CutterSection()
+    orchestrator: OrchestratorSection = OrchestratorSection()
+    recorder: RecorderSection = RecorderSection()
+
+    def to_dict(self) -> dict[str, Any]:
+        return msgspec.to_builtins(self)
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with path.open("rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError as exc:
+        raise ConfigError(f"configuration file {path} does not exist") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"configuration file {path} is not valid TOML: {exc}") from exc
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def _parse_value(text: str) -> Any:
+    """A TOML value (number, bool, string, array); a bare word is taken as a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def _set_path(tree: dict[str, Any], dotted: str, value: Any, origin: str) -> None:
+    parts = dotted.split(".")
+    if not all(parts):
+        raise ConfigError(f"{origin}: {dotted!r} is not a dotted key such as perception.method")
+    node = tree
+    for p in parts[:-1]:
+        child = node.setdefault(p, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"{origin}: {dotted!r}: {p!r} is a value, not a section")
+        node = child
+    node[parts[-1]] = value
+
+
+def parse_overrides(items: list[str], origin: str = "--set") -> dict[str, Any]:
+    tree: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"{origin} {item!r}: expected key=value, e.g. perception.method=paper")
+        k, v = item.split("=", 1)
+        _set_path(tree, k.strip(), _parse_value(v.strip()), origin)
+    return tree
+
+
+def env_overrides(environ: dict[str, str]) -> dict[str, Any]:
+    """``LEAFBOT_ARM__SPEED=driver_default`` -> ``{"arm": {"speed": "driver_default"}}``."""
+    tree: dict[str, Any] = {}
+    for name, value in environ.items():
+        if not name.startswith(ENV_PREFIX) or name == "LEAFBOT_CONFIG_DIR":
+            continue
+        rest = name[len(ENV_PREFIX) :].lower()
+        if "__" not in rest and rest not in ("robot", "log_level"):
+            continue
+        dotted = name[len(ENV_PREFIX) :].lower().replace("__", ".")
+        _set_path(tree, dotted, _parse_value(value), f"environment {name}")
+    return tree
+
+
+def load(
+    file: str | Path | None = None,
+    overrides: list[str] | None = None,
+    environ: dict[str, str] | None = None,
+) -> Config:
+    """The validated configuration (see the module docstring for the precedence)."""
+    tree = _read_toml(DEFAULT_FILE) if DEFAULT_FILE.exists() else {}
+    if file:
+        tree = _merge(tree, _read_toml(Path(file)))
+    tree = _merge(tree, env_overrides(dict(os.environ if environ is None else environ)))
+    tree = _merge(tree, parse_overrides(overrides or []))
+    try:
+        return msgspec.convert(tree, Config)
+    except msgspec.ValidationError as exc:
+        raise ConfigError(f"invalid configuration: {exc}") from exc
+
+
+def replace(config: Config, **sections: dict[str, Any]) -> Config:
+    """A copy of `config` with some values of some sections changed (validated)."""
+    tree = config.to_dict()
+    for name, values in sections.items():
+        if isinstance(tree.get(name), dict):
+            tree[name] = _merge(tree[name], values)
+        else:
+            tree[name] = values
+    try:
+        return msgspec.convert(tree, Config)
+    except msgspec.ValidationError as exc:
+        raise ConfigError(f"invalid configuration: {exc}") from exc
