@@ -36,6 +36,7 @@ class DepthFrame(Message, frozen=True, kw_only=True):
     intrinsics: Intrinsics
     camera_pose: Pose  # the camera frame in the arm's base frame when the frame was taken
     robot_time_s: float = 0.0  # simulated robot clock (0 on real hardware)
+    scene: str = ""  # simulation: the world scene the frame shows ("" on real hardware)
 
 
 # --- perception -------------------------------------------------------------------------

@@ -89,6 +89,15 @@ class Bus:
         self.stats = BusStats()
         self._entities: list[Any] = []
         self._closed = False
+        self._seq = 0
+        self._seq_lock = threading.Lock()
+
+    def header(self, frame_id: str = "") -> Header:
+        """A header for a request this service sends (numbered per bus)."""
+        with self._seq_lock:
+            self._seq += 1
+            seq = self._seq
+        return Header(stamp_ns=time.time_ns(), seq=seq, frame_id=frame_id, source=self.service)
 
     @classmethod
     def open(cls, settings: ZenohSettings, robot: str, service: str) -> Bus:

@@ -1,0 +1,5 @@
+import sys
+
+from leafbot.cli import main
+
+sys.exit(main())

@@ -1,0 +1,404 @@
+"""`leafbot demo`: the whole simulated system on one machine, recorded, with the paper's tables.
+
+The demo is the test conductor: it starts an embedded Zenoh router on a free loopback port
+and every service as its own OS process, resets the simulated world to a new scene for each
+trial (as the paper repositioned the tree), asks the orchestrator to run the trial, and
+scores it from the world's judgement of each cut (`world/outcome`), kept apart from what
+the robot believed. It writes `session.mcap`, `summary.json` and the service logs to the run
+folder. Ctrl-C stops every process it started and leaves a finished MCAP file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from leafbot.cli import load_config
+from leafbot.config import Config
+from leafbot.router import open_router
+from leafbot.runtime import setup_logging
+from leafbot.schemas import (
+    CutOutcome,
+    DepthFrame,
+    OrchestratorCommand,
+    OrchestratorReply,
+    OrchestratorState,
+    TrialSummary,
+    WorldCommand,
+    WorldReply,
+    keys,
+)
+from leafbot.services.bus import Bus, Latest, ZenohSettings
+from leafbot.services.orchestrator import stats
+
+log = logging.getLogger("leafbot.demo")
+
+START_ORDER = ("recorder", "world", "arm", "cutter", "camera", "perception", "orchestrator")
+STOP_ORDER = ("orchestrator", "perception", "camera", "cutter", "arm", "world", "recorder")
+PR_SET_PDEATHSIG = 1
+
+
+class DemoError(Exception):
+    """The demo could not run; the message says which service and why."""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _die_with_parent() -> None:
+    """In the child: get SIGTERM when the demo dies, however it dies (Linux)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+@dataclass
+class ServiceProcess:
+    name: str
+    popen: subprocess.Popen
+    log_path: Path
+
+    def tail(self, n: int = 15) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+
+@dataclass
+class Cluster:
+    """The service processes of one demo, started and stopped in order."""
+
+    overrides: list[str]
+    log_dir: Path
+    echo: bool = True
+    procs: dict[str, ServiceProcess] = field(default_factory=dict)
+
+    def start(self, name: str) -> ServiceProcess:
+        cmd = [sys.executable, "-m", "leafbot", name]
+        for o in self.overrides:
+            cmd += ["--set", o]
+        log_path = self.log_dir / f"{name}.log"
+        out = log_path.open("ab")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        popen = subprocess.Popen(
+            cmd,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+            start_new_session=True,  # Ctrl-C reaches the demo only; it stops them in order
+            preexec_fn=_die_with_parent,  # noqa: PLW1509
+        )
+        out.close()
+        proc = ServiceProcess(name, popen, log_path)
+        self.procs[name] = proc
+        return proc
+
+    def check_running(self) -> None:
+        for p in self.procs.values():
+            rc = p.popen.poll()
+            if rc is not None:
+                raise DemoError(f"service {p.name} exited with code {rc}:\n{p.tail()}")
+
+    def stop(self, name: str, timeout_s: float = 10.0) -> None:
+        p = self.procs.get(name)
+        if p is None or p.popen.poll() is not None:
+            return
+        p.popen.send_signal(signal.SIGTERM)
+        try:
+            p.popen.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop in %.0f s: killing it", name, timeout_s)
+            p.popen.kill()
+            p.popen.wait(5)
+
+    def stop_all(self) -> None:
+        for name in STOP_ORDER:
+            self.stop(name, timeout_s=30.0 if name == "recorder" else 10.0)
+        for name in list(self.procs):
+            self.stop(name)
+
+
+def score_trial(summary: TrialSummary, outcomes: list[CutOutcome]) -> dict:
+    """One trial's counts: potential/candidate/viable from the robot, the rest from the world."""
+    c = summary.counts
+    counts = {k: int(c.get(k, 0)) for k in ("potential", "candidate", "viable")}
+    counts["captured"] = sum(1 for o in outcomes if o.captured_ids)
+    counts["cut"] = sum(1 for o in outcomes if o.severed_ids)
+    counts["clean"] = sum(1 for o in outcomes if o.category == "clean")
+    counts["near_miss"] = sum(1 for o in outcomes if o.category == "near_miss")
+    counts["middle"] = sum(1 for o in outcomes if o.category == "middle")
+    counts["collateral"] = sum(1 for o in outcomes if o.collateral_ids)
+    counts["collisions"] = sum(1 for o in outcomes if o.collision)
+    believed = {"cut": int(c.get("believed_cut", 0)), "attempts": int(c.get("attempts", 0))}
+    return {
+        "trial": summary.trial,
+        "counts": counts,
+        "believed": believed,
+        "ended_because": summary.ended_because,
+        "attempts": [
+            {
+                "attempt": a.attempt,
+                "candidate_id": a.candidate_id,
+                "viable": a.viable,
+                "reason": a.reason,
+                "believed_cut": a.believed_cut,
+                "perception_s": a.perception_s,
+                "actuation_s": a.actuation_s,
+                "overall_s": a.overall_s,
+            }
+            for a in summary.attempts
+        ],
+        "outcomes": [
+            {
+                "category": o.category,
+                "target_id": o.target_id,
+                "captured_ids": o.captured_ids,
+                "severed_ids": o.severed_ids,
+                "collateral_ids": o.collateral_ids,
+                "collision": o.collision,
+                "cut_distance_from_stem_m": o.cut_distance_from_stem_m,
+            }
+            for o in outcomes
+        ],
+    }
+
+
+def build_summary(trials: list[dict], config: Config) -> dict:
+    counts = stats.sum_counts([t["counts"] for t in trials])
+    attempts = [a for t in trials for a in t["attempts"] if a["viable"]]
+    times = {
+        "perception": stats.describe(a["perception_s"] for a in attempts),
+        "actuation": stats.describe(a["actuation_s"] for a in attempts),
+        "overall": stats.describe(a["overall_s"] for a in attempts),
+    }
+    believed = {
+        "cut": sum(t["believed"]["cut"] for t in trials),
+        "attempts": sum(t["believed"]["attempts"] for t in trials),
+    }
+    return {
+        "counts": counts,
+        "rates": stats.rates(counts),
+        "times_s": times,
+        "believed": believed,
+        "trials": trials,
+        "config": {
+            "seed": config.world.seed,
+            "time_scale": config.sim.time_scale,
+            "perception_method": config.perception.method,
+            "arm_speed": config.arm.speed,
+        },
+    }
+
+
+class Conductor:
+    """Talks to the running system on the demo's behalf."""
+
+    def __init__(self, bus: Bus) -> None:
+        self.bus = bus
+        self.alive: set[str] = set()
+        self.outcomes: list[CutOutcome] = []
+        self.summaries: Latest[TrialSummary] = Latest()
+        self.frames: Latest[DepthFrame] = Latest()
+        self.state: Latest[OrchestratorState] = Latest()
+        self._lock = threading.Lock()
+        bus.watch_alive(self._on_alive)
+        bus.subscribe(keys.WORLD_OUTCOME, CutOutcome, self._on_outcome)
+        bus.subscribe(keys.ORCHESTRATOR_TRIAL, TrialSummary, self.summaries.set)
+        bus.subscribe(keys.CAMERA_DEPTH, DepthFrame, self.frames.set)
+        bus.subscribe(keys.ORCHESTRATOR_STATE, OrchestratorState, self.state.set)
+
+    def _on_alive(self, name: str, alive: bool) -> None:
+        with self._lock:
+            (self.alive.add if alive else self.alive.discard)(name)
+
+    def _on_outcome(self, o: CutOutcome) -> None:
+        with self._lock:
+            self.outcomes.append(o)
+
+    def take_outcomes(self) -> list[CutOutcome]:
+        with self._lock:
+            out, self.outcomes = self.outcomes, []
+        return out
+
+    def wait_alive(self, names: tuple[str, ...], cluster: Cluster, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            cluster.check_running()
+            with self._lock:
+                missing = [n for n in names if n not in self.alive]
+            if not missing:
+                return
+            if time.monotonic() > deadline:
+                raise DemoError(f"services not alive after {timeout_s:.0f} s: {', '.join(missing)}")
+            time.sleep(0.1)
+
+    def reset_world(self, scene_seed: int, cluster: Cluster, timeout_s: float = 60.0) -> None:
+        cmd = WorldCommand(
+            header=self.bus.header("base"),
+            command_id=uuid.uuid4().hex[:8],
+            kind="reset",
+            scene_seed=scene_seed,
+        )
+        reply = self.bus.request(keys.WORLD_CMD, cmd, WorldReply, timeout_s=30.0)
+        if not reply.accepted:
+            raise DemoError(f"world refused scene {scene_seed}: {reply.reason}")
+        deadline = time.monotonic() + timeout_s
+        while self.frames.wait_for(lambda f: f.scene == str(scene_seed), 0.5) is None:
+            cluster.check_running()
+            if time.monotonic() > deadline:
+                raise DemoError(f"the camera did not show scene {scene_seed} in {timeout_s:.0f} s")
+
+    def run_trial(self, trial: int, cluster: Cluster, timeout_s: float) -> TrialSummary:
+        self.take_outcomes()
+        cmd = OrchestratorCommand(
+            header=self.bus.header("base"),
+            command_id=uuid.uuid4().hex[:8],
+            kind="start",
+            trial=trial,
+        )
+        reply = self.bus.request(keys.ORCHESTRATOR_CMD, cmd, OrchestratorReply, timeout_s=5.0)
+        if not reply.accepted:
+            raise DemoError(f"orchestrator refused trial {trial}: {reply.reason}")
+        deadline = time.monotonic() + timeout_s
+        last_state = ""
+        while True:
+            s = self.summaries.wait_for(lambda s: s.trial == trial, 0.5)
+            if s is not None:
+                return s
+            cluster.check_running()
+            st = self.state.get()
+            if st is not None and st.state != last_state:
+                last_state = st.state
+                print(f"  trial {trial}: {st.state:<9} {st.reason}", flush=True)
+            if time.monotonic() > deadline:
+                raise DemoError(f"trial {trial} did not end within {timeout_s:.0f} s")
+
+    def estop(self) -> None:
+        cmd = OrchestratorCommand(
+            header=self.bus.header("base"),
+            command_id=uuid.uuid4().hex[:8],
+            kind="estop",
+        )
+        try:
+            self.bus.request(keys.ORCHESTRATOR_CMD, cmd, OrchestratorReply, timeout_s=1.0)
+        except Exception as exc:
+            log.warning("e-stop request: %s", exc)
+
+
+def demo_config(args: argparse.Namespace, run_dir: Path, endpoint: str) -> tuple[Config, list[str]]:
+    children = [
+        f'zenoh.connect=["{endpoint}"]',
+        'zenoh.mode="client"',
+        f"world.seed={args.seed}",
+        f'recorder.out="{run_dir / "session.mcap"}"',
+    ]
+    if args.time_scale is not None:
+        children.append(f"sim.time_scale={args.time_scale}")
+    if args.method:
+        children.append(f'perception.method="{args.method}"')
+    cfg = load_config(args, children)
+    # what the children get: the user's --set values, then the demo's own
+    return cfg, [*args.overrides, *children]
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    if args.trials < 1:
+        print("leafbot demo: --trials must be at least 1", file=sys.stderr)
+        return 2
+    setup_logging("info", "demo")
+    run_dir = Path(args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")).resolve()
+    if (run_dir / "session.mcap").exists():
+        print(f"leafbot demo: {run_dir} already holds a session; pick another --out", file=sys.stderr)
+        return 2
+    (run_dir / "logs").mkdir(parents=True, exist_ok=True)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg, overrides = demo_config(args, run_dir, endpoint)
+    print(f"leafbot demo: {args.trials} trials, seed {args.seed}, time scale "
+          f"{cfg.sim.time_scale:g}, perception {cfg.perception.method}, arm speed {cfg.arm.speed}")
+    print(f"  router {endpoint}; run folder {run_dir}", flush=True)
+
+    router = open_router(endpoint)
+    cluster = Cluster(overrides, run_dir / "logs")
+    bus = None
+    interrupted = False
+    trials: list[dict] = []
+    try:
+        bus = Bus.open(ZenohSettings(mode="client", connect=(endpoint,)), cfg.robot, "demo")
+        conductor = Conductor(bus)
+        names = [n for n in START_ORDER if not (args.no_record and n == "recorder")]
+        for name in names:
+            cluster.start(name)
+        print(f"  started {', '.join(names)}; waiting for them to come alive", flush=True)
+        conductor.wait_alive(tuple(names), cluster, timeout_s=120.0)
+        for i in range(1, args.trials + 1):
+            scene = args.seed + i - 1
+            print(f"trial {i}/{args.trials}: scene {scene}", flush=True)
+            conductor.reset_world(scene, cluster)
+            summary = conductor.run_trial(i, cluster, timeout_s=600.0)
+            scored = score_trial(summary, conductor.take_outcomes())
+            scored["scene_seed"] = scene
+            trials.append(scored)
+            c = scored["counts"]
+            print(
+                f"trial {i}/{args.trials} done: {summary.ended_because}; potential {c['potential']}, "
+                f"viable {c['viable']}, captured {c['captured']}, cut {c['cut']}, clean {c['clean']}",
+                flush=True,
+            )
+    except KeyboardInterrupt:
+        interrupted = True
+        print("\ninterrupted: e-stop, then stopping every service", flush=True)
+        if bus is not None:
+            conductor.estop()
+    except DemoError as exc:
+        print(f"leafbot demo: {exc}", file=sys.stderr, flush=True)
+        if bus is not None:
+            conductor.estop()
+        _finish(cluster, bus, router)
+        _write(run_dir, trials, cfg, interrupted=True)
+        return 1
+    _finish(cluster, bus, router)
+    summary = _write(run_dir, trials, cfg, interrupted)
+    print()
+    print(stats.format_tables(summary["counts"], summary["times_s"], len(trials)))
+    print()
+    print(f"wrote {run_dir / 'summary.json'}")
+    if not args.no_record:
+        print(f"wrote {run_dir / 'session.mcap'}")
+    return 130 if interrupted else 0
+
+
+def _finish(cluster: Cluster, bus: Bus | None, router) -> None:  # noqa: ANN001
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the cleanup
+    try:
+        cluster.stop_all()
+    finally:
+        if bus is not None:
+            bus.close()
+        router.close()
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def _write(run_dir: Path, trials: list[dict], cfg: Config, interrupted: bool) -> dict:
+    summary = build_summary(trials, cfg)
+    summary["interrupted"] = interrupted
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary

@@ -1,0 +1,149 @@
+"""The cutter service: `cutter/cmd` in, `cutter/status` out, over a backend.
+
+Backends: `emulator` (the firmware logic of `core.py`, in process) and `serial` (the Arduino
+Due over pyserial, `driver.py`). The service refuses a cut unless the cutter is armed, sends
+the heartbeat the firmware needs, and disarms when the orchestrator's liveliness token goes.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Protocol
+
+from leafbot.runtime import RateLoop, ServiceContext
+from leafbot.schemas import CutterCommand, CutterReply, CutterStatus, keys
+
+from .core import CoreStatus, CutterCore, CutterState, ServoConfig
+
+log = logging.getLogger("leafbot.cutter")
+
+
+class CutterBackend(Protocol):
+    """What the service needs from a cutter, real or emulated."""
+
+    firmware_version: str
+
+    def command(self, kind: str) -> tuple[bool, str]: ...
+    def poll(self) -> CoreStatus | None: ...  # None while the link is down
+    def close(self) -> None: ...
+
+
+class EmulatorBackend:
+    """The firmware logic run in this process on the simulated robot clock."""
+
+    def __init__(self, core: CutterCore, now_s) -> None:  # noqa: ANN001
+        self.core = core
+        self._now_s = now_s
+        self.firmware_version = CutterCore.FIRMWARE_VERSION
+        self._lock = threading.Lock()
+
+    def command(self, kind: str) -> tuple[bool, str]:
+        with self._lock:
+            return self.core.command(kind, self._now_s())
+
+    def poll(self) -> CoreStatus:
+        with self._lock:
+            now = self._now_s()
+            self.core.heartbeat(now)  # the host's heartbeat, as the serial driver sends it
+            return self.core.tick(now)
+
+    def close(self) -> None:
+        with self._lock:
+            self.core.command("disarm", self._now_s())
+
+
+def _status_message(pub, status: CoreStatus | None, version: str, command_id: str) -> CutterStatus:  # noqa: ANN001
+    if status is None:
+        return CutterStatus(
+            header=pub.header("cutter"),
+            state="DISCONNECTED",
+            armed=False,
+            switch_armed=False,
+            gate_pulse_us=0,
+            gates_closed=False,
+            cut_count=0,
+            link_ok=False,
+            firmware_version=version,
+            command_id=command_id,
+        )
+    return CutterStatus(
+        header=pub.header("cutter"),
+        state=status.state.value,
+        armed=status.armed,
+        switch_armed=status.switch_armed,
+        estop=status.estop,
+        gate_pulse_us=status.gate_pulse_us,
+        gates_closed=status.gates_closed,
+        cut_count=status.cut_count,
+        fault=status.fault,
+        firmware_version=version,
+        command_id=command_id,
+    )
+
+
+def make_backend(ctx: ServiceContext) -> CutterBackend:
+    c = ctx.config.cutter
+    if c.backend == "emulator":
+        core = CutterCore(
+            ServoConfig(close_time_s=c.close_time_s),
+            heartbeat_timeout_s=c.heartbeat_timeout_s,
+            switch_armed=c.switch_armed,
+            now_s=ctx.clock.robot_s(),
+        )
+        return EmulatorBackend(core, ctx.clock.robot_s)
+    from .driver_backend import SerialBackend  # needs pyserial (the `cutter` extra)
+
+    return SerialBackend.open(c.port, heartbeat_timeout_s=c.heartbeat_timeout_s)
+
+
+def run(ctx: ServiceContext) -> None:
+    backend = make_backend(ctx)
+    pub = ctx.bus.publisher(keys.CUTTER_STATUS)
+    last: dict[str, object] = {"status": None, "command_id": "", "published": 0.0}
+    lock = threading.Lock()
+
+    def handle(cmd: CutterCommand) -> CutterReply:
+        accepted, reason = backend.command(cmd.kind)
+        if not accepted:
+            log.info("refused %s: %s", cmd.kind, reason)
+        with lock:
+            last["command_id"] = cmd.command_id
+        publish(force=True)
+        return CutterReply(
+            header=pub.header("cutter"), command_id=cmd.command_id, accepted=accepted, reason=reason
+        )
+
+    def publish(force: bool = False) -> None:
+        status = backend.poll()
+        with lock:
+            changed = status != last["status"]
+            due = ctx.clock.robot_s() - float(last["published"]) >= (
+                ctx.clock.time_scale / ctx.config.cutter.status_rate_hz
+            )
+            if not (force or changed or due):
+                return
+            last["status"] = status
+            last["published"] = ctx.clock.robot_s()
+            cid = str(last["command_id"])
+        pub.put(_status_message(pub, status, backend.firmware_version, cid))
+
+    def on_alive(service: str, alive: bool) -> None:
+        if service == "orchestrator" and not alive:
+            log.warning("orchestrator's liveliness lost: disarming")
+            backend.command("disarm")
+            publish(force=True)
+
+    ctx.bus.serve(keys.CUTTER_CMD, CutterCommand, handle)
+    ctx.bus.watch_alive(on_alive)
+    ctx.bus.declare_alive()
+    log.info("cutter ready (backend %s)", ctx.config.cutter.backend)
+    try:
+        # poll fast (100 Hz) so a cut's end is seen promptly; publish at the status rate
+        RateLoop(100.0, ctx.stop).run(publish)
+    finally:
+        backend.close()
+        publish(force=True)
+
+
+__all__ = ["CutterBackend", "CutterState", "EmulatorBackend", "run"]

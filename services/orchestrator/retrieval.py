@@ -1,0 +1,153 @@
+"""Retrieval geometry and the candidate queue: pure functions over candidates and poses.
+
+A leaf is captured by sliding the cutter's chamber over it tip first, along its midrib, so
+that at the cut the blade (across the chamber opening) crosses the petiole just outside the
+blade. The cutter frame's z is the approach direction (tip -> stem), its x lies along the
+leaf's width (the opening's 110 mm side).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from leafbot.schemas import LeafCandidate, Pose
+
+LABELS = ("potential", "candidate", "viable")
+
+
+@dataclass(frozen=True)
+class RetrievalPlan:
+    cut_pose: Pose
+    offset_pose: Pose
+    stem_m: tuple[float, float, float]
+    stem_estimated: bool  # True when perception gave no stem point
+
+
+def plan_retrieval(candidate: LeafCandidate, petiole_margin_m: float = 0.008) -> RetrievalPlan:
+    """The cut pose (blade across the petiole) and the offset pose one leaf length back."""
+    pose = candidate.pose_base
+    rot = Rotation.from_quat(pose.quat_array()).as_matrix()
+    x_leaf, y_leaf = rot[:, 0], rot[:, 1]
+    length_m = float(candidate.size_m[0])
+    centre = pose.position_array()
+    if candidate.stem_base is not None:
+        stem = np.asarray(candidate.stem_base, dtype=float)
+        estimated = False
+    else:
+        stem = centre - x_leaf * length_m / 2.0
+        estimated = True
+    z_t = -x_leaf
+    x_t = y_leaf
+    y_t = np.cross(z_t, x_t)
+    r_tool = np.column_stack([x_t, y_t, z_t])
+    quat = Rotation.from_matrix(r_tool).as_quat()
+    cut_origin = stem + z_t * petiole_margin_m
+    # the paper: the offset pose is one leaf length from the leaf's centre, along the approach
+    offset_origin = centre - z_t * length_m
+    return RetrievalPlan(
+        cut_pose=Pose.from_arrays(cut_origin, quat),
+        offset_pose=Pose.from_arrays(offset_origin, quat),
+        stem_m=(float(stem[0]), float(stem[1]), float(stem[2])),
+        stem_estimated=estimated,
+    )
+
+
+@dataclass
+class Target:
+    """One leaf in the queue, with what the robot has learnt about it so far."""
+
+    candidate: LeafCandidate
+    plan: RetrievalPlan
+    label: str = "potential"
+    reason: str = ""
+    tried: bool = False
+    detail: dict[str, object] = field(default_factory=dict)
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.candidate.pose_base.position_array()
+
+
+def same_leaf(a: LeafCandidate, b: LeafCandidate, tolerance_m: float = 0.02) -> bool:
+    """Whether two detections (maybe from different frames) are the same leaf."""
+    da = a.pose_base.position_array() - b.pose_base.position_array()
+    return bool(np.linalg.norm(da) <= tolerance_m)
+
+
+def size_ok(candidate: LeafCandidate, min_length_m: float, max_length_m: float) -> tuple[bool, str]:
+    length = candidate.size_m[0]
+    if length < min_length_m:
+        return False, f"leaf {length * 1000:.0f} mm long is shorter than {min_length_m * 1000:.0f} mm"
+    if length > max_length_m:
+        return False, (
+            f"leaf {length * 1000:.0f} mm long does not fit the chamber "
+            f"(max {max_length_m * 1000:.0f} mm)"
+        )
+    return True, ""
+
+
+def rank_key(target: Target, home_position_m: np.ndarray) -> tuple[float, ...]:
+    """Best first: higher confidence, then nearer the cutter's home position."""
+    dist = float(np.linalg.norm(target.position - home_position_m))
+    return (-float(target.candidate.score), dist)
+
+
+class CandidateQueue:
+    """The leaves perception found, labelled and ranked; refreshed after every attempt.
+
+    `refresh()` takes a new perception: leaves seen before keep their labels (matched by
+    position), leaves that vanished or moved are dropped, new leaves join as potential.
+    The distinct leaves ever seen are counted for the trial's statistics.
+    """
+
+    def __init__(self, petiole_margin_m: float = 0.008, match_tolerance_m: float = 0.02) -> None:
+        self.petiole_margin_m = petiole_margin_m
+        self.match_tolerance_m = match_tolerance_m
+        self.targets: list[Target] = []
+        self.seen: list[Target] = []  # every distinct leaf of this trial, for counting
+
+    def refresh(self, candidates: list[LeafCandidate]) -> None:
+        fresh: list[Target] = []
+        for c in candidates:
+            prior = self._match(c, self.targets) or self._match(c, self.seen)
+            if prior is not None:
+                prior.candidate = c
+                prior.plan = plan_retrieval(c, self.petiole_margin_m)
+                fresh.append(prior)
+            else:
+                t = Target(candidate=c, plan=plan_retrieval(c, self.petiole_margin_m))
+                fresh.append(t)
+                self.seen.append(t)
+        self.targets = fresh
+
+    def _match(self, c: LeafCandidate, pool: list[Target]) -> Target | None:
+        best, best_d = None, self.match_tolerance_m
+        for t in pool:
+            d = float(np.linalg.norm(t.position - c.pose_base.position_array()))
+            if d <= best_d:
+                best, best_d = t, d
+        return best
+
+    def next(self, home_position_m: np.ndarray) -> Target | None:
+        untried = [t for t in self.targets if not t.tried]
+        if not untried:
+            return None
+        untried.sort(key=lambda t: rank_key(t, home_position_m))
+        target = untried[0]
+        target.tried = True
+        return target
+
+    def still_there(self, target: Target) -> bool:
+        return any(same_leaf(t.candidate, target.candidate, self.match_tolerance_m) for t in self.targets)
+
+    def counts(self) -> dict[str, int]:
+        potential = len(self.seen)
+        candidate = sum(1 for t in self.seen if t.label in ("candidate", "viable"))
+        viable = sum(1 for t in self.seen if t.label == "viable")
+        return {"potential": potential, "candidate": candidate, "viable": viable}
+
+    def __len__(self) -> int:
+        return sum(1 for t in self.targets if not t.tried)

@@ -1,0 +1,572 @@
+"""The orchestrator service: runs retrieval trials over the bus.
+
+It never reads `world/*`: what it knows comes from perception, the arm and the cutter. A
+trial: home, perceive, then for each leaf in the (re-perceived) queue: check viability,
+offset pose, linear approach, cut, retreat, verify by a fresh perception; it ends at the
+first leaf the robot believes cut, or when the queue is empty.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from leafbot.runtime import ServiceContext
+from leafbot.schemas import (
+    ArmCommand,
+    ArmReply,
+    ArmState,
+    AttemptRecord,
+    CutterCommand,
+    CutterReply,
+    CutterStatus,
+    LeafCandidates,
+    OrchestratorCommand,
+    OrchestratorReply,
+    OrchestratorState,
+    Pose,
+    TrialEvent,
+    TrialSummary,
+    keys,
+)
+from leafbot.services.bus import Latest, RequestError
+
+from .machine import RetrievalMachine
+from .retrieval import CandidateQueue, Target, size_ok
+
+log = logging.getLogger("leafbot.orchestrator")
+
+REQUIRED = ("arm", "cutter", "camera", "perception")
+
+
+class StepFailed(Exception):
+    """A step that cannot go on; the reason says why (the machine goes to FAULT)."""
+
+
+class Stopped(Exception):
+    """An e-stop or a pause interrupted a step."""
+
+
+@dataclass
+class TrialRun:
+    trial: int
+    queue: CandidateQueue
+    attempts: list[AttemptRecord] = field(default_factory=list)
+    perception_s: float = 0.0
+    target: Target | None = None
+    target_cut: bool = False
+    attempt_perception_s: float = 0.0
+    attempt_actuation_s: float = 0.0
+    attempt_start_ns: int = 0
+    ended_because: str = ""
+
+
+class Orchestrator:
+    """The runner: the machine's model; does each state's work over the bus."""
+
+    def __init__(self, ctx: ServiceContext) -> None:
+        self.ctx = ctx
+        self.cfg = ctx.config.orchestrator
+        bus = ctx.bus
+        self.state_pub = bus.publisher(keys.ORCHESTRATOR_STATE)
+        self.event_pub = bus.publisher(keys.ORCHESTRATOR_EVENTS)
+        self.trial_pub = bus.publisher(keys.ORCHESTRATOR_TRIAL)
+        self.arm_state: Latest[ArmState] = Latest()
+        self.cutter_status: Latest[CutterStatus] = Latest()
+        self.candidates: Latest[LeafCandidates] = Latest()
+        self.alive: dict[str, bool] = {}
+        self.machine = RetrievalMachine(model=self)
+        self.machine.add_listener(self)
+        self.run: TrialRun | None = None
+        self.reason = ""
+        self.attempt = 0
+        self._interrupt = threading.Event()
+        self._interrupt_kind = ""
+        self._lock = threading.RLock()
+        self._start = threading.Event()
+        self._requested_trial = 0
+        self.home_position = np.zeros(3)
+
+    # --- guards (read by the machine) ---------------------------------------------------
+    @property
+    def has_target(self) -> bool:
+        return self.run is not None and self.run.target is not None
+
+    @property
+    def target_viable(self) -> bool:
+        return self.has_target and self.run.target.label == "viable"  # type: ignore[union-attr]
+
+    @property
+    def target_cut(self) -> bool:
+        return self.run is not None and self.run.target_cut
+
+    # --- machine listener: every transition goes out with its reason --------------------
+    def after_transition(self, event: str, source, target) -> None:  # noqa: ANN001
+        trial = self.run.trial if self.run else 0
+        target_id = (
+            self.run.target.candidate.candidate_id if self.run and self.run.target else None
+        )
+        self.event_pub.put(
+            TrialEvent(
+                header=self.event_pub.header("base"),
+                trial=trial,
+                attempt=self.attempt,
+                event=event,
+                from_state=source.name,
+                to_state=target.name,
+                reason=self.reason,
+                data={"target_id": target_id},
+            )
+        )
+        log.info("%-9s -> %-9s %s", source.name, target.name, self.reason)
+        self.publish_state()
+
+    def publish_state(self) -> None:
+        run = self.run
+        self.state_pub.put(
+            OrchestratorState(
+                header=self.state_pub.header("base"),
+                state=self.machine.state_name,
+                trial=run.trial if run else 0,
+                attempt=self.attempt,
+                target_id=run.target.candidate.candidate_id if run and run.target else None,
+                queue_length=len(run.queue) if run else 0,
+                reason=self.reason,
+                busy=self.machine.state_id not in ("idle", "done", "fault", "estop"),
+            )
+        )
+
+    def send(self, event: str, reason: str = "") -> None:
+        with self._lock:
+            self.reason = reason
+            self.machine.send(event)
+
+    # --- commands ---------------------------------------------------------------------
+    def handle_command(self, cmd: OrchestratorCommand) -> OrchestratorReply:
+        def reply(ok: bool, reason: str = "") -> OrchestratorReply:
+            return OrchestratorReply(
+                header=self.state_pub.header("base"),
+                command_id=cmd.command_id,
+                accepted=ok,
+                reason=reason,
+            )
+
+        state = self.machine.state_id
+        if cmd.kind == "start":
+            if state not in ("idle", "done"):
+                return reply(False, f"busy in {self.machine.state_name}")
+            missing = [s for s in REQUIRED if not self.alive.get(s)]
+            if missing:
+                return reply(False, f"not alive: {', '.join(missing)}")
+            self._requested_trial = cmd.trial
+            self._interrupt.clear()
+            self._start.set()
+            return reply(True)
+        if cmd.kind == "estop":
+            self.emergency_stop("e-stop command")
+            return reply(True)
+        if cmd.kind == "pause":
+            if state not in RetrievalMachineActive:
+                return reply(False, f"nothing to pause in {self.machine.state_name}")
+            self._interrupt_kind = "pause"
+            self._interrupt.set()
+            return reply(True)
+        if cmd.kind == "resume":
+            if state not in ("paused", "fault"):
+                return reply(False, f"nothing to resume in {self.machine.state_name}")
+            self._interrupt.clear()
+            self._start.set()
+            return reply(True)
+        if cmd.kind == "reset":
+            if state not in ("estop", "fault", "paused"):
+                return reply(False, f"reset only from E-STOP, FAULT or PAUSED, not {state}")
+            self.send("reset", "reset command")
+            return reply(True)
+        return reply(False, f"unknown command {cmd.kind}")
+
+    def emergency_stop(self, why: str) -> None:
+        """Stop the arm and disarm the cutter now, from whichever thread."""
+        self._interrupt_kind = "estop"
+        self._interrupt.set()
+        self._safe_stop()
+        with self._lock:
+            if self.machine.state_id != "estop":
+                self.send("emergency_stop", why)
+
+    def _safe_stop(self) -> None:
+        for fn in (self._stop_arm, self._disarm):
+            try:
+                fn()
+            except Exception as exc:
+                log.warning("safe stop: %s", exc)
+
+    def _stop_arm(self) -> None:
+        self.ctx.bus.request(
+            keys.ARM_CMD,
+            ArmCommand(header=self.state_pub.header("base"), command_id=_cid("stop"), kind="stop"),
+            ArmReply,
+            timeout_s=0.5,
+        )
+
+    def _disarm(self) -> None:
+        self.cutter("disarm", timeout_s=0.5)
+
+    # --- liveliness -------------------------------------------------------------------
+    def on_alive(self, service: str, alive: bool) -> None:
+        was = self.alive.get(service)
+        self.alive[service] = alive
+        if was and not alive and service in REQUIRED:
+            log.warning("lost %s (liveliness)", service)
+            if self.machine.state_id in RetrievalMachineActive:
+                self._interrupt_kind = f"lost {service}"
+                self._interrupt.set()
+
+    # --- helpers over the bus ---------------------------------------------------------
+    def check_interrupt(self) -> None:
+        if self._interrupt.is_set() or self.ctx.stop.is_set():
+            raise Stopped(self._interrupt_kind or "service stopping")
+
+    def arm(self, kind: str, **fields) -> ArmReply:  # noqa: ANN003
+        cid = _cid(kind)
+        cmd = ArmCommand(header=self.state_pub.header("base"), command_id=cid, kind=kind, **fields)
+        try:
+            reply = self.ctx.bus.request(keys.ARM_CMD, cmd, ArmReply, timeout_s=2.0)
+        except RequestError as exc:
+            raise StepFailed(f"arm {kind}: {exc}") from exc
+        return reply
+
+    def move(self, kind: str, **fields) -> tuple[bool, str, float]:  # noqa: ANN003
+        """Command a motion and wait for its end; (succeeded, reason, robot seconds)."""
+        reply = self.arm(kind, **fields)
+        if not reply.accepted:
+            return False, reply.reason, 0.0
+        timeout = reply.planned_duration_s / self.ctx.clock.time_scale + self.cfg.command_timeout_s
+        deadline = time.monotonic() + timeout
+        while True:
+            self.check_interrupt()
+            s = self.arm_state.wait_for(
+                lambda s: s.command_id == reply.command_id
+                and s.phase in ("succeeded", "failed", "aborted"),
+                timeout_s=0.1,
+            )
+            if s is not None:
+                ok = s.phase == "succeeded"
+                return ok, "" if ok else f"arm {kind} {s.phase}: {s.fault_reason}", (
+                    reply.planned_duration_s
+                )
+            if time.monotonic() > deadline:
+                raise StepFailed(f"arm {kind} did not finish within {timeout:.1f} s")
+
+    def cutter(self, kind: str, timeout_s: float = 2.0) -> CutterReply:
+        cmd = CutterCommand(header=self.state_pub.header("base"), command_id=_cid(kind), kind=kind)
+        try:
+            return self.ctx.bus.request(keys.CUTTER_CMD, cmd, CutterReply, timeout_s=timeout_s)
+        except RequestError as exc:
+            raise StepFailed(f"cutter {kind}: {exc}") from exc
+
+    def perceive_fresh(self) -> LeafCandidates:
+        """Candidates from a frame taken after now (the arm is still)."""
+        t0_ns = time.time_ns()
+        t0 = time.monotonic()
+        deadline = t0 + self.cfg.perception_timeout_s
+        while True:
+            self.check_interrupt()
+            msg = self.candidates.wait_for(lambda m: m.frame_stamp_ns > t0_ns, timeout_s=0.1)
+            if msg is not None:
+                waited = time.monotonic() - t0
+                # perception time: the frame wait and the processing, in real seconds, as
+                # they would be on the robot (they do not scale with the simulated clock)
+                spent = min(waited, msg.timing_ms.get("total", 0.0) / 1000.0 + 1 / 30)
+                if self.run:
+                    self.run.perception_s += spent
+                    self.run.attempt_perception_s += spent
+                return msg
+            if time.monotonic() > deadline:
+                raise StepFailed(
+                    f"no fresh candidates within {self.cfg.perception_timeout_s:.0f} s "
+                    "(perception or camera silent)"
+                )
+
+    # --- state actions ------------------------------------------------------------------
+    def do_home(self) -> None:
+        self._disarm()
+        ok, why, _ = self.move("home")
+        if not ok:
+            raise StepFailed(f"cannot go home: {why}")
+        s = self.arm_state.get()
+        if s is not None:
+            self.home_position = s.tool_pose.position_array()
+        self.send("homed", "at home")
+
+    def do_perceive(self) -> None:
+        msg = self.perceive_fresh()
+        assert self.run is not None
+        self.run.queue.refresh(msg.candidates)
+        self.send("perceived", f"{len(msg.candidates)} leaves in frame {msg.frame_seq}")
+
+    def do_select(self) -> None:
+        run = self.run
+        assert run is not None
+        if len(run.attempts) >= self.cfg.max_attempts:
+            run.target = None
+            self.send("selected", f"attempt limit {self.cfg.max_attempts} reached")
+            return
+        run.target = run.queue.next(self.home_position)
+        if run.target is None:
+            run.ended_because = run.ended_because or "queue empty"
+            self.send("selected", "queue empty")
+        else:
+            self.attempt += 1
+            run.attempt_start_ns = time.time_ns()
+            run.attempt_actuation_s = 0.0
+            run.target_cut = False
+            c = run.target.candidate
+            self.send("selected", f"leaf {c.candidate_id} (score {c.score:.2f})")
+
+    def do_check(self) -> None:
+        run = self.run
+        assert run is not None and run.target is not None
+        t = run.target
+        ok, why = size_ok(t.candidate, self.cfg.min_leaf_length_m, self.cfg.max_leaf_length_m)
+        if not ok:
+            t.reason = why
+            self._record_attempt(viable=False, reason=why)
+            self.send("checked", why)
+            return
+        reply = self.arm("check", pose=t.plan.cut_pose, offset_pose=t.plan.offset_pose)
+        t.detail = dict(reply.detail)
+        if reply.detail.get("candidate"):
+            t.label = "candidate"
+        if reply.viable:
+            t.label = "viable"
+        t.reason = reply.reason
+        if not reply.viable:
+            self._record_attempt(viable=False, reason=reply.reason)
+        self.send("checked", "viable" if reply.viable else f"not viable: {reply.reason}")
+
+    def do_offset(self) -> None:
+        t = self._target()
+        ok, why, dur = self.move("move_pose", pose=t.plan.offset_pose)
+        self.run.attempt_actuation_s += dur  # type: ignore[union-attr]
+        if not ok:
+            self.send("failed", f"offset: {why}")
+            return
+        self.send("at_offset", "at the offset pose")
+
+    def do_approach(self) -> None:
+        t = self._target()
+        r = self.cutter("arm")
+        if not r.accepted:
+            self.send("failed", f"cutter would not arm: {r.reason}")
+            return
+        ok, why, dur = self.move("move_linear", pose=t.plan.cut_pose)
+        self.run.attempt_actuation_s += dur  # type: ignore[union-attr]
+        if not ok:
+            self.send("failed", f"approach: {why}")
+            return
+        self.send("at_leaf", "cutter around the leaf")
+
+    def do_cut(self) -> None:
+        before = self.cutter_status.get()
+        count0 = before.cut_count if before else 0
+        r = self.cutter("cut")
+        if not r.accepted:
+            self.send("failed", f"cut refused: {r.reason}")
+            return
+        t0 = self.ctx.clock.robot_s()
+        s = None
+        deadline = time.monotonic() + 5.0
+        while s is None and time.monotonic() < deadline:
+            self.check_interrupt()
+            s = self.cutter_status.wait_for(
+                lambda s: s.cut_count > count0 and s.gates_closed, timeout_s=0.1
+            )
+        self.run.attempt_actuation_s += self.ctx.clock.robot_s() - t0  # type: ignore[union-attr]
+        if s is None:
+            self.send("failed", "the gates did not report closed within 5 s")
+            return
+        self.send("severed", "gates closed")
+
+    def do_retreat(self) -> None:
+        t = self._target()
+        self._disarm()
+        arm_state = self.arm_state.get()
+        if arm_state is not None and not _near(arm_state.tool_pose, t.plan.offset_pose, 0.01):
+            ok, why, dur = self.move("move_linear", pose=t.plan.offset_pose)
+            self.run.attempt_actuation_s += dur  # type: ignore[union-attr]
+            if not ok:
+                log.warning("retreat along the approach failed (%s); going home directly", why)
+        ok, why, dur = self.move("home")
+        self.run.attempt_actuation_s += dur  # type: ignore[union-attr]
+        if not ok:
+            raise StepFailed(f"cannot return home: {why}")
+        self.send("retreated", "home")
+
+    def do_verify(self) -> None:
+        run = self.run
+        assert run is not None and run.target is not None
+        status = self.cutter_status.get()
+        cut_reported = bool(status and status.gates_closed)
+        msg = self.perceive_fresh()
+        run.queue.refresh(msg.candidates)
+        gone = not run.queue.still_there(run.target)
+        run.target_cut = gone and cut_reported
+        self.cutter("open")  # drop the leaf into the collection bin
+        self._record_attempt(viable=True, reason="", believed_cut=run.target_cut)
+        self.send(
+            "verified",
+            "leaf gone: cut" if run.target_cut else "leaf still there" if not gone else "no cut",
+        )
+
+    def do_done(self) -> None:
+        run = self.run
+        assert run is not None
+        if run.target_cut:
+            run.ended_because = "leaf cut"
+        self.trial_pub.put(self.summary())
+        self.send("finish", run.ended_because)
+
+    # --- bookkeeping ------------------------------------------------------------------
+    def _target(self) -> Target:
+        assert self.run is not None and self.run.target is not None
+        return self.run.target
+
+    def _record_attempt(self, viable: bool, reason: str, believed_cut: bool = False) -> None:
+        run = self.run
+        assert run is not None and run.target is not None
+        act = run.attempt_actuation_s if viable else 0.0
+        run.attempts.append(
+            AttemptRecord(
+                attempt=self.attempt,
+                candidate_id=run.target.candidate.candidate_id,
+                viable=viable,
+                reason=reason,
+                believed_cut=believed_cut,
+                perception_s=run.attempt_perception_s,
+                actuation_s=act,
+                overall_s=run.attempt_perception_s + act,
+                start_ns=run.attempt_start_ns,
+                end_ns=time.time_ns(),
+            )
+        )
+        run.attempt_perception_s = 0.0
+
+    def summary(self) -> TrialSummary:
+        run = self.run
+        assert run is not None
+        counts = run.queue.counts()
+        counts["believed_cut"] = sum(1 for a in run.attempts if a.believed_cut)
+        counts["attempts"] = sum(1 for a in run.attempts if a.viable)
+        return TrialSummary(
+            header=self.trial_pub.header("base"),
+            trial=run.trial,
+            counts=counts,
+            attempts=run.attempts,
+            perception_s=run.perception_s,
+            ended_because=run.ended_because,
+        )
+
+    # --- the loop -----------------------------------------------------------------------
+    ACTIONS = {
+        "home": do_home,
+        "perceive": do_perceive,
+        "select": do_select,
+        "check": do_check,
+        "offset": do_offset,
+        "approach": do_approach,
+        "cut": do_cut,
+        "retreat": do_retreat,
+        "verify": do_verify,
+        "done": do_done,
+    }
+
+    def loop(self) -> None:
+        while not self.ctx.stop.is_set():
+            if not self._start.wait(0.1):
+                continue
+            self._start.clear()
+            state = self.machine.state_id
+            if state in ("idle", "done"):
+                self.attempt = 0
+                self.run = TrialRun(
+                    trial=self._requested_trial,
+                    queue=CandidateQueue(petiole_margin_m=self.cfg.petiole_margin_m),
+                )
+                self.send("start", f"trial {self._requested_trial}")
+            elif state in ("paused", "fault"):
+                self.send("resume", "resume command")
+            else:
+                continue
+            self._run_until_rest()
+
+    def _run_until_rest(self) -> None:
+        while not self.ctx.stop.is_set():
+            state = self.machine.state_id
+            action = self.ACTIONS.get(state)
+            if action is None:  # idle, fault, paused, estop: wait for a command
+                return
+            try:
+                self.check_interrupt()
+                action(self)
+            except Stopped as why:
+                kind = str(why)
+                if self.machine.state_id == "estop":
+                    return
+                self._safe_stop()
+                if kind == "pause":
+                    self.send("pause", "pause command")
+                else:
+                    self._fault(kind)
+                self._interrupt.clear()
+                return
+            except StepFailed as why:
+                self._safe_stop()
+                self._fault(str(why))
+                return
+
+    def _fault(self, why: str) -> None:
+        run = self.run
+        if run is not None:
+            run.ended_because = f"fault: {why}"
+        with self._lock:
+            if self.machine.state_id in RetrievalMachineActive or self.machine.state_id == "paused":
+                self.send("fail", why)
+        if run is not None:
+            self.trial_pub.put(self.summary())
+
+
+RetrievalMachineActive = (
+    "home", "perceive", "select", "check", "offset", "approach", "cut", "retreat", "verify",
+)
+
+
+def _cid(kind: str) -> str:
+    return f"{kind}-{uuid.uuid4().hex[:8]}"
+
+
+def _near(a: Pose, b: Pose, tol_m: float) -> bool:
+    return bool(np.linalg.norm(a.position_array() - b.position_array()) <= tol_m)
+
+
+def run(ctx: ServiceContext) -> None:
+    orch = Orchestrator(ctx)
+    bus = ctx.bus
+    bus.subscribe(keys.ARM_STATE, ArmState, orch.arm_state.set)
+    bus.subscribe(keys.CUTTER_STATUS, CutterStatus, orch.cutter_status.set)
+    bus.subscribe(keys.PERCEPTION_CANDIDATES, LeafCandidates, orch.candidates.set)
+    bus.watch_alive(orch.on_alive)
+    bus.serve(keys.ORCHESTRATOR_CMD, OrchestratorCommand, orch.handle_command)
+    bus.declare_alive()
+    orch.publish_state()
+    log.info("orchestrator ready")
+    worker = threading.Thread(target=orch.loop, name="orchestrator", daemon=True)
+    worker.start()
+    while not ctx.stop.wait(1.0):
+        orch.publish_state()
+    orch._safe_stop()
+    worker.join(timeout=5.0)

@@ -1,0 +1,121 @@
+"""The perception service: newest depth frame in, leaf candidates out.
+
+Frames arrive on the Zenoh callback thread and are kept in a one-slot buffer; one worker
+processes the newest and counts the ones it had to skip (`dropped_frames`). Every result
+carries the per-stage timings. A frame that cannot be processed yields an empty result with
+its `error` set; the service keeps serving.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from leafbot.runtime import ServiceContext
+from leafbot.schemas import DepthFrame, LeafCandidate, LeafCandidates, Pose, keys
+from leafbot.services.bus import TypedPublisher
+
+from .errors import PerceptionError
+from .paper import PaperDetector, PaperParams
+from .types import Detection, LeafDetector
+
+log = logging.getLogger("leafbot.perception")
+
+
+def make_detector(method: str, params: dict | None = None) -> LeafDetector:
+    """The detector called `method` ('paper' or 'default')."""
+    if method == "paper":
+        return PaperDetector(PaperParams.from_dict(params or {}))
+    if method == "default":
+        from .leafseg import LeafSegDetector  # leafbot's own method
+
+        return LeafSegDetector.from_dict(params or {})
+    raise PerceptionError(f"unknown perception method {method!r} (paper | default)")
+
+
+def frame_depth_m(frame: DepthFrame) -> np.ndarray:
+    depth = frame.depth.to_numpy()
+    return depth.astype(np.float32) * np.float32(frame.depth_scale_m)
+
+
+def to_candidate(i: int, d: Detection, camera_pose: Pose) -> LeafCandidate:
+    """A detection in the camera frame, also expressed in the base frame."""
+    r_cam = Rotation.from_quat(camera_pose.quat_array())
+    t_cam = camera_pose.position_array()
+    r_leaf = Rotation.from_quat(d.quat_xyzw)
+    pos_b = r_cam.apply(d.position_m) + t_cam
+    quat_b = (r_cam * r_leaf).as_quat()
+    stem_c = None if d.stem_m is None else tuple(float(v) for v in d.stem_m)
+    stem_b = None if d.stem_m is None else tuple(float(v) for v in r_cam.apply(d.stem_m) + t_cam)
+    return LeafCandidate(
+        candidate_id=i,
+        pose_camera=Pose.from_arrays(d.position_m, d.quat_xyzw),
+        pose_base=Pose.from_arrays(pos_b, quat_b),
+        size_m=tuple(float(v) for v in d.size_m),  # type: ignore[arg-type]
+        stem_camera=stem_c,  # type: ignore[arg-type]
+        stem_base=stem_b,  # type: ignore[arg-type]
+        points=int(d.points),
+        score=float(d.score),
+    )
+
+
+def process(
+    detector: LeafDetector, frame: DepthFrame, pub: TypedPublisher, dropped: int
+) -> LeafCandidates:
+    t0 = time.perf_counter()
+    error = ""
+    candidates: list[LeafCandidate] = []
+    timing: dict[str, float] = {}
+    try:
+        intr = frame.intrinsics
+        result = detector.detect(frame_depth_m(frame), intr.as_tuple())
+        candidates = [to_candidate(i, d, frame.camera_pose) for i, d in enumerate(result.detections)]
+        timing = dict(result.timing_ms)
+    except (PerceptionError, ValueError) as exc:
+        error = str(exc)
+        log.warning("frame %d: %s", frame.header.seq, exc)
+    timing["total"] = (time.perf_counter() - t0) * 1000.0
+    return LeafCandidates(
+        header=pub.header("camera"),
+        frame_seq=frame.header.seq,
+        frame_stamp_ns=frame.header.stamp_ns,
+        camera_pose=frame.camera_pose,
+        method=detector.name,
+        candidates=candidates,
+        timing_ms=timing,
+        dropped_frames=dropped,
+        error=error,
+    )
+
+
+def run(ctx: ServiceContext) -> None:
+    cfg = ctx.config.perception
+    detector = make_detector(cfg.method, cfg.paper if cfg.method == "paper" else None)
+    pub = ctx.bus.publisher(keys.PERCEPTION_CANDIDATES)
+    slot: list[DepthFrame | None] = [None]
+    cond = threading.Condition()
+    counters = {"dropped": 0, "processed": 0}
+
+    def on_frame(frame: DepthFrame) -> None:
+        with cond:
+            if slot[0] is not None:
+                counters["dropped"] += 1  # never processed: a newer one replaced it
+            slot[0] = frame
+            cond.notify()
+
+    ctx.bus.subscribe(keys.CAMERA_DEPTH, DepthFrame, on_frame)
+    ctx.bus.declare_alive()
+    log.info("perception ready (method %s)", detector.name)
+    while not ctx.stop.is_set():
+        with cond:
+            if slot[0] is None:
+                cond.wait(0.1)
+                continue
+            frame, slot[0] = slot[0], None
+            dropped = counters["dropped"]
+        pub.put(process(detector, frame, pub, dropped))
+        counters["processed"] += 1

@@ -1,0 +1,112 @@
+"""The recorder service: every sample under the configured keys into one MCAP file.
+
+Samples are queued by the Zenoh callback and written by one writer thread, so a slow disk
+never blocks the network; nothing is dropped (the queue is unbounded and its depth is
+logged). On stop the file is finished (summary and index); a SIGKILL leaves it readable up
+to its last complete chunk. Retrieval attempts are written as metadata records.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from leafbot.runtime import ServiceContext
+from leafbot.schemas import TrialEvent, decode, keys
+
+from .writer import SessionWriter
+
+log = logging.getLogger("leafbot.recorder")
+
+
+def _matches(key: str, patterns: list[str]) -> bool:
+    ke = zenoh.KeyExpr(key)
+    return any(ke.intersects(zenoh.KeyExpr(p)) for p in patterns)
+
+
+class Recorder:
+    def __init__(self, writer: SessionWriter, exclude: list[str]) -> None:
+        self.writer = writer
+        self.exclude = exclude
+        self.queue: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
+        self.received = 0
+        self.attempt_starts: dict[tuple[int, int], dict[str, str]] = {}
+        self._thread = threading.Thread(target=self._drain, name="mcap-writer", daemon=True)
+        self._thread.start()
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if self.exclude and _matches(key, self.exclude):
+            return
+        self.received += 1
+        self.queue.put((key, sample.payload.to_bytes(), time.time_ns()))
+
+    def _drain(self) -> None:
+        last_flush = time.monotonic()
+        while True:
+            item = self.queue.get()
+            if item is None:
+                return
+            key, payload, t_ns = item
+            self.writer.write(key, payload, t_ns)
+            if key.endswith("/" + keys.ORCHESTRATOR_EVENTS):
+                self._attempt_metadata(payload)
+            if time.monotonic() - last_flush > 0.5:
+                self.writer.flush()
+                last_flush = time.monotonic()
+
+    def _attempt_metadata(self, payload: bytes) -> None:
+        """One metadata record per retrieval attempt (candidate, outcome, start, end)."""
+        try:
+            ev = decode(payload, TrialEvent)
+        except Exception:
+            return
+        k = (ev.trial, ev.attempt)
+        if ev.to_state == "CHECK":
+            self.attempt_starts[k] = {
+                "trial": str(ev.trial),
+                "attempt": str(ev.attempt),
+                "candidate_id": str(ev.data.get("target_id")),
+                "start_ns": str(ev.header.stamp_ns),
+            }
+        elif k in self.attempt_starts and ev.to_state in ("SELECT", "DONE", "FAULT", "E-STOP"):
+            entry = self.attempt_starts.pop(k)
+            entry["end_ns"] = str(ev.header.stamp_ns)
+            entry["outcome"] = ev.reason
+            self.writer.add_metadata("attempt", entry)
+
+    def close(self) -> None:
+        self.queue.put(None)
+        self._thread.join(timeout=30)
+        self.writer.close()
+
+
+def run(ctx: ServiceContext) -> None:
+    cfg = ctx.config.recorder
+    out = Path(cfg.out)
+    if out.exists():
+        out = out.with_name(f"{out.stem}-{time.strftime('%Y%m%d-%H%M%S')}{out.suffix}")
+    writer = SessionWriter(
+        out,
+        robot=ctx.config.robot,
+        compression=cfg.compression,
+        chunk_size_bytes=cfg.chunk_size_bytes,
+        config=ctx.config.to_dict(),
+    )
+    rec = Recorder(writer, list(cfg.exclude))
+    for pattern in cfg.keys:
+        ctx.bus.subscribe_raw(pattern, rec.on_sample)
+    ctx.bus.declare_alive()
+    log.info("recording %s to %s", ", ".join(cfg.keys), out)
+    try:
+        while not ctx.stop.wait(5.0):
+            log.debug("received %d, written %d", rec.received, writer.messages)
+    finally:
+        ctx.bus.close()  # stop the callbacks before the writer closes
+        rec.close()
+        log.info("wrote %d messages (%.1f MB) to %s", writer.messages, writer.bytes / 1e6, out)

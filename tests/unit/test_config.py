@@ -1,0 +1,51 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from leafbot import config
+
+
+def test_defaults_load_and_validate() -> None:
+    cfg = config.load(environ={})
+    assert cfg.robot == "r1"
+    assert cfg.camera.width == 848
+    assert cfg.zenoh.multicast_scouting is False
+
+
+def test_precedence_file_env_set(tmp_path: Path) -> None:
+    f = tmp_path / "c.toml"
+    f.write_text('[arm]\nspeed = "driver_default"\n[world]\nseed = 3\n')
+    cfg = config.load(
+        f,
+        ["world.seed=9"],
+        environ={"LEAFBOT_WORLD__SEED": "5", "LEAFBOT_SIM__TIME_SCALE": "4"},
+    )
+    assert cfg.arm.speed == "driver_default"  # file
+    assert cfg.sim.time_scale == 4.0  # environment
+    assert cfg.world.seed == 9  # --set wins
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("arm.speed=fast", r"arm\.speed"),
+        ("arm.sped=1", "unknown field `sped`"),
+        ("world.seed=-1", r"world\.seed"),
+        ("sim.time_scale=0", r"sim\.time_scale"),
+        ("noequals", "expected key=value"),
+    ],
+)
+def test_bad_values_name_the_key(override: str, message: str) -> None:
+    with pytest.raises(config.ConfigError, match=message):
+        config.load(overrides=[override], environ={})
+
+
+def test_bad_file(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[arm\n")
+    with pytest.raises(config.ConfigError, match="not valid TOML"):
+        config.load(bad, environ={})
+    with pytest.raises(config.ConfigError, match="does not exist"):
+        config.load(tmp_path / "missing.toml", environ={})

@@ -1,0 +1,75 @@
+"""The firmware logic as the emulator runs it: arming rules, heartbeat, switch, e-stop."""
+
+from __future__ import annotations
+
+from leafbot.services.cutter.core import CutterCore, CutterState, ServoConfig
+
+
+def armed_core(t: float = 0.0) -> CutterCore:
+    core = CutterCore(ServoConfig(close_time_s=0.25), heartbeat_timeout_s=0.3, now_s=t)
+    core.heartbeat(t)
+    assert core.command("arm", t) == (True, "")
+    return core
+
+
+def test_starts_safe_and_refuses_to_cut() -> None:
+    core = CutterCore()
+    assert core.state is CutterState.SAFE
+    ok, reason = core.command("cut", 0.0)
+    assert not ok and "not armed" in reason
+    assert core.tick(1.0).cut_count == 0
+
+
+def test_arming_needs_heartbeat_and_switch() -> None:
+    core = CutterCore()
+    assert core.command("arm", 0.0) == (False, "no live heartbeat")
+    core.heartbeat(0.0)
+    core.set_switch(False, 0.0)
+    assert core.command("arm", 0.0) == (False, "switch is on safe")
+    core.set_switch(True, 0.0)
+    assert core.command("arm", 0.05)[0]
+
+
+def test_a_cut_closes_the_gates_and_counts_once() -> None:
+    core = armed_core()
+    assert core.command("cut", 0.0)[0]
+    t = 0.0
+    while t < 0.4:
+        t += 0.02
+        core.heartbeat(t)
+        s = core.tick(t)
+    assert s.gates_closed and s.cut_count == 1 and s.state is CutterState.ARMED
+    assert core.command("open", t)[0]
+
+
+def test_heartbeat_loss_disarms_and_opens() -> None:
+    core = armed_core()
+    core.command("cut", 0.0)
+    s = core.tick(0.31)  # no heartbeat since t = 0
+    assert s.state is CutterState.SAFE
+    assert core.target_pulse_us == core.servo.open_pulse_us
+    assert core.last_disarm_reason == "heartbeat lost"
+    assert core.tick(1.0).cut_count == 0
+
+
+def test_switch_to_safe_mid_cut_stops_it() -> None:
+    core = armed_core()
+    core.command("cut", 0.0)
+    core.heartbeat(0.1)
+    core.tick(0.1)
+    core.set_switch(False, 0.1)
+    for i in range(20):
+        core.heartbeat(0.1 + i * 0.02)
+        s = core.tick(0.1 + i * 0.02)
+    assert s.state is CutterState.SAFE and s.cut_count == 0 and not s.gates_closed
+
+
+def test_estop_faults_and_latches() -> None:
+    core = armed_core()
+    core.set_estop(True, 0.0)
+    assert core.state is CutterState.FAULT
+    core.set_estop(False, 0.1)
+    core.heartbeat(0.1)
+    assert not core.command("arm", 0.1)[0]  # latched until cleared
+    assert core.command("clear_fault", 0.1)[0]
+    assert core.command("arm", 0.1)[0]
