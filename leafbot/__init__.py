@@ -1,2 +1,3 @@
 """Leafbot: detect, localize and cut leaves at the stem."""
+
 __version__ = "0.1.0"

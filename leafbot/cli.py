@@ -34,8 +34,13 @@ def _config_args(p: argparse.ArgumentParser) -> None:
         help="override one value, e.g. --set perception.method=paper (repeatable)",
     )
     p.add_argument("--robot", help="robot id: keys live under leafbot/<robot>/")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="zenoh endpoint to connect to, e.g. tcp/192.168.1.10:7447")
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="zenoh endpoint to connect to, e.g. tcp/192.168.1.10:7447",
+    )
     p.add_argument("--mode", choices=("peer", "client", "router"), help="zenoh mode")
 
 
@@ -95,8 +100,12 @@ def build_parser() -> argparse.ArgumentParser:
     _config_args(p)
     p.add_argument("--trials", type=int, default=3, help="number of trials (default 3)")
     p.add_argument("--seed", type=int, default=11, help="scene seed of the first trial")
-    p.add_argument("--time-scale", type=float, default=None,
-                   help="simulated hardware runs K times faster than real time")
+    p.add_argument(
+        "--time-scale",
+        type=float,
+        default=None,
+        help="simulated hardware runs K times faster than real time",
+    )
     p.add_argument("--out", help="run folder (default runs/<timestamp>/)")
     p.add_argument("--method", choices=("paper", "default"), help="perception method")
     p.add_argument("--no-record", action="store_true", help="do not record the session")

@@ -51,7 +51,7 @@ class WorldSection(_Section, frozen=True):
     seed: Annotated[int, msgspec.Meta(ge=0, lt=2**31)] = 1
     crop: Literal["avocado", "clementine", "lemon", "grapefruit"] = "avocado"
     outdoor: bool = False
-    distance_m: Annotated[float, msgspec.Meta(ge=0.15, le=2.0)] = 0.30
+    distance_m: Annotated[float, msgspec.Meta(ge=0.15, le=2.0)] = 0.40
     truth_rate_hz: Positive = 2.0
 
 
@@ -60,7 +60,7 @@ class CameraSection(_Section, frozen=True):
     width: Literal[848, 640] = 848
     rate_hz: Annotated[float, msgspec.Meta(gt=0, le=90)] = 30.0
     mount_position_m: Vec3 = (0.0, 0.07, 0.03)
-    mount_orientation: Quat = (0.0, 0.0, 0.0, 1.0)
+    mount_orientation: Quat = (0.0, 0.0, 1.0, 0.0)
 
 
 class PerceptionSection(_Section, frozen=True):
@@ -168,7 +168,9 @@ def parse_overrides(items: list[str], origin: str = "--set") -> dict[str, Any]:
     tree: dict[str, Any] = {}
     for item in items:
         if "=" not in item:
-            raise ConfigError(f"{origin} {item!r}: expected key=value, e.g. perception.method=paper")
+            raise ConfigError(
+                f"{origin} {item!r}: expected key=value, e.g. perception.method=paper"
+            )
         k, v = item.split("=", 1)
         _set_path(tree, k.strip(), _parse_value(v.strip()), origin)
     return tree

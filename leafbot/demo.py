@@ -105,7 +105,7 @@ class Cluster:
             stdin=subprocess.DEVNULL,
             env=env,
             start_new_session=True,  # Ctrl-C reaches the demo only; it stops them in order
-            preexec_fn=_die_with_parent,  # noqa: PLW1509
+            preexec_fn=_die_with_parent,
         )
         out.close()
         proc = ServiceProcess(name, popen, log_path)
@@ -327,13 +327,17 @@ def run_demo(args: argparse.Namespace) -> int:
     setup_logging("info", "demo")
     run_dir = Path(args.out or Path("runs") / time.strftime("%Y%m%d-%H%M%S")).resolve()
     if (run_dir / "session.mcap").exists():
-        print(f"leafbot demo: {run_dir} already holds a session; pick another --out", file=sys.stderr)
+        print(
+            f"leafbot demo: {run_dir} already holds a session; pick another --out", file=sys.stderr
+        )
         return 2
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg, overrides = demo_config(args, run_dir, endpoint)
-    print(f"leafbot demo: {args.trials} trials, seed {args.seed}, time scale "
-          f"{cfg.sim.time_scale:g}, perception {cfg.perception.method}, arm speed {cfg.arm.speed}")
+    print(
+        f"leafbot demo: {args.trials} trials, seed {args.seed}, time scale "
+        f"{cfg.sim.time_scale:g}, perception {cfg.perception.method}, arm speed {cfg.arm.speed}"
+    )
     print(f"  router {endpoint}; run folder {run_dir}", flush=True)
 
     router = open_router(endpoint)
@@ -359,8 +363,9 @@ def run_demo(args: argparse.Namespace) -> int:
             trials.append(scored)
             c = scored["counts"]
             print(
-                f"trial {i}/{args.trials} done: {summary.ended_because}; potential {c['potential']}, "
-                f"viable {c['viable']}, captured {c['captured']}, cut {c['cut']}, clean {c['clean']}",
+                f"trial {i}/{args.trials} done: {summary.ended_because}; "
+                f"potential {c['potential']}, viable {c['viable']}, captured {c['captured']}, "
+                f"cut {c['cut']}, clean {c['clean']}",
                 flush=True,
             )
     except KeyboardInterrupt:
@@ -386,7 +391,7 @@ def run_demo(args: argparse.Namespace) -> int:
     return 130 if interrupted else 0
 
 
-def _finish(cluster: Cluster, bus: Bus | None, router) -> None:  # noqa: ANN001
+def _finish(cluster: Cluster, bus: Bus | None, router) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the cleanup
     try:
         cluster.stop_all()

@@ -15,7 +15,9 @@ log = logging.getLogger("leafbot.router")
 
 def open_router(listen: str, config_file: str | None = None) -> zenoh.Session:
     """A router session listening on `listen` (multicast scouting off)."""
-    return open_session(ZenohSettings(config_file=config_file or "", mode="router", listen=(listen,)))
+    return open_session(
+        ZenohSettings(config_file=config_file or "", mode="router", listen=(listen,))
+    )
 
 
 def run_router(listen: str, config_file: str | None = None) -> int:

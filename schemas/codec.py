@@ -28,7 +28,9 @@ def _decoder(message_type: type[Message]) -> msgspec.msgpack.Decoder:
     return msgspec.msgpack.Decoder(message_type)
 
 
-def decode(data: bytes | bytearray | memoryview, message_type: type[M], key: str | None = None) -> M:
+def decode(
+    data: bytes | bytearray | memoryview, message_type: type[M], key: str | None = None
+) -> M:
     """Decode and validate `data` as `message_type`.
 
     Raises `DecodeError` (naming the type, the key if given, and the problem) for garbage,

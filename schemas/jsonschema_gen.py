@@ -1,4 +1,4 @@
-"""JSON Schemas generated from the message definitions (``python -m leafbot.schemas.jsonschema_gen``).
+"""JSON Schemas generated from the message definitions (`make schemas`).
 
 The files under ``schemas/jsonschema/`` are committed; a test fails when they are stale.
 """

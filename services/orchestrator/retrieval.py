@@ -11,9 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
-
 from leafbot.schemas import LeafCandidate, Pose
+from scipy.spatial.transform import Rotation
 
 LABELS = ("potential", "candidate", "viable")
 
@@ -80,7 +79,10 @@ def same_leaf(a: LeafCandidate, b: LeafCandidate, tolerance_m: float = 0.02) -> 
 def size_ok(candidate: LeafCandidate, min_length_m: float, max_length_m: float) -> tuple[bool, str]:
     length = candidate.size_m[0]
     if length < min_length_m:
-        return False, f"leaf {length * 1000:.0f} mm long is shorter than {min_length_m * 1000:.0f} mm"
+        return (
+            False,
+            f"leaf {length * 1000:.0f} mm long is shorter than {min_length_m * 1000:.0f} mm",
+        )
     if length > max_length_m:
         return False, (
             f"leaf {length * 1000:.0f} mm long does not fit the chamber "
@@ -141,7 +143,9 @@ class CandidateQueue:
         return target
 
     def still_there(self, target: Target) -> bool:
-        return any(same_leaf(t.candidate, target.candidate, self.match_tolerance_m) for t in self.targets)
+        return any(
+            same_leaf(t.candidate, target.candidate, self.match_tolerance_m) for t in self.targets
+        )
 
     def counts(self) -> dict[str, int]:
         potential = len(self.seen)

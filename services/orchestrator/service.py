@@ -12,11 +12,11 @@ import logging
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
-
-from leafbot.runtime import ServiceContext
 from leafbot.schemas import (
     ArmCommand,
     ArmReply,
@@ -35,6 +35,8 @@ from leafbot.schemas import (
     keys,
 )
 from leafbot.services.bus import Latest, RequestError
+
+from leafbot.runtime import ServiceContext
 
 from .machine import RetrievalMachine
 from .retrieval import CandidateQueue, Target, size_ok
@@ -106,11 +108,9 @@ class Orchestrator:
         return self.run is not None and self.run.target_cut
 
     # --- machine listener: every transition goes out with its reason --------------------
-    def after_transition(self, event: str, source, target) -> None:  # noqa: ANN001
+    def after_transition(self, event: str, source, target) -> None:
         trial = self.run.trial if self.run else 0
-        target_id = (
-            self.run.target.candidate.candidate_id if self.run and self.run.target else None
-        )
+        target_id = self.run.target.candidate.candidate_id if self.run and self.run.target else None
         self.event_pub.put(
             TrialEvent(
                 header=self.event_pub.header("base"),
@@ -231,7 +231,7 @@ class Orchestrator:
         if self._interrupt.is_set() or self.ctx.stop.is_set():
             raise Stopped(self._interrupt_kind or "service stopping")
 
-    def arm(self, kind: str, **fields) -> ArmReply:  # noqa: ANN003
+    def arm(self, kind: str, **fields) -> ArmReply:
         cid = _cid(kind)
         cmd = ArmCommand(header=self.state_pub.header("base"), command_id=cid, kind=kind, **fields)
         try:
@@ -240,7 +240,7 @@ class Orchestrator:
             raise StepFailed(f"arm {kind}: {exc}") from exc
         return reply
 
-    def move(self, kind: str, **fields) -> tuple[bool, str, float]:  # noqa: ANN003
+    def move(self, kind: str, **fields) -> tuple[bool, str, float]:
         """Command a motion and wait for its end; (succeeded, reason, robot seconds)."""
         reply = self.arm(kind, **fields)
         if not reply.accepted:
@@ -250,14 +250,18 @@ class Orchestrator:
         while True:
             self.check_interrupt()
             s = self.arm_state.wait_for(
-                lambda s: s.command_id == reply.command_id
-                and s.phase in ("succeeded", "failed", "aborted"),
+                lambda s: (
+                    s.command_id == reply.command_id
+                    and s.phase in ("succeeded", "failed", "aborted")
+                ),
                 timeout_s=0.1,
             )
             if s is not None:
                 ok = s.phase == "succeeded"
-                return ok, "" if ok else f"arm {kind} {s.phase}: {s.fault_reason}", (
-                    reply.planned_duration_s
+                return (
+                    ok,
+                    "" if ok else f"arm {kind} {s.phase}: {s.fault_reason}",
+                    (reply.planned_duration_s),
                 )
             if time.monotonic() > deadline:
                 raise StepFailed(f"arm {kind} did not finish within {timeout:.1f} s")
@@ -472,7 +476,7 @@ class Orchestrator:
         )
 
     # --- the loop -----------------------------------------------------------------------
-    ACTIONS = {
+    ACTIONS: ClassVar[dict[str, Callable[[Orchestrator], None]]] = {
         "home": do_home,
         "perceive": do_perceive,
         "select": do_select,
@@ -541,7 +545,15 @@ class Orchestrator:
 
 
 RetrievalMachineActive = (
-    "home", "perceive", "select", "check", "offset", "approach", "cut", "retreat", "verify",
+    "home",
+    "perceive",
+    "select",
+    "check",
+    "offset",
+    "approach",
+    "cut",
+    "retreat",
+    "verify",
 )
 
 

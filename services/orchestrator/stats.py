@@ -21,8 +21,15 @@ COUNT_KEYS = (
 TIME_KEYS = ("perception", "actuation", "overall")
 
 #: The reference paper's figures (46 trials), for the side-by-side tables.
-PAPER_COUNTS = {"potential": 63, "candidate": 51, "viable": 39, "captured": 27, "cut": 21,
-                "clean": 4, "near_miss": 7}
+PAPER_COUNTS = {
+    "potential": 63,
+    "candidate": 51,
+    "viable": 39,
+    "captured": 27,
+    "cut": 21,
+    "clean": 4,
+    "near_miss": 7,
+}
 PAPER_TIMES_S = {
     "perception": {"mean": 5.6, "median": 7.7, "min": 0.5, "max": 11.0},
     "actuation": {"mean": 10.6, "median": 8.1, "min": 4.6, "max": 61.7},
@@ -73,16 +80,31 @@ def format_tables(counts: dict[str, int], times: dict[str, dict], trials: int) -
     paper_r = rates(PAPER_COUNTS)
     lines = [f"Retrieval ({trials} trials; paper: 46 trials)", ""]
     lines.append(f"{'':<12}{'leafbot':>9}{'rate':>10}   {'paper':>6}{'rate':>10}")
-    rate_of = {"captured": "captured_of_viable", "cut": "cut_of_captured", "clean": "clean_of_cut",
-               "candidate": "candidate_of_potential", "viable": "viable_of_candidate"}
-    for k in ("potential", "candidate", "viable", "captured", "cut", "clean", "near_miss",
-              "middle", "collateral", "collisions"):
+    rate_of = {
+        "captured": "captured_of_viable",
+        "cut": "cut_of_captured",
+        "clean": "clean_of_cut",
+        "candidate": "candidate_of_potential",
+        "viable": "viable_of_candidate",
+    }
+    for k in (
+        "potential",
+        "candidate",
+        "viable",
+        "captured",
+        "cut",
+        "clean",
+        "near_miss",
+        "middle",
+        "collateral",
+        "collisions",
+    ):
         rk = rate_of.get(k)
         paper_v = PAPER_COUNTS.get(k)
-        lines.append(
-            f"{k:<12}{counts.get(k, 0):>9}{_pct(r[rk]) if rk else '':>10}   "
-            f"{'' if paper_v is None else paper_v:>6}{_pct(paper_r[rk]) if rk and paper_v else '':>10}"
-        )
+        ours_rate = _pct(r[rk]) if rk else ""
+        paper_rate = _pct(paper_r[rk]) if rk and paper_v else ""
+        paper_n = "" if paper_v is None else paper_v
+        lines.append(f"{k:<12}{counts.get(k, 0):>9}{ours_rate:>10}   {paper_n:>6}{paper_rate:>10}")
     lines += ["", "Times (s; perception = compute, actuation = robot time)", ""]
     lines.append(f"{'':<12}{'min':>7}{'max':>7}{'mean':>7}{'median':>7}{'std':>7}   paper mean")
     for k in TIME_KEYS:

@@ -15,9 +15,9 @@ import time
 from pathlib import Path
 
 import zenoh
+from leafbot.schemas import TrialEvent, decode, keys
 
 from leafbot.runtime import ServiceContext
-from leafbot.schemas import TrialEvent, decode, keys
 
 from .writer import SessionWriter
 

@@ -14,18 +14,22 @@ from pathlib import Path
 from typing import BinaryIO
 
 import msgspec
-from mcap.writer import CompressionType, Writer
-
-from leafbot import __version__
 from leafbot.schemas import Header, keys
 from leafbot.schemas.codec import message_type_by_name
 from leafbot.schemas.jsonschema_gen import schema_for
+from mcap.writer import CompressionType, Writer
+
+from leafbot import __version__
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
 PROFILE = "leafbot"
 
-COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
 
 
 class _Head(msgspec.Struct):

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import msgpack
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from leafbot import schemas
 from leafbot.schemas import (
     ALL_MESSAGES,
     DecodeError,
@@ -24,6 +24,8 @@ from leafbot.schemas import (
 from leafbot.schemas import messages as m
 from leafbot.schemas.jsonschema_gen import stale
 
+from leafbot import schemas
+
 H = Header(stamp_ns=1_700_000_000_000_000_000, seq=7, frame_id="base", source="test")
 P = Pose(position=(0.1, -0.2, 0.3), orientation=(0.0, 0.0, 0.0, 1.0))
 
@@ -31,40 +33,101 @@ P = Pose(position=(0.1, -0.2, 0.3), orientation=(0.0, 0.0, 0.0, 1.0))
 def sample_messages() -> list[m.Message]:
     depth = np.arange(12, dtype=np.uint16).reshape(3, 4)
     cand = m.LeafCandidate(
-        candidate_id=3, pose_camera=P, pose_base=P, size_m=(0.09, 0.05, 0.003),
-        stem_camera=(0.0, 0.0, 0.25), stem_base=None, points=812, score=0.9,
+        candidate_id=3,
+        pose_camera=P,
+        pose_base=P,
+        size_m=(0.09, 0.05, 0.003),
+        stem_camera=(0.0, 0.0, 0.25),
+        stem_base=None,
+        points=812,
+        score=0.9,
     )
     attempt = m.AttemptRecord(attempt=1, candidate_id=3, viable=True, actuation_s=4.2)
     truth = m.LeafTruth(
-        leaf_id=1, centre_m=(0, 0, 0), normal=(0, 0, 1), axis=(1, 0, 0), length_m=0.09,
-        width_m=0.05, petiole_base_m=(0, 0, 0), blade_start_m=(0, 0, 0), visible_fraction=0.5,
+        leaf_id=1,
+        centre_m=(0, 0, 0),
+        normal=(0, 0, 1),
+        axis=(1, 0, 0),
+        length_m=0.09,
+        width_m=0.05,
+        petiole_base_m=(0, 0, 0),
+        blade_start_m=(0, 0, 0),
+        visible_fraction=0.5,
     )
     return [
-        m.DepthFrame(header=H, depth=NDArray.from_numpy(depth),
-                     intrinsics=Intrinsics(fx=425, fy=425, cx=423, cy=240, width=4, height=3),
-                     camera_pose=P, scene="3"),
-        m.LeafCandidates(header=H, frame_seq=1, frame_stamp_ns=5, camera_pose=P, method="paper",
-                         candidates=[cand], timing_ms={"total": 12.5}),
-        m.ArmState(header=H, joints_rad=[0.0] * 6, tool_pose=P, moving=True, command_id="c1",
-                   phase="executing"),
+        m.DepthFrame(
+            header=H,
+            depth=NDArray.from_numpy(depth),
+            intrinsics=Intrinsics(fx=425, fy=425, cx=423, cy=240, width=4, height=3),
+            camera_pose=P,
+            scene="3",
+        ),
+        m.LeafCandidates(
+            header=H,
+            frame_seq=1,
+            frame_stamp_ns=5,
+            camera_pose=P,
+            method="paper",
+            candidates=[cand],
+            timing_ms={"total": 12.5},
+        ),
+        m.ArmState(
+            header=H,
+            joints_rad=[0.0] * 6,
+            tool_pose=P,
+            moving=True,
+            command_id="c1",
+            phase="executing",
+        ),
         m.ArmCommand(header=H, command_id="c2", kind="move_linear", pose=P),
-        m.ArmReply(header=H, command_id="c2", accepted=False, reason="unreachable",
-                   detail={"candidate": False}),
-        m.CutterStatus(header=H, state="ARMED", armed=True, switch_armed=True, gate_pulse_us=2000,
-                       gates_closed=False, cut_count=2),
+        m.ArmReply(
+            header=H,
+            command_id="c2",
+            accepted=False,
+            reason="unreachable",
+            detail={"candidate": False},
+        ),
+        m.CutterStatus(
+            header=H,
+            state="ARMED",
+            armed=True,
+            switch_armed=True,
+            gate_pulse_us=2000,
+            gates_closed=False,
+            cut_count=2,
+        ),
         m.CutterCommand(header=H, command_id="c3", kind="cut"),
         m.CutterReply(header=H, command_id="c3", accepted=True),
         m.OrchestratorState(header=H, state="CUT", trial=1, attempt=2, target_id=3),
-        m.TrialEvent(header=H, trial=1, attempt=2, event="severed", from_state="CUT",
-                     to_state="RETREAT", reason="gates closed", data={"target_id": 3}),
-        m.TrialSummary(header=H, trial=1, counts={"potential": 4}, attempts=[attempt],
-                       perception_s=0.4),
+        m.TrialEvent(
+            header=H,
+            trial=1,
+            attempt=2,
+            event="severed",
+            from_state="CUT",
+            to_state="RETREAT",
+            reason="gates closed",
+            data={"target_id": 3},
+        ),
+        m.TrialSummary(
+            header=H, trial=1, counts={"potential": 4}, attempts=[attempt], perception_s=0.4
+        ),
         m.OrchestratorCommand(header=H, command_id="c4", kind="start", trial=1),
         m.OrchestratorReply(header=H, command_id="c4", accepted=True),
         m.WorldTruth(header=H, scene_seed=3, crop="avocado", leaves=[truth], removed_ids=[2]),
-        m.CutOutcome(header=H, scene_seed=3, cut_index=1, target_id=1, category="clean",
-                     captured_ids=[1], severed_ids=[1], collateral_ids=[], collision=False,
-                     cut_distance_from_stem_m=-0.006, cutter_pose=P),
+        m.CutOutcome(
+            header=H,
+            scene_seed=3,
+            cut_index=1,
+            target_id=1,
+            category="clean",
+            captured_ids=[1],
+            severed_ids=[1],
+            collateral_ids=[],
+            collision=False,
+            cut_distance_from_stem_m=-0.006,
+            cutter_pose=P,
+        ),
         m.WorldCommand(header=H, command_id="c5", kind="reset", scene_seed=4),
         m.WorldReply(header=H, command_id="c5", accepted=True),
     ]
@@ -93,8 +156,12 @@ def test_plain_msgpack_reads_every_message(msg: m.Message) -> None:
 def test_plain_msgpack_reads_a_depth_array() -> None:
     depth = np.array([[0, 500], [65535, 1234]], dtype=np.uint16)
     msg = sample_messages()[0]
-    msg = type(msg)(**{**{f: getattr(msg, f) for f in msg.__struct_fields__},
-                       "depth": NDArray.from_numpy(depth)})
+    msg = type(msg)(
+        **{
+            **{f: getattr(msg, f) for f in msg.__struct_fields__},
+            "depth": NDArray.from_numpy(depth),
+        }
+    )
     plain = msgpack.unpackb(encode(msg), raw=False)["depth"]
     back = np.frombuffer(plain["data"], dtype="<" + np.dtype(plain["dtype"]).str[1:])
     np.testing.assert_array_equal(back.reshape(plain["shape"]), depth)
@@ -145,14 +212,10 @@ def test_newer_schema_version_is_refused() -> None:
 @given(st.binary(max_size=200))
 def test_random_bytes_never_raise_anything_else(data: bytes) -> None:
     for t in (m.ArmCommand, m.CutterCommand, m.DepthFrame):
-        try:
+        with contextlib.suppress(DecodeError):
             decode(data, t)
-        except DecodeError:
-            pass
-    try:
+    with contextlib.suppress(DecodeError):
         decode_any(data)
-    except DecodeError:
-        pass
 
 
 def test_json_schemas_are_current() -> None:

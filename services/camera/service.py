@@ -1,0 +1,133 @@
+"""The camera service: depth frames at `camera.rate_hz` on `camera/depth`.
+
+Backends: `synthetic` renders the simulated canopy from the camera pose (tool pose x mount,
+from the arm's joint state) with the D435i's noise; `realsense` reads a RealSense D435i
+through `pyrealsense2` (`realsense.py`). Every frame carries its intrinsics, stamp and the
+camera pose in the base frame at the time it was taken.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Protocol
+
+import numpy as np
+from leafbot.schemas import ArmState, DepthFrame, Intrinsics, NDArray, Pose, WorldTruth, keys
+
+from leafbot.runtime import RateLoop, ServiceContext
+
+log = logging.getLogger("leafbot.camera")
+
+
+class CameraBackend(Protocol):
+    def grab(self) -> tuple[np.ndarray, Intrinsics, Pose, str] | None:
+        """(depth uint16 mm, intrinsics, camera pose in base, scene) or None if not ready."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class SyntheticCamera:
+    """Renders the world's canopy as the D435i would see it from the arm's camera frame."""
+
+    def __init__(self, ctx: ServiceContext) -> None:
+        from leafbot.services.world.layout import arm_model, make_canopy
+        from leafbot.services.world.render import DepthRenderer, intrinsics_d435
+
+        self._make_canopy = make_canopy
+        self._renderer_cls = DepthRenderer
+        self.ctx = ctx
+        self.model = arm_model(ctx.config)
+        fx, fy, cx, cy, w, h = intrinsics_d435(ctx.config.camera.width)
+        self.intrinsics = Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, width=int(w), height=int(h))
+        self._intr_tuple = (fx, fy, cx, cy, int(w), int(h))
+        self.rng = np.random.default_rng(ctx.config.world.seed)
+        self.lock = threading.Lock()
+        self.scene: int | None = None
+        self.removed: set[int] = set()
+        self.renderer = None
+        self.joints: np.ndarray | None = None
+        self._pending: WorldTruth | None = None
+
+    def on_truth(self, truth: WorldTruth) -> None:
+        with self.lock:
+            self._pending = truth
+
+    def on_arm(self, state: ArmState) -> None:
+        with self.lock:
+            self.joints = np.asarray(state.joints_rad, dtype=float)
+
+    def _apply_truth(self) -> None:
+        with self.lock:
+            truth, self._pending = self._pending, None
+        if truth is None:
+            return
+        if truth.scene_seed != self.scene:
+            canopy = self._make_canopy(self.ctx.config, truth.scene_seed, self.model)
+            self.renderer = self._renderer_cls(canopy)
+            self.scene = truth.scene_seed
+            self.removed = set()
+            log.info("scene %d", truth.scene_seed)
+        removed = set(truth.removed_ids)
+        if removed != self.removed and self.renderer is not None:
+            self.renderer.remove_leaves(sorted(removed - self.removed))
+            self.removed = removed
+
+    def grab(self) -> tuple[np.ndarray, Intrinsics, Pose, str] | None:
+        self._apply_truth()
+        with self.lock:
+            joints = self.joints
+        if self.renderer is None or joints is None:
+            return None
+        cam = self.model.fk(joints, "camera")
+        result = self.renderer.render(cam.position, cam.quat_xyzw, self._intr_tuple, self.rng)
+        depth_mm = np.round(result.depth_m * 1000.0).clip(0, 65535).astype(np.uint16)
+        return (
+            depth_mm,
+            self.intrinsics,
+            Pose.from_arrays(cam.position, cam.quat_xyzw),
+            str(self.scene),
+        )
+
+    def close(self) -> None:
+        pass
+
+
+def run(ctx: ServiceContext) -> None:
+    cfg = ctx.config.camera
+    if cfg.backend == "realsense":
+        from .realsense import RealSenseCamera
+
+        backend: CameraBackend = RealSenseCamera.open(cfg)
+    else:
+        synthetic = SyntheticCamera(ctx)
+        ctx.bus.subscribe(keys.WORLD_TRUTH, WorldTruth, synthetic.on_truth)
+        ctx.bus.subscribe(keys.ARM_STATE, ArmState, synthetic.on_arm)
+        backend = synthetic
+    pub = ctx.bus.publisher(keys.CAMERA_DEPTH)
+    ctx.bus.declare_alive()
+    log.info("camera ready (backend %s, %d px wide, %.0f Hz)", cfg.backend, cfg.width, cfg.rate_hz)
+
+    def tick() -> None:
+        stamp_ns = time.time_ns()
+        got = backend.grab()
+        if got is None:
+            return
+        depth_mm, intr, pose, scene = got
+        pub.put(
+            DepthFrame(
+                header=pub.header("camera", stamp_ns=stamp_ns),
+                depth=NDArray.from_numpy(depth_mm),
+                intrinsics=intr,
+                camera_pose=pose,
+                robot_time_s=ctx.clock.robot_s(),
+                scene=scene,
+            )
+        )
+
+    try:
+        RateLoop(cfg.rate_hz, ctx.stop).run(tick)
+    finally:
+        backend.close()

@@ -1,0 +1,182 @@
+"""The world service (simulation only): the canopy, its ground truth, and the cut judgement.
+
+It publishes `world/truth` (for scoring; the orchestrator never reads it), judges every cut
+from the cutter's closing and the cutter pose at that moment (`world/outcome`), removes the
+severed leaves, and resets to a new scene on `world/cmd`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import deque
+
+import numpy as np
+from leafbot.schemas import (
+    ArmState,
+    CutOutcome,
+    CutterStatus,
+    LeafTruth,
+    Pose,
+    WorldCommand,
+    WorldReply,
+    WorldTruth,
+    keys,
+)
+
+from leafbot.runtime import RateLoop, ServiceContext
+
+from .canopy import Canopy
+from .errors import WorldError
+from .judge import judge_cut
+from .layout import arm_model, make_canopy
+
+log = logging.getLogger("leafbot.world")
+
+
+def _t3(v: np.ndarray) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+class World:
+    """The scene and its bookkeeping; the adapter below wires it to the bus."""
+
+    def __init__(self, ctx: ServiceContext) -> None:
+        self.ctx = ctx
+        self.model = arm_model(ctx.config)
+        self.lock = threading.RLock()
+        self.seed = ctx.config.world.seed
+        self.canopy: Canopy = make_canopy(ctx.config, self.seed, self.model)
+        self.removed: set[int] = set()
+        self.visible: dict[int, float] = {}
+        self.cut_index = 0
+        self.last_cut_count: int | None = None
+        self.sweep: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=2000)
+        self.last_pose: Pose | None = None
+        self._update_visibility()
+
+    def reset(self, seed: int) -> None:
+        canopy = make_canopy(self.ctx.config, seed, self.model)
+        with self.lock:
+            self.seed, self.canopy = seed, canopy
+            self.removed.clear()
+            self.sweep.clear()
+            self._update_visibility()
+        log.info("scene %d: %d leaves, %d branches", seed, len(canopy.leaves), len(canopy.branches))
+
+    def _update_visibility(self) -> None:
+        """The visible fraction of each leaf from the camera at the home pose."""
+        try:
+            from .render import DepthRenderer, intrinsics_d435, visible_fraction
+        except ImportError as exc:  # open3d missing: truth without visibility
+            log.warning("no visibility in truth: %s", exc)
+            return
+        cam = self.model.fk(self.model.home_q, "camera")
+        intr = intrinsics_d435(self.ctx.config.camera.width)
+        renderer = DepthRenderer(self.canopy)
+        if self.removed:
+            renderer.remove_leaves(sorted(self.removed))
+        result = renderer.render(cam.position, cam.quat_xyzw, intr, np.random.default_rng(0))
+        self.visible = dict(
+            visible_fraction(result.leaf_id, self.canopy, cam.position, cam.quat_xyzw, intr)
+        )
+
+    def truth(self, pub) -> WorldTruth:
+        with self.lock:
+            leaves = [
+                LeafTruth(
+                    leaf_id=leaf.leaf_id,
+                    centre_m=_t3(leaf.centre_m),
+                    normal=_t3(leaf.normal),
+                    axis=_t3(leaf.axis),
+                    length_m=float(leaf.length_m),
+                    width_m=float(leaf.width_m),
+                    petiole_base_m=_t3(leaf.petiole_base_m),
+                    blade_start_m=_t3(leaf.blade_start_m),
+                    visible_fraction=float(self.visible.get(leaf.leaf_id, 0.0)),
+                )
+                for leaf in self.canopy.leaves
+                if leaf.leaf_id not in self.removed
+            ]
+            return WorldTruth(
+                header=pub.header("base"),
+                scene_seed=self.seed,
+                crop=self.canopy.crop,
+                leaves=leaves,
+                removed_ids=sorted(self.removed),
+            )
+
+    def on_arm(self, state: ArmState) -> None:
+        with self.lock:
+            self.last_pose = state.tool_pose
+            if state.moving or not self.sweep:
+                self.sweep.append((state.tool_pose.position_array(), state.tool_pose.quat_array()))
+
+    def on_cutter(self, status: CutterStatus, pub) -> None:
+        with self.lock:
+            first = self.last_cut_count is None
+            new_cut = not first and status.cut_count > (self.last_cut_count or 0)
+            self.last_cut_count = status.cut_count
+            if not new_cut or self.last_pose is None:
+                return
+            pose = self.last_pose
+            sweep = list(self.sweep)
+            self.sweep.clear()
+            present = [i for i in self.canopy.leaf_ids if i not in self.removed]
+            j = judge_cut(self.canopy, present, pose.position_array(), pose.quat_array(), sweep)
+            self.cut_index += 1
+            self.removed.update(j.severed_ids)
+            if j.severed_ids:
+                self._update_visibility()
+            outcome = CutOutcome(
+                header=pub.header("base"),
+                scene_seed=self.seed,
+                cut_index=self.cut_index,
+                target_id=j.target_id,
+                category=j.category,
+                captured_ids=list(j.captured_ids),
+                severed_ids=list(j.severed_ids),
+                collateral_ids=list(j.collateral_ids),
+                collision=j.collision,
+                cut_distance_from_stem_m=j.cut_distance_from_stem_m,
+                cutter_pose=pose,
+            )
+        log.info(
+            "cut %d: %s (target %s, captured %s, severed %s%s)",
+            outcome.cut_index,
+            outcome.category,
+            outcome.target_id,
+            outcome.captured_ids,
+            outcome.severed_ids,
+            ", collision" if outcome.collision else "",
+        )
+        pub.put(outcome)
+
+
+def run(ctx: ServiceContext) -> None:
+    world = World(ctx)
+    truth_pub = ctx.bus.publisher(keys.WORLD_TRUTH)
+    outcome_pub = ctx.bus.publisher(keys.WORLD_OUTCOME)
+
+    def publish_truth() -> None:
+        truth_pub.put(world.truth(truth_pub))
+
+    def handle(cmd: WorldCommand) -> WorldReply:
+        try:
+            world.reset(cmd.scene_seed)
+        except WorldError as exc:
+            return WorldReply(
+                header=truth_pub.header(),
+                command_id=cmd.command_id,
+                accepted=False,
+                reason=str(exc),
+            )
+        publish_truth()
+        return WorldReply(header=truth_pub.header(), command_id=cmd.command_id, accepted=True)
+
+    ctx.bus.subscribe(keys.ARM_STATE, ArmState, world.on_arm)
+    ctx.bus.subscribe(keys.CUTTER_STATUS, CutterStatus, lambda s: world.on_cutter(s, outcome_pub))
+    ctx.bus.serve(keys.WORLD_CMD, WorldCommand, handle)
+    ctx.bus.declare_alive()
+    log.info("world ready: scene %d, %d leaves", world.seed, len(world.canopy.leaves))
+    RateLoop(ctx.config.world.truth_rate_hz, ctx.stop).run(publish_truth)

@@ -1,0 +1,156 @@
+"""The whole system as separate processes on a loopback Zenoh network."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+from leafbot.schemas import OrchestratorCommand, OrchestratorReply, keys
+from leafbot.services.bus import Bus, ZenohSettings
+from mcap.reader import make_reader
+
+from leafbot import config as config_mod
+from leafbot.demo import START_ORDER, Cluster, Conductor, free_port
+from leafbot.router import open_router
+
+pytestmark = pytest.mark.integration
+
+
+def test_demo_runs_a_trial_and_records_every_key(
+    tmp_path: Path, leafbot_cmd: list[str], child_env: dict[str, str]
+) -> None:
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [
+            *leafbot_cmd,
+            "demo",
+            "--trials",
+            "2",
+            "--seed",
+            "3",
+            "--time-scale",
+            "5",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=400,
+        env=child_env,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "Retrieval (2 trials" in proc.stdout
+    assert "perception" in proc.stdout and "actuation" in proc.stdout
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(summary["trials"]) == 2
+    counts = summary["counts"]
+    assert counts["potential"] > 0
+    assert counts["viable"] <= counts["candidate"] <= counts["potential"]
+    assert counts["captured"] <= sum(len(t["outcomes"]) for t in summary["trials"])
+    assert set(summary["times_s"]) == {"perception", "actuation", "overall"}
+
+    with (out / "session.mcap").open("rb") as f:
+        reader = make_reader(f)
+        per_topic: dict[str, int] = {}
+        for schema, channel, message in reader.iter_messages():
+            per_topic[channel.topic] = per_topic.get(channel.topic, 0) + 1
+            assert channel.message_encoding == "msgpack"
+            assert schema is not None and schema.encoding == "jsonschema"
+            decoded = msgpack.unpackb(message.data)
+            assert decoded["type"] == schema.name
+            assert message.publish_time == decoded["header"]["stamp_ns"]
+    expected = {keys.key("r1", k) for k in keys.PUBLISHED}
+    if not any(t["outcomes"] for t in summary["trials"]):
+        expected.discard(keys.key("r1", keys.WORLD_OUTCOME))  # no cut was attempted
+    assert expected <= set(per_topic), f"missing {expected - set(per_topic)}"
+    assert per_topic[keys.key("r1", keys.ARM_STATE)] > 20
+
+
+def _wait(predicate, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def test_killing_the_arm_faults_the_orchestrator_safely(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(endpoint)
+    overrides = [
+        f'zenoh.connect=["{endpoint}"]',
+        "sim.time_scale=2",
+        "world.seed=5",
+        f'recorder.out="{tmp_path / "s.mcap"}"',
+    ]
+    cluster = Cluster(overrides, tmp_path)
+    bus = Bus.open(ZenohSettings(mode="client", connect=(endpoint,)), "r1", "test")
+    try:
+        conductor = Conductor(bus)
+        for name in START_ORDER:
+            if name != "recorder":
+                cluster.start(name)
+        conductor.wait_alive(tuple(n for n in START_ORDER if n != "recorder"), cluster, 120)
+        conductor.reset_world(5, cluster)
+        reply = bus.request(
+            keys.ORCHESTRATOR_CMD,
+            OrchestratorCommand(header=bus.header(), command_id="t1", kind="start", trial=1),
+            OrchestratorReply,
+            timeout_s=5,
+        )
+        assert reply.accepted, reply.reason
+        _wait(
+            lambda: (
+                (s := conductor.state.get())
+                and s.state in ("PERCEIVE", "SELECT", "CHECK", "OFFSET", "APPROACH")
+            ),
+            60,
+            "the trial to get going",
+        )
+        t_kill = time.monotonic()
+        os.kill(cluster.procs["arm"].popen.pid, signal.SIGKILL)
+        state = _wait(
+            lambda: (s := conductor.state.get()) and s.state == "FAULT" and s,
+            10,
+            "FAULT after the arm was killed",
+        )
+        detected_s = time.monotonic() - t_kill
+        assert "arm" in state.reason
+        assert detected_s < 5.0
+        summary = conductor.summaries.wait_for(lambda s: s.trial == 1, 5.0)
+        assert summary is not None and summary.ended_because.startswith("fault")
+        # the cutter was disarmed and the orchestrator still answers
+        from leafbot.schemas import CutterStatus
+
+        status = None
+        sub_got: list[CutterStatus] = []
+        bus.subscribe(keys.CUTTER_STATUS, CutterStatus, sub_got.append)
+        status = _wait(lambda: sub_got and sub_got[-1], 5, "cutter status")
+        assert not status.armed
+        reply = bus.request(
+            keys.ORCHESTRATOR_CMD,
+            OrchestratorCommand(header=bus.header(), command_id="t2", kind="start", trial=2),
+            OrchestratorReply,
+            timeout_s=5,
+        )
+        assert not reply.accepted
+    finally:
+        cluster.stop_all()
+        bus.close()
+        router.close()
+    for p in cluster.procs.values():
+        assert p.popen.poll() is not None, f"{p.name} outlived the test"
+
+
+def test_config_rejects_unknown_service_values() -> None:
+    with pytest.raises(config_mod.ConfigError):
+        config_mod.load(overrides=["camera.width=1000"], environ={})
