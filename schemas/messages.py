@@ -105,6 +105,9 @@ class ArmReply(Message, frozen=True, kw_only=True):
     planned_duration_s: float = 0.0
     viable: bool | None = None
     detail: dict[str, Scalar] = {}
+    # For `check`: the approach the arm chose (it searches around the one asked for).
+    cut_pose: Pose | None = None
+    offset_pose: Pose | None = None
 
 
 # --- cutter -----------------------------------------------------------------------------

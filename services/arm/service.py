@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import logging
 import threading
+from dataclasses import dataclass
 
 import numpy as np
 from leafbot.schemas import ArmCommand, ArmReply, ArmState, Pose, keys
+from scipy.spatial.transform import Rotation
 
 from leafbot.runtime import RateLoop, ServiceContext
 
@@ -33,6 +35,7 @@ class Planner:
         self.model = model
         self.limits = limits
         self.linear_speed_m_s = min(linear_speed_m_s, limits.cartesian_v_max_m_s)
+        self.approach_variants = approach_variants()
 
     def joint_move(self, q: np.ndarray, goal: np.ndarray):
         return plan_joint_move(
@@ -57,28 +60,92 @@ class Planner:
             limits=self.limits,
         )
 
-    def check(self, q: np.ndarray, cut: Pose, offset: Pose | None) -> tuple[bool, str, dict]:
-        """Viability of a retrieval: candidate = the cut pose has an IK solution; viable =
-        the offset pose too, and the straight line between them is feasible."""
-        detail: dict[str, object] = {"candidate": False}
-        ik_cut = self.model.ik(cut.position_array(), cut.quat_array(), "cutter", q)
-        if ik_cut.joints is None:
-            return False, f"cut pose unreachable ({ik_cut.reason})", detail
-        detail["candidate"] = True
-        if offset is None:
-            return True, "", detail
-        ik_off = self.model.ik(offset.position_array(), offset.quat_array(), "cutter", q)
-        if ik_off.joints is None:
-            return False, f"offset pose unreachable ({ik_off.reason})", detail
-        try:
-            line = self.linear_move(ik_off.joints, cut, "cutter")
-        except PlanningError as exc:
-            return False, f"approach line infeasible: {exc}", detail
-        if any(self.model.self_collision(w) for w in line.waypoints):
-            return False, "approach line in self-collision", detail
-        approach = self.joint_move(q, ik_off.joints)
-        detail["approach_s"] = float(approach.duration_s + line.duration_s)
-        return True, "", detail
+    def check(self, q: np.ndarray, cut: Pose, offset: Pose | None) -> CheckResult:
+        """Viability of a retrieval, searching the approach directions around the given one.
+
+        candidate = some approach puts the cutter at the cut pose (an IK solution); viable =
+        for that approach the offset pose (same distance back along it) is reachable and the
+        straight line from it to the cut pose is feasible and free of self-collision. The
+        search turns the approach about the cut pose's y axis (the leaf normal: the blade
+        stays in the chamber's wide plane) and its x axis (tilt out of the blade plane), and
+        flips it about its own axis (the chamber is symmetric). The first viable approach in
+        order of increasing deviation is returned.
+        """
+        back_m = (
+            0.0
+            if offset is None
+            else float(np.linalg.norm(offset.position_array() - cut.position_array()))
+        )
+        origin = cut.position_array()
+        r_cut = Rotation.from_quat(cut.quat_array())
+        first_reason = ""
+        candidate = False
+        for yaw, tilt, flip in self.approach_variants:
+            r = r_cut * Rotation.from_euler("yxz", [yaw, tilt, flip])
+            quat = r.as_quat()
+            ik_cut = self.model.ik(origin, quat, "cutter", q, n_random_seeds=4)
+            if ik_cut.joints is None:
+                first_reason = first_reason or f"cut pose unreachable ({ik_cut.reason})"
+                continue
+            candidate = True
+            cut_v = Pose.from_arrays(origin, quat)
+            if offset is None:
+                return CheckResult(True, "", True, cut_v, None, 0.0, (yaw, tilt, flip))
+            z = r.as_matrix()[:, 2]
+            off_v = Pose.from_arrays(origin - z * back_m, quat)
+            ik_off = self.model.ik(
+                off_v.position_array(), quat, "cutter", ik_cut.joints, n_random_seeds=4
+            )
+            if ik_off.joints is None:
+                first_reason = first_reason or f"offset pose unreachable ({ik_off.reason})"
+                continue
+            try:
+                line = self.linear_move(ik_off.joints, cut_v, "cutter")
+            except PlanningError as exc:
+                first_reason = first_reason or f"approach line infeasible: {exc}"
+                continue
+            stride = max(1, len(line.waypoints) // 8)
+            if any(self.model.self_collision(w) for w in line.waypoints[::stride]):
+                first_reason = first_reason or "approach line in self-collision"
+                continue
+            approach_s = float(self.joint_move(q, ik_off.joints).duration_s + line.duration_s)
+            return CheckResult(True, "", True, cut_v, off_v, approach_s, (yaw, tilt, flip))
+        return CheckResult(False, first_reason, candidate, None, None, 0.0, None)
+
+
+@dataclass(frozen=True)
+class CheckResult:
+    viable: bool
+    reason: str
+    candidate: bool
+    cut_pose: Pose | None
+    offset_pose: Pose | None
+    approach_s: float
+    variant_rad: tuple[float, float, float] | None
+
+    def detail(self) -> dict[str, object]:
+        d: dict[str, object] = {"candidate": self.candidate}
+        if self.variant_rad is not None:
+            d["yaw_rad"], d["tilt_rad"], d["flip_rad"] = self.variant_rad
+            d["approach_s"] = self.approach_s
+        return d
+
+
+def approach_variants(
+    max_yaw_rad: float = np.radians(25), max_tilt_rad: float = np.radians(15), steps: int = 2
+) -> list[tuple[float, float, float]]:
+    """(yaw, tilt, flip) triples in order of increasing deviation from the nominal approach."""
+    yaws = np.linspace(-max_yaw_rad, max_yaw_rad, 2 * steps + 1)
+    tilts = np.linspace(-max_tilt_rad, max_tilt_rad, 2 * steps + 1)
+    out = [(float(a), float(b), float(f)) for a in yaws for b in tilts for f in (0.0, np.pi)]
+    out.sort(
+        key=lambda v: (
+            (abs(v[0]) / max(max_yaw_rad, 1e-9)) ** 2
+            + (abs(v[1]) / max(max_tilt_rad, 1e-9)) ** 2
+            + 0.01 * v[2]
+        )
+    )
+    return out
 
 
 def run(ctx: ServiceContext) -> None:
@@ -110,8 +177,16 @@ def run(ctx: ServiceContext) -> None:
                 if cmd.kind == "check":
                     if cmd.pose is None:
                         return reply(cmd, False, "check needs a cut pose")
-                    viable, why, detail = planner.check(q, cmd.pose, cmd.offset_pose)
-                    return reply(cmd, True, why, viable=viable, detail=detail)
+                    res = planner.check(q, cmd.pose, cmd.offset_pose)
+                    return reply(
+                        cmd,
+                        True,
+                        res.reason,
+                        viable=res.viable,
+                        detail=res.detail(),
+                        cut_pose=res.cut_pose,
+                        offset_pose=res.offset_pose,
+                    )
                 if sim.moving:
                     return reply(cmd, False, f"busy with {sim.command_id}")
                 if cmd.kind == "home":

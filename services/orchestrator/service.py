@@ -13,7 +13,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import ClassVar
 
 import numpy as np
@@ -348,6 +348,9 @@ class Orchestrator:
             t.label = "candidate"
         if reply.viable:
             t.label = "viable"
+            if reply.cut_pose is not None and reply.offset_pose is not None:
+                # the arm searched the approach directions and chose this one
+                t.plan = replace(t.plan, cut_pose=reply.cut_pose, offset_pose=reply.offset_pose)
         t.reason = reply.reason
         if not reply.viable:
             self._record_attempt(viable=False, reason=reply.reason)
