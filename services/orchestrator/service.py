@@ -82,8 +82,6 @@ class Orchestrator:
         self.cutter_status: Latest[CutterStatus] = Latest()
         self.candidates: Latest[LeafCandidates] = Latest()
         self.alive: dict[str, bool] = {}
-        self.machine = RetrievalMachine(model=self)
-        self.machine.add_listener(self)
         self.run: TrialRun | None = None
         self.reason = ""
         self.attempt = 0
@@ -93,6 +91,8 @@ class Orchestrator:
         self._start = threading.Event()
         self._requested_trial = 0
         self.home_position = np.zeros(3)
+        self.machine = RetrievalMachine(model=self)
+        self.machine.add_listener(self)
 
     # --- guards (read by the machine) ---------------------------------------------------
     @property
