@@ -9,7 +9,7 @@ import logging
 import sys
 from collections.abc import Sequence
 
-from leafbot import __version__
+from leafbot import __version__, commands
 from leafbot import config as config_mod
 
 SERVICES = {
@@ -119,7 +119,16 @@ def build_parser() -> argparse.ArgumentParser:
     pi = msub.add_parser("info", help="channels, counts, rates, duration, schemas")
     pi.add_argument("file")
     pi.add_argument("--json", action="store_true")
+    pi.set_defaults(func=lambda a: _mcap_info(a))
+    for name in commands.COMMANDS:
+        importlib.import_module(f"leafbot.commands.{name}").register(sub, msub)
     return parser
+
+
+def _mcap_info(args: argparse.Namespace) -> int:
+    from leafbot.services.recorder.inspect import info_command
+
+    return info_command(args.file, as_json=args.json)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -162,10 +171,9 @@ def _dispatch(args: argparse.Namespace) -> int:
     if cmd == "config":
         print(json.dumps(load_config(args).to_dict(), indent=2))
         return 0
-    if cmd == "mcap":
-        from leafbot.services.recorder.inspect import info_command
-
-        return info_command(args.file, as_json=args.json)
+    func = getattr(args, "func", None)
+    if func is not None:
+        return int(func(args))
     raise AssertionError(cmd)
 
 

@@ -311,6 +311,9 @@ def demo_config(args: argparse.Namespace, run_dir: Path, endpoint: str) -> tuple
         f"world.seed={args.seed}",
         f'recorder.out="{run_dir / "session.mcap"}"',
     ]
+    if not any(o.startswith("camera.rate_hz") for o in args.overrides):
+        # the demo's camera at 10 Hz keeps the recording near 3 MB/s; --set camera.rate_hz=30
+        children.append("camera.rate_hz=10")
     if args.time_scale is not None:
         children.append(f"sim.time_scale={args.time_scale}")
     if args.method:

@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
 import zenoh
-
 from leafbot.schemas import ENCODING, DecodeError, Header, decode, encode, keys
 from leafbot.schemas.messages import Message
 
@@ -196,7 +195,9 @@ class Bus:
         n = self.stats.decode_errors[key]
         # log the first few and then every hundredth, so garbage cannot flood the log
         if n <= 3 or n % 100 == 0:
-            log.warning("%s: dropped a bad message (%d on this key so far): %s", self.service, n, exc)
+            log.warning(
+                "%s: dropped a bad message (%d on this key so far): %s", self.service, n, exc
+            )
 
     # --- request / reply --------------------------------------------------------------
     def serve(

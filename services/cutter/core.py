@@ -10,10 +10,10 @@ reads a clock.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 
 
-class CutterState(str, Enum):
+class CutterState(StrEnum):
     SAFE = "SAFE"
     ARMED = "ARMED"
     CUTTING = "CUTTING"

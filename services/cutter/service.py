@@ -11,8 +11,9 @@ import logging
 import threading
 from typing import Protocol
 
-from leafbot.runtime import RateLoop, ServiceContext
 from leafbot.schemas import CutterCommand, CutterReply, CutterStatus, keys
+
+from leafbot.runtime import RateLoop, ServiceContext
 
 from .core import CoreStatus, CutterCore, CutterState, ServoConfig
 
@@ -32,7 +33,7 @@ class CutterBackend(Protocol):
 class EmulatorBackend:
     """The firmware logic run in this process on the simulated robot clock."""
 
-    def __init__(self, core: CutterCore, now_s) -> None:  # noqa: ANN001
+    def __init__(self, core: CutterCore, now_s) -> None:
         self.core = core
         self._now_s = now_s
         self.firmware_version = CutterCore.FIRMWARE_VERSION
@@ -53,7 +54,7 @@ class EmulatorBackend:
             self.core.command("disarm", self._now_s())
 
 
-def _status_message(pub, status: CoreStatus | None, version: str, command_id: str) -> CutterStatus:  # noqa: ANN001
+def _status_message(pub, status: CoreStatus | None, version: str, command_id: str) -> CutterStatus:
     if status is None:
         return CutterStatus(
             header=pub.header("cutter"),

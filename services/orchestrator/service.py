@@ -116,7 +116,7 @@ class Orchestrator:
                 header=self.event_pub.header("base"),
                 trial=trial,
                 attempt=self.attempt,
-                event=event,
+                event=str(event),
                 from_state=source.name,
                 to_state=target.name,
                 reason=self.reason,
@@ -497,19 +497,25 @@ class Orchestrator:
             if not self._start.wait(0.1):
                 continue
             self._start.clear()
-            state = self.machine.state_id
-            if state in ("idle", "done"):
-                self.attempt = 0
-                self.run = TrialRun(
-                    trial=self._requested_trial,
-                    queue=CandidateQueue(petiole_margin_m=self.cfg.petiole_margin_m),
-                )
-                self.send("start", f"trial {self._requested_trial}")
-            elif state in ("paused", "fault"):
-                self.send("resume", "resume command")
-            else:
-                continue
-            self._run_until_rest()
+            try:
+                self._begin()
+            except Exception:
+                log.exception("could not start")
+
+    def _begin(self) -> None:
+        state = self.machine.state_id
+        if state in ("idle", "done"):
+            self.attempt = 0
+            self.run = TrialRun(
+                trial=self._requested_trial,
+                queue=CandidateQueue(petiole_margin_m=self.cfg.petiole_margin_m),
+            )
+            self.send("start", f"trial {self._requested_trial}")
+        elif state in ("paused", "fault"):
+            self.send("resume", "resume command")
+        else:
+            return
+        self._run_until_rest()
 
     def _run_until_rest(self) -> None:
         while not self.ctx.stop.is_set():
@@ -534,6 +540,11 @@ class Orchestrator:
             except StepFailed as why:
                 self._safe_stop()
                 self._fault(str(why))
+                return
+            except Exception as exc:  # a bug must still leave the robot safe
+                log.exception("step %s failed", state)
+                self._safe_stop()
+                self._fault(f"internal error in {state}: {exc!r}")
                 return
 
     def _fault(self, why: str) -> None:

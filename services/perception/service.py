@@ -13,11 +13,11 @@ import threading
 import time
 
 import numpy as np
+from leafbot.schemas import DepthFrame, LeafCandidate, LeafCandidates, Pose, keys
+from leafbot.services.bus import TypedPublisher
 from scipy.spatial.transform import Rotation
 
 from leafbot.runtime import ServiceContext
-from leafbot.schemas import DepthFrame, LeafCandidate, LeafCandidates, Pose, keys
-from leafbot.services.bus import TypedPublisher
 
 from .errors import PerceptionError
 from .paper import PaperDetector, PaperParams
@@ -46,14 +46,20 @@ def to_candidate(i: int, d: Detection, camera_pose: Pose) -> LeafCandidate:
     """A detection in the camera frame, also expressed in the base frame."""
     r_cam = Rotation.from_quat(camera_pose.quat_array())
     t_cam = camera_pose.position_array()
-    r_leaf = Rotation.from_quat(d.quat_xyzw)
-    pos_b = r_cam.apply(d.position_m) + t_cam
+    # (Detection's arrays are read-only; scipy's apply needs writable buffers)
+    position = np.array(d.position_m, dtype=float)
+    r_leaf = Rotation.from_quat(np.array(d.quat_xyzw, dtype=float))
+    pos_b = r_cam.apply(position) + t_cam
     quat_b = (r_cam * r_leaf).as_quat()
     stem_c = None if d.stem_m is None else tuple(float(v) for v in d.stem_m)
-    stem_b = None if d.stem_m is None else tuple(float(v) for v in r_cam.apply(d.stem_m) + t_cam)
+    stem_b = (
+        None
+        if d.stem_m is None
+        else tuple(float(v) for v in r_cam.apply(np.array(d.stem_m, dtype=float)) + t_cam)
+    )
     return LeafCandidate(
         candidate_id=i,
-        pose_camera=Pose.from_arrays(d.position_m, d.quat_xyzw),
+        pose_camera=Pose.from_arrays(position, d.quat_xyzw),
         pose_base=Pose.from_arrays(pos_b, quat_b),
         size_m=tuple(float(v) for v in d.size_m),  # type: ignore[arg-type]
         stem_camera=stem_c,  # type: ignore[arg-type]
@@ -73,9 +79,11 @@ def process(
     try:
         intr = frame.intrinsics
         result = detector.detect(frame_depth_m(frame), intr.as_tuple())
-        candidates = [to_candidate(i, d, frame.camera_pose) for i, d in enumerate(result.detections)]
+        candidates = [
+            to_candidate(i, d, frame.camera_pose) for i, d in enumerate(result.detections)
+        ]
         timing = dict(result.timing_ms)
-    except (PerceptionError, ValueError) as exc:
+    except (PerceptionError, ValueError) as exc:  # a bad frame: an empty result, keep serving
         error = str(exc)
         log.warning("frame %d: %s", frame.header.seq, exc)
     timing["total"] = (time.perf_counter() - t0) * 1000.0
