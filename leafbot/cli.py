@@ -103,8 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--time-scale",
         type=float,
-        default=None,
-        help="simulated hardware runs K times faster than real time",
+        default=5.0,
+        help="simulated hardware runs K times faster than real time (default 5)",
     )
     p.add_argument("--out", help="run folder (default runs/<timestamp>/)")
     p.add_argument("--method", choices=("paper", "default"), help="perception method")

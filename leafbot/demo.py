@@ -141,11 +141,16 @@ def score_trial(summary: TrialSummary, outcomes: list[CutOutcome]) -> dict:
     """One trial's counts: potential/candidate/viable from the robot, the rest from the world."""
     c = summary.counts
     counts = {k: int(c.get(k, 0)) for k in ("potential", "candidate", "viable")}
-    counts["captured"] = sum(1 for o in outcomes if o.captured_ids)
-    counts["cut"] = sum(1 for o in outcomes if o.severed_ids)
-    counts["clean"] = sum(1 for o in outcomes if o.category == "clean")
-    counts["near_miss"] = sum(1 for o in outcomes if o.category == "near_miss")
-    counts["middle"] = sum(1 for o in outcomes if o.category == "middle")
+    # the paper's definitions, for the leaf the robot meant (the world's target_id):
+    # captured = cutter around it; cut = captured and removed; clean / near miss / middle =
+    # where the blade crossed a cut leaf; collateral = a cut that also removed other leaves
+    captured = [o for o in outcomes if o.target_id is not None and o.target_id in o.captured_ids]
+    cut = [o for o in captured if o.target_id in o.severed_ids]
+    counts["captured"] = len(captured)
+    counts["cut"] = len(cut)
+    counts["clean"] = sum(1 for o in cut if o.category == "clean")
+    counts["near_miss"] = sum(1 for o in cut if o.category == "near_miss")
+    counts["middle"] = sum(1 for o in cut if o.category == "middle")
     counts["collateral"] = sum(1 for o in outcomes if o.collateral_ids)
     counts["collisions"] = sum(1 for o in outcomes if o.collision)
     believed = {"cut": int(c.get("believed_cut", 0)), "attempts": int(c.get("attempts", 0))}

@@ -148,6 +148,9 @@ class OrchestratorState(Message, frozen=True, kw_only=True):
     trial: int
     attempt: int
     target_id: int | None = None
+    # where the robot believes its target is (the cut pose's stem point, base frame), so that
+    # a judge (the simulated world, or a person replaying the file) knows which leaf it meant
+    target_stem_m: tuple[float, float, float] | None = None
     queue_length: int = 0
     reason: str = ""
     busy: bool = False

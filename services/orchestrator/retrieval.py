@@ -63,7 +63,13 @@ class Target:
     label: str = "potential"
     reason: str = ""
     tried: bool = False
+    checked: bool = False
     detail: dict[str, object] = field(default_factory=dict)
+
+    @property
+    def selectable(self) -> bool:
+        """Not tried yet, and viable (or not checked yet)."""
+        return not self.tried and (self.label == "viable" or not self.checked)
 
     @property
     def position(self) -> np.ndarray:
@@ -134,7 +140,10 @@ class CandidateQueue:
         return best
 
     def next(self, home_position_m: np.ndarray) -> Target | None:
-        untried = [t for t in self.targets if not t.tried]
+        """The best untried target; viable ones first (unchecked ones count as maybe viable)."""
+        untried = [
+            t for t in self.targets if not t.tried and (t.label == "viable" or not t.checked)
+        ]
         if not untried:
             return None
         untried.sort(key=lambda t: rank_key(t, home_position_m))
@@ -154,4 +163,6 @@ class CandidateQueue:
         return {"potential": potential, "candidate": candidate, "viable": viable}
 
     def __len__(self) -> int:
-        return sum(1 for t in self.targets if not t.tried)
+        return sum(
+            1 for t in self.targets if not t.tried and (t.label == "viable" or not t.checked)
+        )

@@ -135,6 +135,7 @@ class Orchestrator:
                 trial=run.trial if run else 0,
                 attempt=self.attempt,
                 target_id=run.target.candidate.candidate_id if run and run.target else None,
+                target_stem_m=run.target.plan.stem_m if run and run.target else None,
                 queue_length=len(run.queue) if run else 0,
                 reason=self.reason,
                 busy=self.machine.state_id not in ("idle", "done", "fault", "estop"),
@@ -311,12 +312,50 @@ class Orchestrator:
         msg = self.perceive_fresh()
         assert self.run is not None
         self.run.queue.refresh(msg.candidates)
-        self.send("perceived", f"{len(msg.candidates)} leaves in frame {msg.frame_seq}")
+        checked = self.assess_new()
+        self.send(
+            "perceived",
+            f"{len(msg.candidates)} leaves in frame {msg.frame_seq}, {checked} newly checked",
+        )
+
+    def assess_new(self) -> int:
+        """Label every leaf not yet checked: potential -> candidate -> viable (the arm's check).
+
+        The paper filtered its queue this way before any attempt; doing it for every leaf
+        (not only the ones tried) keeps the candidate and viable counts comparable.
+        """
+        run = self.run
+        assert run is not None
+        n = 0
+        for t in run.queue.targets:
+            if t.checked:
+                continue
+            self.check_interrupt()
+            self.assess(t)
+            n += 1
+        return n
+
+    def assess(self, t: Target) -> None:
+        t.checked = True
+        ok, why = size_ok(t.candidate, self.cfg.min_leaf_length_m, self.cfg.max_leaf_length_m)
+        if not ok:
+            t.reason = why
+            return
+        reply = self.arm("check", pose=t.plan.cut_pose, offset_pose=t.plan.offset_pose)
+        t.detail = dict(reply.detail)
+        if reply.detail.get("candidate"):
+            t.label = "candidate"
+        if reply.viable:
+            t.label = "viable"
+            if reply.cut_pose is not None and reply.offset_pose is not None:
+                # the arm searched the approach directions and chose this one
+                t.plan = replace(t.plan, cut_pose=reply.cut_pose, offset_pose=reply.offset_pose)
+        t.reason = reply.reason
 
     def do_select(self) -> None:
         run = self.run
         assert run is not None
-        if len(run.attempts) >= self.cfg.max_attempts:
+        if sum(1 for a in run.attempts if a.viable) >= self.cfg.max_attempts:
             run.target = None
             self.send("selected", f"attempt limit {self.cfg.max_attempts} reached")
             return
@@ -336,25 +375,12 @@ class Orchestrator:
         run = self.run
         assert run is not None and run.target is not None
         t = run.target
-        ok, why = size_ok(t.candidate, self.cfg.min_leaf_length_m, self.cfg.max_leaf_length_m)
-        if not ok:
-            t.reason = why
-            self._record_attempt(viable=False, reason=why)
-            self.send("checked", why)
+        if not t.checked:
+            self.assess(t)
+        if t.label != "viable":
+            self.send("checked", f"not viable: {t.reason}")
             return
-        reply = self.arm("check", pose=t.plan.cut_pose, offset_pose=t.plan.offset_pose)
-        t.detail = dict(reply.detail)
-        if reply.detail.get("candidate"):
-            t.label = "candidate"
-        if reply.viable:
-            t.label = "viable"
-            if reply.cut_pose is not None and reply.offset_pose is not None:
-                # the arm searched the approach directions and chose this one
-                t.plan = replace(t.plan, cut_pose=reply.cut_pose, offset_pose=reply.offset_pose)
-        t.reason = reply.reason
-        if not reply.viable:
-            self._record_attempt(viable=False, reason=reply.reason)
-        self.send("checked", "viable" if reply.viable else f"not viable: {reply.reason}")
+        self.send("checked", "viable")
 
     def do_offset(self) -> None:
         t = self._target()

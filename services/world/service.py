@@ -17,12 +17,14 @@ from leafbot.schemas import (
     CutOutcome,
     CutterStatus,
     LeafTruth,
+    OrchestratorState,
     Pose,
     WorldCommand,
     WorldReply,
     WorldTruth,
     keys,
 )
+from leafbot.services.bus import TypedPublisher
 
 from leafbot.runtime import RateLoop, ServiceContext
 
@@ -32,6 +34,10 @@ from .judge import judge_cut
 from .layout import arm_model, make_canopy
 
 log = logging.getLogger("leafbot.world")
+
+#: How far the robot's announced target stem may be from a leaf for the world to take
+#: that leaf as the intended one (the paper method's stem is a guess from its box).
+INTENT_TOLERANCE_M = 0.04
 
 
 def _t3(v: np.ndarray) -> tuple[float, float, float]:
@@ -53,6 +59,7 @@ class World:
         self.last_cut_count: int | None = None
         self.sweep: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=2000)
         self.last_pose: Pose | None = None
+        self.intended_stem_m: tuple[float, float, float] | None = None
         self._update_visibility()
 
     def reset(self, seed: int) -> None:
@@ -81,7 +88,7 @@ class World:
             visible_fraction(result.leaf_id, self.canopy, cam.position, cam.quat_xyzw, intr)
         )
 
-    def truth(self, pub) -> WorldTruth:
+    def truth(self, pub: TypedPublisher) -> WorldTruth:
         with self.lock:
             leaves = [
                 LeafTruth(
@@ -112,7 +119,28 @@ class World:
             if state.moving or not self.sweep:
                 self.sweep.append((state.tool_pose.position_array(), state.tool_pose.quat_array()))
 
-    def on_cutter(self, status: CutterStatus, pub) -> None:
+    def on_orchestrator(self, state: OrchestratorState) -> None:
+        with self.lock:
+            self.intended_stem_m = state.target_stem_m
+
+    def intended_leaf(self, present: list[int]) -> int | None:
+        """The leaf the robot said it was after: the one whose stem point (or centre) is
+        nearest the stem the orchestrator announced, within `INTENT_TOLERANCE_M`."""
+        if self.intended_stem_m is None or not present:
+            return None
+        stem = np.asarray(self.intended_stem_m)
+        best, best_d = None, INTENT_TOLERANCE_M
+        for i in present:
+            leaf = self.canopy.leaf(i)
+            d = min(
+                float(np.linalg.norm(leaf.blade_start_m - stem)),
+                float(np.linalg.norm(leaf.centre_m - stem)),
+            )
+            if d < best_d:
+                best, best_d = i, d
+        return best
+
+    def on_cutter(self, status: CutterStatus, pub: TypedPublisher) -> None:
         with self.lock:
             first = self.last_cut_count is None
             new_cut = not first and status.cut_count > (self.last_cut_count or 0)
@@ -123,7 +151,14 @@ class World:
             sweep = list(self.sweep)
             self.sweep.clear()
             present = [i for i in self.canopy.leaf_ids if i not in self.removed]
-            j = judge_cut(self.canopy, present, pose.position_array(), pose.quat_array(), sweep)
+            j = judge_cut(
+                self.canopy,
+                present,
+                pose.position_array(),
+                pose.quat_array(),
+                sweep,
+                target_id=self.intended_leaf(present),
+            )
             self.cut_index += 1
             self.removed.update(j.severed_ids)
             if j.severed_ids:
@@ -175,6 +210,7 @@ def run(ctx: ServiceContext) -> None:
         return WorldReply(header=truth_pub.header(), command_id=cmd.command_id, accepted=True)
 
     ctx.bus.subscribe(keys.ARM_STATE, ArmState, world.on_arm)
+    ctx.bus.subscribe(keys.ORCHESTRATOR_STATE, OrchestratorState, world.on_orchestrator)
     ctx.bus.subscribe(keys.CUTTER_STATUS, CutterStatus, lambda s: world.on_cutter(s, outcome_pub))
     ctx.bus.serve(keys.WORLD_CMD, WorldCommand, handle)
     ctx.bus.declare_alive()
