@@ -1,0 +1,71 @@
+"""The simulated arm backend and the arm service's planner."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from leafbot.schemas import Pose
+from leafbot.services.arm.motion import MAXIMUM, plan_joint_move
+from leafbot.services.arm.service import Planner, approach_variants
+from leafbot.services.arm.sim import SimArm
+from leafbot.services.world.layout import arm_model
+
+from leafbot import config
+
+
+@pytest.fixture(scope="module")
+def model():
+    return arm_model(config.load(environ={}))
+
+
+def test_sim_plays_a_trajectory_and_stops_within_a_cycle(model) -> None:
+    q0 = model.home_q
+    goal = q0 + np.array([0.3, -0.2, 0.2, 0.0, 0.1, 0.0])
+    traj = plan_joint_move(q0, goal, MAXIMUM.joint_v_max_rad_s, MAXIMUM.joint_a_max_rad_s2)
+    arm = SimArm(q0)
+    assert arm.start(traj, "c1", now_s=10.0) == (True, "")
+    ok, why = arm.start(traj, "c2", now_s=10.1)
+    assert not ok and "busy" in why  # never mixed
+    mid = arm.step(10.0 + traj.duration_s / 2)
+    assert mid.moving and mid.phase == "executing"
+    arm.stop(10.0 + traj.duration_s / 2)
+    after = arm.step(10.0 + traj.duration_s)
+    assert not after.moving and after.phase == "aborted"
+    np.testing.assert_allclose(after.joints_rad, mid.joints_rad)  # halted where it was
+
+
+def test_sim_reaches_the_goal_exactly(model) -> None:
+    q0 = model.home_q
+    goal = q0 + 0.2
+    traj = plan_joint_move(q0, goal, MAXIMUM.joint_v_max_rad_s, MAXIMUM.joint_a_max_rad_s2)
+    arm = SimArm(q0)
+    arm.start(traj, "c1", 0.0)
+    snap = arm.step(traj.duration_s + 0.01)
+    assert snap.phase == "succeeded"
+    np.testing.assert_allclose(snap.joints_rad, goal)
+
+
+def test_check_reports_candidate_and_viable_for_a_reachable_retrieval(model) -> None:
+    planner = Planner(model, MAXIMUM, 0.2)
+    # a cut pose the arm can certainly reach: near home, approach along the home direction
+    home = model.fk(model.home_q, "cutter")
+    cut = Pose.from_arrays(home.position, home.quat_xyzw)
+    z = home.rotation_matrix()[:, 2]
+    offset = Pose.from_arrays(home.position - 0.1 * z, home.quat_xyzw)
+    res = planner.check(model.home_q, cut, offset)
+    assert res.viable and res.candidate and res.offset_pose is not None
+    assert res.detail()["approach_s"] > 0
+
+
+def test_check_says_why_an_unreachable_leaf_is_not_viable(model) -> None:
+    planner = Planner(model, MAXIMUM, 0.2)
+    far = Pose(position=(3.0, 0.0, 0.5))
+    res = planner.check(model.home_q, far, Pose(position=(2.9, 0.0, 0.5)))
+    assert not res.viable and not res.candidate
+    assert "unreachable" in res.reason
+
+
+def test_approach_variants_start_at_the_nominal_approach() -> None:
+    v = approach_variants()
+    assert v[0] == (0.0, 0.0, 0.0)
+    assert len(v) == len(set(v)) == 50

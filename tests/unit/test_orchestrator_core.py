@@ -1,0 +1,153 @@
+"""The orchestrator's pure parts: the declared machine, the retrieval geometry, the queue, stats."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from leafbot.schemas import LeafCandidate, Pose
+from leafbot.services.orchestrator import stats
+from leafbot.services.orchestrator.machine import ACTIVE, RetrievalMachine
+from leafbot.services.orchestrator.retrieval import CandidateQueue, plan_retrieval, size_ok
+from scipy.spatial.transform import Rotation
+from statemachine.exceptions import TransitionNotAllowed
+
+
+class Model:
+    has_target = True
+    target_viable = True
+    target_cut = False
+
+
+def leaf(
+    cid: int,
+    pos: tuple[float, float, float],
+    score: float = 0.9,
+    length: float = 0.09,
+    stem: tuple[float, float, float] | None = None,
+    quat=(0.0, 0.0, 0.0, 1.0),
+) -> LeafCandidate:
+    pose = Pose(position=pos, orientation=quat)
+    return LeafCandidate(
+        candidate_id=cid,
+        pose_camera=pose,
+        pose_base=pose,
+        size_m=(length, 0.05, 0.003),
+        stem_base=stem,
+        points=500,
+        score=score,
+    )
+
+
+def test_a_full_retrieval_walks_the_paper_sequence() -> None:
+    m = RetrievalMachine(model=Model())
+    seen = [m.state_name]
+    for event in (
+        "start",
+        "homed",
+        "perceived",
+        "selected",
+        "checked",
+        "at_offset",
+        "at_leaf",
+        "severed",
+        "retreated",
+    ):
+        m.send(event)
+        seen.append(m.state_name)
+    assert seen == [
+        "IDLE",
+        "HOME",
+        "PERCEIVE",
+        "SELECT",
+        "CHECK",
+        "OFFSET",
+        "APPROACH",
+        "CUT",
+        "RETREAT",
+        "VERIFY",
+    ]
+    m.send("verified")  # target not cut: next leaf
+    assert m.state_name == "SELECT"
+
+
+def test_guards_decide_the_branches() -> None:
+    model = Model()
+    m = RetrievalMachine(model=model)
+    for e in ("start", "homed", "perceived"):
+        m.send(e)
+    model.has_target = False
+    m.send("selected")
+    assert m.state_name == "DONE"
+
+
+def test_fault_pause_and_estop_from_every_active_state() -> None:
+    for state in ACTIVE:
+        for event, expected in (
+            ("fail", "FAULT"),
+            ("pause", "PAUSED"),
+            ("emergency_stop", "E-STOP"),
+        ):
+            m = RetrievalMachine(model=Model(), start_value=state)
+            m.send(event)
+            assert m.state_name == expected, (state, event)
+
+
+def test_illegal_events_are_refused() -> None:
+    m = RetrievalMachine(model=Model())
+    with pytest.raises(TransitionNotAllowed):
+        m.send("severed")
+    assert m.state_name == "IDLE"
+
+
+def test_cut_pose_puts_the_blade_across_the_petiole() -> None:
+    # a leaf whose midrib (x) points along +z of the base, normal (z) along -x
+    rot = Rotation.from_matrix(np.column_stack([[0, 0, 1], [0, 1, 0], [-1, 0, 0]]))
+    stem = (0.5, 0.0, 0.30)
+    c = leaf(1, (0.5, 0.0, 0.345), stem=stem, quat=tuple(rot.as_quat()))
+    plan = plan_retrieval(c, petiole_margin_m=0.008)
+    r_cut = Rotation.from_quat(plan.cut_pose.quat_array()).as_matrix()
+    np.testing.assert_allclose(r_cut[:, 2], [0, 0, -1], atol=1e-9)  # approach tip -> stem
+    np.testing.assert_allclose(plan.cut_pose.position_array(), [0.5, 0.0, 0.292], atol=1e-9)
+    # offset: one leaf length from the centre, back along the approach (above the tip)
+    np.testing.assert_allclose(plan.offset_pose.position_array(), [0.5, 0.0, 0.435], atol=1e-9)
+    assert not plan.stem_estimated
+    assert np.linalg.det(r_cut) == pytest.approx(1.0)
+
+
+def test_stem_is_estimated_when_perception_gives_none() -> None:
+    plan = plan_retrieval(leaf(1, (0.5, 0.0, 0.3), length=0.1))
+    assert plan.stem_estimated
+    np.testing.assert_allclose(plan.stem_m, [0.45, 0.0, 0.3])
+
+
+def test_queue_keeps_labels_across_refreshes_and_drops_vanished_leaves() -> None:
+    q = CandidateQueue(match_tolerance_m=0.02)
+    q.refresh([leaf(1, (0.5, 0, 0.3), score=0.5), leaf(2, (0.6, 0, 0.3), score=0.9)])
+    assert len(q) == 2
+    q.targets[1].label, q.targets[1].checked = "viable", True
+    q.targets[0].label, q.targets[0].checked = "potential", True  # checked, not viable
+    first = q.next(np.zeros(3))
+    assert first is not None and first.candidate.candidate_id == 2
+    # the leaf moved 5 mm and got a new id: same target, label kept; leaf 1 vanished
+    q.refresh([leaf(7, (0.605, 0, 0.3))])
+    assert len(q.targets) == 1 and q.targets[0].label == "viable" and q.targets[0].tried
+    assert q.still_there(first)
+    assert q.next(np.zeros(3)) is None
+    assert q.counts() == {"potential": 2, "candidate": 1, "viable": 1}
+
+
+def test_size_filter() -> None:
+    assert size_ok(leaf(1, (0, 0, 0), length=0.09), 0.04, 0.175)[0]
+    ok, why = size_ok(leaf(1, (0, 0, 0), length=0.2), 0.04, 0.175)
+    assert not ok and "chamber" in why
+
+
+def test_stats_describe_and_rates() -> None:
+    d = stats.describe([1.0, 2.0, 3.0, 10.0])
+    assert d["median"] == 2.5 and d["min"] == 1.0 and d["max"] == 10.0 and d["n"] == 4
+    assert stats.describe([])["mean"] is None
+    r = stats.rates({"viable": 39, "captured": 27, "cut": 21, "clean": 4})
+    assert r["captured_of_viable"] == pytest.approx(0.692, abs=1e-3)
+    assert r["clean_of_cut"] == pytest.approx(0.190, abs=1e-3)
+    text = stats.format_tables(stats.PAPER_COUNTS, {"perception": d}, trials=46)
+    assert "69.2 %" in text and "captured" in text
