@@ -13,10 +13,10 @@ import threading
 from dataclasses import dataclass
 
 import numpy as np
-from leafbot.schemas import ArmCommand, ArmReply, ArmState, Pose, keys
 from scipy.spatial.transform import Rotation
 
 from leafbot.runtime import RateLoop, ServiceContext
+from leafbot.schemas import ArmCommand, ArmReply, ArmState, Pose, keys
 
 from .errors import ArmError, PlanningError
 from .kinematics import ArmModel

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
 import zenoh
+
 from leafbot.schemas import ENCODING, DecodeError, Header, decode, encode, keys
 from leafbot.schemas.messages import Message
 

@@ -14,9 +14,9 @@ import time
 from typing import Protocol
 
 import numpy as np
-from leafbot.schemas import ArmState, DepthFrame, Intrinsics, NDArray, Pose, WorldTruth, keys
 
 from leafbot.runtime import RateLoop, ServiceContext
+from leafbot.schemas import ArmState, DepthFrame, Intrinsics, NDArray, Pose, WorldTruth, keys
 
 log = logging.getLogger("leafbot.camera")
 

@@ -11,9 +11,8 @@ import logging
 import threading
 from typing import Protocol
 
-from leafbot.schemas import CutterCommand, CutterReply, CutterStatus, keys
-
 from leafbot.runtime import RateLoop, ServiceContext
+from leafbot.schemas import CutterCommand, CutterReply, CutterStatus, keys
 
 from .core import CoreStatus, CutterCore, CutterState, ServoConfig
 

@@ -11,8 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from leafbot.schemas import LeafCandidate, Pose
 from scipy.spatial.transform import Rotation
+
+from leafbot.schemas import LeafCandidate, Pose
 
 LABELS = ("potential", "candidate", "viable")
 

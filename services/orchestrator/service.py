@@ -17,6 +17,8 @@ from dataclasses import dataclass, field, replace
 from typing import ClassVar
 
 import numpy as np
+
+from leafbot.runtime import ServiceContext
 from leafbot.schemas import (
     ArmCommand,
     ArmReply,
@@ -35,8 +37,6 @@ from leafbot.schemas import (
     keys,
 )
 from leafbot.services.bus import Latest, RequestError
-
-from leafbot.runtime import ServiceContext
 
 from .machine import RetrievalMachine
 from .retrieval import CandidateQueue, Target, size_ok

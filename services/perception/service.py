@@ -13,11 +13,11 @@ import threading
 import time
 
 import numpy as np
-from leafbot.schemas import DepthFrame, LeafCandidate, LeafCandidates, Pose, keys
-from leafbot.services.bus import TypedPublisher
 from scipy.spatial.transform import Rotation
 
 from leafbot.runtime import ServiceContext
+from leafbot.schemas import DepthFrame, LeafCandidate, LeafCandidates, Pose, keys
+from leafbot.services.bus import TypedPublisher
 
 from .errors import PerceptionError
 from .paper import PaperDetector, PaperParams

@@ -7,73 +7,112 @@ import sys
 from pathlib import Path
 
 from mcap.exceptions import McapError
-from mcap.reader import make_reader
+from mcap.reader import SeekingReader
+
+from .errors import RecorderError, RecordingError
+from .reading import Recording
+
+__all__ = ["RecordingError", "info", "info_command", "attempts"]
 
 
-class RecordingError(Exception):
-    """A file that is missing, not MCAP, or damaged; the message names the file and problem."""
+def _channel_entry(ch, messages: int) -> dict:
+    return {
+        "topic": ch.topic,
+        "messages": int(messages),
+        "schema": ch.schema_name,
+        "schema_encoding": ch.schema_encoding,
+        "message_encoding": ch.message_encoding,
+        "type": ch.type_name,
+    }
+
+
+def _from_summary(rec: Recording) -> dict | None:
+    """Channels and times from the file's summary section (no message is read), if any."""
+    try:
+        with rec.path.open("rb") as f:
+            reader = SeekingReader(f)
+            summary = reader.get_summary()
+            if summary is None or summary.statistics is None:
+                return None
+            meta = list(reader.iter_metadata())
+    except (McapError, ValueError, EOFError, OSError, KeyError):
+        return None  # a damaged summary: fall back to reading the data section
+    st = summary.statistics
+    channels = []
+    for cid, ch in summary.channels.items():
+        schema = summary.schemas.get(ch.schema_id)
+        channels.append(
+            {
+                "topic": ch.topic,
+                "messages": int(st.channel_message_counts.get(cid, 0)),
+                "schema": schema.name if schema else "",
+                "schema_encoding": schema.encoding if schema else "",
+                "message_encoding": ch.message_encoding,
+                "type": ch.metadata.get("type", schema.name if schema else ""),
+            }
+        )
+    metadata: dict[str, list[dict[str, str]]] = {}
+    for m in meta:
+        metadata.setdefault(m.name, []).append(dict(m.metadata))
+    return {
+        "start_ns": st.message_start_time if st.message_count else None,
+        "end_ns": st.message_end_time if st.message_count else None,
+        "channels": channels,
+        "metadata": metadata,
+        "chunks": st.chunk_count,
+        "complete": True,
+    }
 
 
 def info(path: str | Path) -> dict:
-    """Channels (topic, messages, schema, rate), duration, size and metadata of a recording."""
-    path = Path(path)
-    if not path.is_file():
-        raise RecordingError(f"{path}: no such file")
-    try:
-        with path.open("rb") as f:
-            reader = make_reader(f)
-            summary = reader.get_summary()
-            channels: dict[int, dict] = {}
-            start = end = None
+    """Channels (topic, messages, schema, rate), duration, size and metadata of a recording.
+
+    A finished file is described from its summary; an unfinished one (a killed recorder) by
+    reading it to its last complete chunk, with `complete: false` and the `damage` named.
+    """
+    with Recording(path) as rec:
+        data = _from_summary(rec)
+        if data is None:
+            scan = rec.scan()
             metadata: dict[str, list[dict[str, str]]] = {}
-            if summary is not None and summary.statistics is not None:
-                st = summary.statistics
-                start, end = st.message_start_time, st.message_end_time
-                for cid, ch in summary.channels.items():
-                    schema = summary.schemas.get(ch.schema_id)
-                    channels[cid] = {
-                        "topic": ch.topic,
-                        "messages": int(st.channel_message_counts.get(cid, 0)),
-                        "schema": schema.name if schema else "",
-                        "message_encoding": ch.message_encoding,
-                    }
-                for m in reader.iter_metadata():
-                    metadata.setdefault(m.name, []).append(dict(m.metadata))
-            else:  # no summary (an unfinished file): count by reading every message
-                for schema, ch, msg in reader.iter_messages():
-                    c = channels.setdefault(
-                        ch.id,
-                        {
-                            "topic": ch.topic,
-                            "messages": 0,
-                            "schema": schema.name if schema else "",
-                            "message_encoding": ch.message_encoding,
-                        },
-                    )
-                    c["messages"] += 1
-                    start = msg.log_time if start is None else min(start, msg.log_time)
-                    end = msg.log_time if end is None else max(end, msg.log_time)
-    except (McapError, ValueError, EOFError, OSError) as exc:
-        raise RecordingError(f"{path}: not a readable MCAP file ({exc})") from exc
+            for m in rec.metadata:
+                metadata.setdefault(m.name, []).append(dict(m.metadata))
+            data = {
+                "start_ns": scan.start_ns,
+                "end_ns": scan.end_ns,
+                "channels": [
+                    _channel_entry(ch, scan.counts.get(cid, 0)) for cid, ch in rec.channels.items()
+                ],
+                "metadata": metadata,
+                "complete": rec.finished,
+            }
+            if rec.damage is not None:
+                data["damage"] = {"offset": rec.damage.offset, "problem": rec.damage.problem}
+        size = rec.size_bytes
+    start, end = data["start_ns"], data["end_ns"]
     duration_s = (end - start) / 1e9 if start is not None and end is not None else 0.0
-    for c in channels.values():
+    for c in data["channels"]:
         c["rate_hz"] = c["messages"] / duration_s if duration_s > 0 else 0.0
+    data["channels"].sort(key=lambda c: c["topic"])
     return {
-        "file": str(path),
-        "size_bytes": path.stat().st_size,
+        "file": str(Path(path)),
+        "size_bytes": size,
         "duration_s": duration_s,
-        "start_ns": start,
-        "end_ns": end,
-        "messages": sum(c["messages"] for c in channels.values()),
-        "channels": sorted(channels.values(), key=lambda c: c["topic"]),
-        "metadata": metadata,
+        "messages": sum(c["messages"] for c in data["channels"]),
+        **data,
+        "attempts": len(data["metadata"].get("attempt", [])),
     }
+
+
+def attempts(path: str | Path) -> list[dict[str, str]]:
+    """The retrieval attempts recorded as metadata, in file order."""
+    return info(path)["metadata"].get("attempt", [])
 
 
 def info_command(path: str, as_json: bool = False) -> int:
     try:
         data = info(path)
-    except RecordingError as exc:
+    except RecorderError as exc:
         print(f"leafbot mcap info: {exc}", file=sys.stderr)
         return 1
     if as_json:
@@ -83,10 +122,17 @@ def info_command(path: str, as_json: bool = False) -> int:
     print(f"size:      {data['size_bytes'] / 1e6:.1f} MB")
     print(f"duration:  {data['duration_s']:.1f} s")
     print(f"messages:  {data['messages']}")
+    if not data["complete"]:
+        dmg = data.get("damage") or {}
+        print(f"complete:  no (read up to byte {dmg.get('offset')}: {dmg.get('problem', '')})")
     print(f"{'topic':<40}{'messages':>10}{'rate Hz':>10}  schema")
     for c in data["channels"]:
         print(f"{c['topic']:<40}{c['messages']:>10}{c['rate_hz']:>10.1f}  {c['schema']}")
-    attempts = data["metadata"].get("attempt", [])
-    if attempts:
-        print(f"attempts:  {len(attempts)}")
+    lb = data["metadata"].get("leafbot", [])
+    if lb:
+        m = lb[0]
+        print(f"robot:     {m.get('robot', '')}  leafbot {m.get('leafbot_version', '')}"
+              f"  commit {m.get('git_commit', '')[:12]}")
+    if data["attempts"]:
+        print(f"attempts:  {data['attempts']} (replay one with --attempt N)")
     return 0

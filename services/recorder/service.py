@@ -15,24 +15,21 @@ import time
 from pathlib import Path
 
 import zenoh
-from leafbot.schemas import TrialEvent, decode, keys
 
 from leafbot.runtime import ServiceContext
+from leafbot.schemas import TrialEvent, decode, keys
 
+from .reading import KeyFilter
 from .writer import SessionWriter
 
 log = logging.getLogger("leafbot.recorder")
-
-
-def _matches(key: str, patterns: list[str]) -> bool:
-    ke = zenoh.KeyExpr(key)
-    return any(ke.intersects(zenoh.KeyExpr(p)) for p in patterns)
 
 
 class Recorder:
     def __init__(self, writer: SessionWriter, exclude: list[str]) -> None:
         self.writer = writer
         self.exclude = exclude
+        self._excluded = KeyFilter(exclude) if exclude else None
         self.queue: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
         self.received = 0
         self.attempt_starts: dict[tuple[int, int], dict[str, str]] = {}
@@ -41,7 +38,7 @@ class Recorder:
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        if self.exclude and _matches(key, self.exclude):
+        if self._excluded is not None and self._excluded(key):
             return
         self.received += 1
         self.queue.put((key, sample.payload.to_bytes(), time.time_ns()))
@@ -83,6 +80,11 @@ class Recorder:
     def close(self) -> None:
         self.queue.put(None)
         self._thread.join(timeout=30)
+        for entry in self.attempt_starts.values():  # attempts the recording cut short
+            entry["end_ns"] = str(time.time_ns())
+            entry["outcome"] = "unfinished (recording stopped)"
+            self.writer.add_metadata("attempt", entry)
+        self.attempt_starts.clear()
         self.writer.close()
 
 
@@ -97,6 +99,9 @@ def run(ctx: ServiceContext) -> None:
         compression=cfg.compression,
         chunk_size_bytes=cfg.chunk_size_bytes,
         config=ctx.config.to_dict(),
+        # (optional settings: absent from older configurations)
+        split_size_bytes=int(getattr(cfg, "split_size_bytes", 0)),
+        split_duration_s=float(getattr(cfg, "split_duration_s", 0.0)),
     )
     rec = Recorder(writer, list(cfg.exclude))
     for pattern in cfg.keys:
@@ -109,4 +114,10 @@ def run(ctx: ServiceContext) -> None:
     finally:
         ctx.bus.close()  # stop the callbacks before the writer closes
         rec.close()
-        log.info("wrote %d messages (%.1f MB) to %s", writer.messages, writer.bytes / 1e6, out)
+        log.info(
+            "received %d, wrote %d messages (%.1f MB) to %s",
+            rec.received,
+            writer.messages,
+            writer.bytes / 1e6,
+            ", ".join(str(p) for p in writer.paths),
+        )

@@ -4,6 +4,11 @@
 Zenoh. The publish time of each message is its header stamp; the log time is when the
 recorder received it. Chunks are compressed (zstd by default) and flushed to disk as they
 fill, so a recorder killed with SIGKILL leaves a file readable up to its last chunk.
+
+With `split_size_bytes` or `split_duration_s` set, the session is written as a series of
+files: the first at `path`, the next ones beside it as ``<stem>_001.mcap``, ... Each part
+is a complete MCAP file with its own schemas, channels and `leafbot` metadata (with the
+part number), so every part can be replayed or inspected on its own.
 """
 
 from __future__ import annotations
@@ -68,32 +73,67 @@ class SessionWriter:
         compression: str = "zstd",
         chunk_size_bytes: int = 4 * 1024 * 1024,
         config: dict | None = None,
+        split_size_bytes: int = 0,
+        split_duration_s: float = 0.0,
     ) -> None:
         self.path = Path(path)
         if self.path.exists():
             raise FileExistsError(f"{self.path} exists; leafbot never overwrites a recording")
+        if compression not in COMPRESSION:
+            raise ValueError(f"compression {compression!r} is not one of {sorted(COMPRESSION)}")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file: BinaryIO = self.path.open("xb")
-        self._writer = Writer(
-            self._file, chunk_size=chunk_size_bytes, compression=COMPRESSION[compression]
-        )
-        self._writer.start(profile=PROFILE, library=f"leafbot {__version__}")
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
-        self._seq: dict[str, int] = {}
+        self._compression = COMPRESSION[compression]
+        self._chunk_size = chunk_size_bytes
+        self.split_size_bytes = int(split_size_bytes)
+        self.split_duration_ns = int(split_duration_s * 1e9)
+        self._meta = {
+            "robot": robot,
+            "leafbot_version": __version__,
+            "git_commit": git_commit(),
+            "config": json.dumps(config or {}, sort_keys=True),
+        }
+        #: Every file written so far, in order (one unless the session is split).
+        self.paths: list[Path] = []
         self.messages = 0
         self.bytes = 0
         self.undecodable = 0
         self._closed = False
-        self._writer.add_metadata(
-            "leafbot",
-            {
-                "robot": robot,
-                "leafbot_version": __version__,
-                "git_commit": git_commit(),
-                "config": json.dumps(config or {}, sort_keys=True),
-            },
+        self._open_part(self.path)
+
+    def _part_path(self, index: int) -> Path:
+        while True:
+            p = self.path.with_name(f"{self.path.stem}_{index:03d}{self.path.suffix}")
+            if not p.exists():
+                return p
+            index += 1
+
+    def _open_part(self, path: Path) -> None:
+        self._file: BinaryIO = path.open("xb")
+        self._writer = Writer(self._file, chunk_size=self._chunk_size, compression=self._compression)
+        self._writer.start(profile=PROFILE, library=f"leafbot {__version__}")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._seq: dict[str, int] = {}
+        self._part_start_ns: int | None = None
+        meta = dict(self._meta, part=str(len(self.paths)))
+        if self.paths:
+            meta["previous_part"] = self.paths[-1].name
+        self.paths.append(path)
+        self._writer.add_metadata("leafbot", meta)
+
+    def _maybe_split(self, receive_ns: int) -> None:
+        if self._part_start_ns is None:
+            self._part_start_ns = receive_ns
+            return
+        by_size = self.split_size_bytes and self._file.tell() >= self.split_size_bytes
+        by_time = (
+            self.split_duration_ns and receive_ns - self._part_start_ns >= self.split_duration_ns
         )
+        if by_size or by_time:
+            self._writer.finish()
+            self._file.close()
+            self._open_part(self._part_path(len(self.paths)))
+            self._part_start_ns = receive_ns
 
     def __enter__(self) -> SessionWriter:
         return self
@@ -131,6 +171,8 @@ class SessionWriter:
         except (msgspec.DecodeError, msgspec.ValidationError):
             self.undecodable += 1
             type_name, publish_ns = "", receive_ns
+        if self.split_size_bytes or self.split_duration_ns or self._part_start_ns is None:
+            self._maybe_split(receive_ns)
         cid = self._channel_id(key, type_name)
         self._seq[key] += 1
         self._writer.add_message(cid, receive_ns, payload, max(0, publish_ns), self._seq[key])

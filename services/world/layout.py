@@ -7,10 +7,10 @@ it, so that a trial starts (as the paper's did) with the tree in view of the hom
 from __future__ import annotations
 
 import numpy as np
-from leafbot.services.arm.kinematics import ArmModel
 from scipy.spatial.transform import Rotation
 
 from leafbot.config import Config
+from leafbot.services.arm.kinematics import ArmModel
 
 from .canopy import Canopy, generate_canopy
 

@@ -12,6 +12,8 @@ import threading
 from collections import deque
 
 import numpy as np
+
+from leafbot.runtime import RateLoop, ServiceContext
 from leafbot.schemas import (
     ArmState,
     CutOutcome,
@@ -25,8 +27,6 @@ from leafbot.schemas import (
     keys,
 )
 from leafbot.services.bus import TypedPublisher
-
-from leafbot.runtime import RateLoop, ServiceContext
 
 from .canopy import Canopy
 from .errors import WorldError

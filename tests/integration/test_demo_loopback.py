@@ -11,13 +11,13 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from leafbot.schemas import OrchestratorCommand, OrchestratorReply, keys
-from leafbot.services.bus import Bus, ZenohSettings
 from mcap.reader import make_reader
 
 from leafbot import config as config_mod
 from leafbot.demo import START_ORDER, Cluster, Conductor, free_port
 from leafbot.router import open_router
+from leafbot.schemas import OrchestratorCommand, OrchestratorReply, keys
+from leafbot.services.bus import Bus, ZenohSettings
 
 pytestmark = pytest.mark.integration
 

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
+from leafbot import config
 from leafbot.schemas import Pose
 from leafbot.services.arm.motion import MAXIMUM, plan_joint_move
 from leafbot.services.arm.service import Planner, approach_variants
 from leafbot.services.arm.sim import SimArm
 from leafbot.services.world.layout import arm_model
-
-from leafbot import config
 
 
 @pytest.fixture(scope="module")

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+from statemachine.exceptions import TransitionNotAllowed
+
 from leafbot.schemas import LeafCandidate, Pose
 from leafbot.services.orchestrator import stats
 from leafbot.services.orchestrator.machine import ACTIVE, RetrievalMachine
 from leafbot.services.orchestrator.retrieval import CandidateQueue, plan_retrieval, size_ok
-from scipy.spatial.transform import Rotation
-from statemachine.exceptions import TransitionNotAllowed
 
 
 class Model:

@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
+from leafbot import schemas
 from leafbot.schemas import (
     ALL_MESSAGES,
     DecodeError,
@@ -23,8 +25,6 @@ from leafbot.schemas import (
 )
 from leafbot.schemas import messages as m
 from leafbot.schemas.jsonschema_gen import stale
-
-from leafbot import schemas
 
 H = Header(stamp_ns=1_700_000_000_000_000_000, seq=7, frame_id="base", source="test")
 P = Pose(position=(0.1, -0.2, 0.3), orientation=(0.0, 0.0, 0.0, 1.0))
