@@ -94,8 +94,13 @@ class ArmCommand(Message, frozen=True, kw_only=True):
     joints_rad: list[float] | None = None
     pose: Pose | None = None
     frame: str = "cutter"
-    # For `check`: the approach and cut poses of a retrieval, checked without moving.
+    # For `check`: the approach and cut poses of a retrieval, checked without moving, and
+    # the target leaf (its blade pose, size and stem point), which the clearance check
+    # leaves out of the point cloud it checks the chamber against.
     offset_pose: Pose | None = None
+    leaf_pose: Pose | None = None
+    leaf_size_m: tuple[float, float, float] | None = None
+    stem_m: tuple[float, float, float] | None = None
 
 
 class ArmReply(Message, frozen=True, kw_only=True):

@@ -16,8 +16,23 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from leafbot.runtime import RateLoop, ServiceContext
-from leafbot.schemas import ArmCommand, ArmReply, ArmState, Pose, keys
+from leafbot.schemas import (
+    ArmCommand,
+    ArmReply,
+    ArmState,
+    DepthFrame,
+    LeafCandidates,
+    Pose,
+    keys,
+)
 
+from .clearance import (
+    ChamberBox,
+    exclude_leaf,
+    points_in_box_at_poses,
+    points_in_swept_box,
+    voxel_downsample,
+)
 from .errors import ArmError, PlanningError
 from .kinematics import ArmModel
 from .motion import DRIVER_DEFAULT, MAXIMUM, SpeedLimits, plan_joint_move, plan_linear_move
@@ -31,11 +46,22 @@ SPEEDS = {"maximum": MAXIMUM, "driver_default": DRIVER_DEFAULT}
 class Planner:
     """Turns commands into trajectories and answers viability checks (no I/O)."""
 
-    def __init__(self, model: ArmModel, limits: SpeedLimits, linear_speed_m_s: float) -> None:
+    def __init__(
+        self,
+        model: ArmModel,
+        limits: SpeedLimits,
+        linear_speed_m_s: float,
+        clearance_margin_m: float = 0.005,
+        max_cloud_hits: int = 3,
+    ) -> None:
         self.model = model
         self.limits = limits
         self.linear_speed_m_s = min(linear_speed_m_s, limits.cartesian_v_max_m_s)
         self.approach_variants = approach_variants()
+        self.box = ChamberBox()
+        self.margin_m = clearance_margin_m
+        self.max_hits = max_cloud_hits  # a few stray (flying) pixels are not a branch
+        self.max_candidate_probes = 6
 
     def joint_move(self, q: np.ndarray, goal: np.ndarray):
         return plan_joint_move(
@@ -60,28 +86,46 @@ class Planner:
             limits=self.limits,
         )
 
-    def check(self, q: np.ndarray, cut: Pose, offset: Pose | None) -> CheckResult:
+    def check(
+        self,
+        q: np.ndarray,
+        cut: Pose,
+        offset: Pose | None,
+        obstacles_m: np.ndarray | None = None,
+    ) -> CheckResult:
         """Viability of a retrieval, searching the approach directions around the given one.
 
         candidate = some approach puts the cutter at the cut pose (an IK solution); viable =
-        for that approach the offset pose (same distance back along it) is reachable and the
-        straight line from it to the cut pose is feasible and free of self-collision. The
-        search turns the approach about the cut pose's y axis (the leaf normal: the blade
-        stays in the chamber's wide plane) and its x axis (tilt out of the blade plane), and
-        flips it about its own axis (the chamber is symmetric). The first viable approach in
-        order of increasing deviation is returned.
+        for that approach the offset pose (the same distance back along it) is reachable,
+        the straight line from it to the cut pose is feasible and free of self-collision,
+        and (given `obstacles_m`, the latest cloud without the target leaf) neither that
+        line nor the joint move to the offset pose puts cloud points inside the chamber.
+        The search turns the approach about the cut pose's y axis (the leaf normal: the
+        blade stays in the chamber's wide plane), tilts it about its x axis, and flips it
+        about its own axis (the chamber is symmetric). Approaches are tried clearest first,
+        then in order of increasing deviation; the first viable one is returned.
         """
-        back_m = (
+        travel_m = (
             0.0
             if offset is None
             else float(np.linalg.norm(offset.position_array() - cut.position_array()))
         )
         origin = cut.position_array()
         r_cut = Rotation.from_quat(cut.quat_array())
+        variants = []
+        for order, (yaw, tilt, flip) in enumerate(self.approach_variants):
+            r = r_cut * Rotation.from_euler("yxz", [yaw, tilt, flip])
+            hits = 0
+            if obstacles_m is not None and len(obstacles_m):
+                local = (obstacles_m - origin) @ r.as_matrix()
+                hits = points_in_swept_box(local, travel_m, self.box, self.margin_m)
+            variants.append((hits > self.max_hits, order, hits, r, (yaw, tilt, flip)))
+        variants.sort(key=lambda v: (v[0], v[1]))
         first_reason = ""
         candidate = False
-        for yaw, tilt, flip in self.approach_variants:
-            r = r_cut * Rotation.from_euler("yxz", [yaw, tilt, flip])
+        for colliding, _, hits, r, variant in variants:
+            if colliding:
+                break
             quat = r.as_quat()
             ik_cut = self.model.ik(origin, quat, "cutter", q, n_random_seeds=4)
             if ik_cut.joints is None:
@@ -90,9 +134,9 @@ class Planner:
             candidate = True
             cut_v = Pose.from_arrays(origin, quat)
             if offset is None:
-                return CheckResult(True, "", True, cut_v, None, 0.0, (yaw, tilt, flip))
+                return CheckResult(True, "", True, cut_v, None, 0.0, variant, hits)
             z = r.as_matrix()[:, 2]
-            off_v = Pose.from_arrays(origin - z * back_m, quat)
+            off_v = Pose.from_arrays(origin - z * travel_m, quat)
             ik_off = self.model.ik(
                 off_v.position_array(), quat, "cutter", ik_cut.joints, n_random_seeds=4
             )
@@ -108,9 +152,36 @@ class Planner:
             if any(self.model.self_collision(w) for w in line.waypoints[::stride]):
                 first_reason = first_reason or "approach line in self-collision"
                 continue
-            approach_s = float(self.joint_move(q, ik_off.joints).duration_s + line.duration_s)
-            return CheckResult(True, "", True, cut_v, off_v, approach_s, (yaw, tilt, flip))
-        return CheckResult(False, first_reason, candidate, None, None, 0.0, None)
+            to_offset = self.joint_move(q, ik_off.joints)
+            if obstacles_m is not None and len(obstacles_m):
+                worst = self._joint_move_hits(to_offset, obstacles_m)
+                if worst > self.max_hits:
+                    first_reason = first_reason or (
+                        f"the move to the offset pose hits {worst} points of the cloud"
+                    )
+                    continue
+            approach_s = float(to_offset.duration_s + line.duration_s)
+            return CheckResult(True, "", True, cut_v, off_v, approach_s, variant, hits)
+        if not candidate:
+            # label the leaf a candidate if the cutter can be placed at all, even colliding
+            for _, _, _, r, _ in variants[: self.max_candidate_probes]:
+                if self.model.ik(origin, r.as_quat(), "cutter", q, n_random_seeds=2).ok:
+                    candidate = True
+                    break
+        if variants and variants[0][0]:
+            least = min(v[2] for v in variants)
+            first_reason = first_reason or (
+                f"collision: the chamber would sweep at least {least} points of the cloud "
+                f"on every one of {len(variants)} approaches"
+            )
+        return CheckResult(False, first_reason, candidate, None, None, 0.0, None, -1)
+
+    def _joint_move_hits(self, trajectory, obstacles_m: np.ndarray, samples: int = 12) -> int:
+        ts = np.linspace(0.0, trajectory.duration_s, samples)
+        poses = [self.model.fk(trajectory.sample(float(t)), "cutter") for t in ts]
+        positions = np.array([p.position for p in poses])
+        rotations = np.array([p.rotation_matrix() for p in poses])
+        return points_in_box_at_poses(obstacles_m, positions, rotations, self.box, self.margin_m)
 
 
 @dataclass(frozen=True)
@@ -122,9 +193,12 @@ class CheckResult:
     offset_pose: Pose | None
     approach_s: float
     variant_rad: tuple[float, float, float] | None
+    cloud_points_in_path: int = 0
 
     def detail(self) -> dict[str, object]:
         d: dict[str, object] = {"candidate": self.candidate}
+        if self.cloud_points_in_path >= 0:
+            d["cloud_points_in_path"] = self.cloud_points_in_path
         if self.variant_rad is not None:
             d["yaw_rad"], d["tilt_rad"], d["flip_rad"] = self.variant_rad
             d["approach_s"] = self.approach_s
@@ -148,6 +222,70 @@ def approach_variants(
     return out
 
 
+class CloudCache:
+    """The latest depth frame as a voxel-downsampled cloud in the base frame, made on demand
+    (only a viability check needs it) and once per frame."""
+
+    def __init__(self, voxel_m: float = 0.005, stride: int = 2) -> None:
+        self.voxel_m = voxel_m
+        self.stride = stride
+        self._frame: DepthFrame | None = None
+        self._leaves: LeafCandidates | None = None
+        self.leaf_margin_m = 0.004
+        self._cached: tuple[int, np.ndarray] | None = None
+        self._lock = threading.Lock()
+
+    def set_frame(self, frame: DepthFrame) -> None:
+        with self._lock:
+            self._frame = frame
+
+    def set_leaves(self, candidates: LeafCandidates) -> None:
+        with self._lock:
+            self._leaves = candidates
+
+    def obstacles(self) -> np.ndarray | None:
+        """The cloud less every blade perception found: leaves are soft (the chamber pushes
+        them aside); what is left (branches, petioles, what perception could not explain)
+        is what the chamber must not touch."""
+        points = self.points()
+        with self._lock:
+            leaves = self._leaves
+        if points is None or leaves is None:
+            return points
+        for c in leaves.candidates:
+            points = exclude_leaf(
+                points,
+                c.pose_base.position_array(),
+                c.pose_base.quat_array(),
+                c.size_m,
+                None,
+                c.pose_base.position_array(),
+                margin_m=self.leaf_margin_m,
+            )
+        return points
+
+    def points(self) -> np.ndarray | None:
+        with self._lock:
+            frame = self._frame
+        if frame is None:
+            return None
+        if self._cached is not None and self._cached[0] == frame.header.seq:
+            return self._cached[1]
+        s = self.stride
+        depth = frame.depth.to_numpy()[::s, ::s].astype(np.float32) * frame.depth_scale_m
+        k = frame.intrinsics
+        v, u = np.nonzero(depth > 0)
+        z = depth[v, u]
+        x = (u * s - k.cx) * z / k.fx
+        y = (v * s - k.cy) * z / k.fy
+        cam = np.column_stack([x, y, z]).astype(np.float64)
+        pose = frame.camera_pose
+        base = Rotation.from_quat(pose.quat_array()).apply(cam) + pose.position_array()
+        points = voxel_downsample(base, self.voxel_m)
+        self._cached = (frame.header.seq, points)
+        return points
+
+
 def run(ctx: ServiceContext) -> None:
     from leafbot.services.world.layout import arm_model
 
@@ -166,29 +304,22 @@ def run(ctx: ServiceContext) -> None:
             header=pub.header("base"), command_id=cmd.command_id, accepted=ok, reason=reason, **kw
         )
 
+    cloud = CloudCache(voxel_m=0.005)
+
     def handle(cmd: ArmCommand) -> ArmReply:
+        if cmd.kind == "check":
+            with lock:
+                q = sim.step(clock.robot_s()).joints_rad
+            return check(cmd, q)
         with lock:
             now = clock.robot_s()
             q = sim.step(now).joints_rad
             if cmd.kind == "stop":
                 sim.stop(now)
                 return reply(cmd, True)
+            if sim.moving:
+                return reply(cmd, False, f"busy with {sim.command_id}")
             try:
-                if cmd.kind == "check":
-                    if cmd.pose is None:
-                        return reply(cmd, False, "check needs a cut pose")
-                    res = planner.check(q, cmd.pose, cmd.offset_pose)
-                    return reply(
-                        cmd,
-                        True,
-                        res.reason,
-                        viable=res.viable,
-                        detail=res.detail(),
-                        cut_pose=res.cut_pose,
-                        offset_pose=res.offset_pose,
-                    )
-                if sim.moving:
-                    return reply(cmd, False, f"busy with {sim.command_id}")
                 if cmd.kind == "home":
                     traj = planner.joint_move(q, model.home_q)
                 elif cmd.kind == "move_joints":
@@ -206,6 +337,33 @@ def run(ctx: ServiceContext) -> None:
                 return reply(cmd, False, str(exc))
             ok, why = sim.start(traj, cmd.command_id, now)
             return reply(cmd, ok, why, planned_duration_s=float(traj.duration_s))
+
+    def check(cmd: ArmCommand, q: np.ndarray) -> ArmReply:
+        if cmd.pose is None:
+            return reply(cmd, False, "check needs a cut pose")
+        try:
+            obstacles = cloud.obstacles()
+            if obstacles is not None and cmd.leaf_pose is not None and cmd.leaf_size_m:
+                obstacles = exclude_leaf(
+                    obstacles,
+                    cmd.leaf_pose.position_array(),
+                    cmd.leaf_pose.quat_array(),
+                    cmd.leaf_size_m,
+                    None if cmd.stem_m is None else np.asarray(cmd.stem_m),
+                    cmd.pose.position_array(),
+                )
+            res = planner.check(q, cmd.pose, cmd.offset_pose, obstacles)
+        except ArmError as exc:
+            return reply(cmd, False, str(exc))
+        return reply(
+            cmd,
+            True,
+            res.reason,
+            viable=res.viable,
+            detail=res.detail(),
+            cut_pose=res.cut_pose,
+            offset_pose=res.offset_pose,
+        )
 
     def publish() -> None:
         with lock:
@@ -226,6 +384,8 @@ def run(ctx: ServiceContext) -> None:
         )
 
     ctx.bus.serve(keys.ARM_CMD, ArmCommand, handle)
+    ctx.bus.subscribe(keys.CAMERA_DEPTH, DepthFrame, cloud.set_frame)
+    ctx.bus.subscribe(keys.PERCEPTION_CANDIDATES, LeafCandidates, cloud.set_leaves)
     ctx.bus.declare_alive()
     log.info("arm ready (sim %s, speed %s)", cfg.variant, cfg.speed)
     RateLoop(cfg.state_rate_hz, ctx.stop).run(publish)

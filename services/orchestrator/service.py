@@ -341,7 +341,15 @@ class Orchestrator:
         if not ok:
             t.reason = why
             return
-        reply = self.arm("check", pose=t.plan.cut_pose, offset_pose=t.plan.offset_pose)
+        c = t.candidate
+        reply = self.arm(
+            "check",
+            pose=t.plan.cut_pose,
+            offset_pose=t.plan.offset_pose,
+            leaf_pose=c.pose_base,
+            leaf_size_m=c.size_m,
+            stem_m=t.plan.stem_m,
+        )
         t.detail = dict(reply.detail)
         if reply.detail.get("candidate"):
             t.label = "candidate"
