@@ -28,8 +28,11 @@ def voxel_downsample(points_m: np.ndarray, voxel_m: float) -> np.ndarray:
     """One point (the first) per occupied voxel."""
     if len(points_m) == 0:
         return points_m.reshape(0, 3)
-    keys = np.floor(points_m / voxel_m).astype(np.int64)
-    _, idx = np.unique(keys, axis=0, return_index=True)
+    cells = np.floor(points_m / voxel_m).astype(np.int64)
+    cells -= cells.min(axis=0)
+    span = cells.max(axis=0) + 1
+    flat = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]  # one int per voxel
+    _, idx = np.unique(flat, return_index=True)
     return points_m[np.sort(idx)]
 
 

@@ -1,0 +1,61 @@
+"""The chamber's swept-box clearance against a point cloud."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from leafbot.services.arm.clearance import (
+    ChamberBox,
+    exclude_leaf,
+    points_in_box_at_poses,
+    points_in_swept_box,
+    voxel_downsample,
+)
+
+BOX = ChamberBox()
+
+
+def test_a_point_in_the_path_counts_and_one_beside_it_does_not() -> None:
+    # cut frame: chamber behind the opening (z < 0); travel 0.1 m further back
+    pts = np.array([[0.0, 0.0, -0.25], [0.0, 0.0, -0.40], [0.2, 0.0, -0.1], [0.0, 0.0, 0.05]])
+    # -0.25 is inside chamber + body + travel (0.185 + 0.04 + 0.1); -0.40 is behind it
+    assert points_in_swept_box(pts, travel_m=0.1, box=BOX, margin_m=0.005) == 1
+    assert points_in_swept_box(pts, travel_m=0.3, box=BOX, margin_m=0.005) == 2
+
+
+def test_margin_grows_the_box() -> None:
+    edge = np.array([[BOX.width_m / 2 + 0.003, 0.0, -0.05]])
+    assert points_in_swept_box(edge, 0.0, BOX, margin_m=0.0) == 0
+    assert points_in_swept_box(edge, 0.0, BOX, margin_m=0.005) == 1
+
+
+def test_target_leaf_and_petiole_are_left_out() -> None:
+    rng = np.random.default_rng(0)
+    blade = np.column_stack(
+        [rng.uniform(-0.045, 0.045, 200), rng.uniform(-0.02, 0.02, 200), np.zeros(200)]
+    )
+    petiole = np.column_stack([np.linspace(-0.06, -0.045, 10), np.zeros(10), np.zeros(10)])
+    branch = np.array([[0.0, 0.0, 0.08]])
+    cloud = np.vstack([blade, petiole, branch]) + [0.5, 0.0, 0.3]
+    kept = exclude_leaf(
+        cloud,
+        np.array([0.5, 0.0, 0.3]),
+        np.array([0, 0, 0, 1.0]),
+        (0.09, 0.04, 0.003),
+        stem_m=np.array([0.455, 0.0, 0.3]),
+        cut_position_m=np.array([0.44, 0.0, 0.3]),
+    )
+    np.testing.assert_allclose(kept, branch + [0.5, 0.0, 0.3])
+
+
+def test_joint_move_check_takes_the_worst_pose() -> None:
+    pts = np.array([[0.0, 0.0, -0.1]])
+    positions = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    rotations = np.array([np.eye(3), np.eye(3)])
+    assert points_in_box_at_poses(pts, positions, rotations, BOX, 0.0) == 1
+
+
+def test_voxel_downsample_keeps_one_point_per_voxel() -> None:
+    pts = np.array([[0.001, 0.001, 0.001], [0.002, 0.002, 0.002], [0.011, 0.0, 0.0]])
+    assert len(voxel_downsample(pts, 0.005)) == 2
+    assert voxel_downsample(np.zeros((0, 3)), 0.005).shape == (0, 3)
