@@ -1,0 +1,253 @@
+"""`leafbot bench perception`: both perception methods on seeded simulated canopies.
+
+Scenes come from the world simulator: a dense avocado canopy (`generate_canopy`, leaves
+overlapping in layers, petioles and branches), seen by the D435i model of the renderer
+(noise sigma(z) = z^2 * 0.08 / (fx * 0.05), holes and flying pixels at depth edges,
+petiole dropout, the invalid left band, 1 mm quantisation). Indoor scenes put the front of
+the canopy 0.2-0.3 m from the camera in front of a wall; outdoor scenes 0.5-1.6 m, with
+ground and far trees behind and the noise raised by `sunlight_factor` (1.5 by default,
+*unverified*: FACTS.md only says sunlight worsens it). The camera looks at a jittered
+point of the canopy from a slightly oblique direction.
+
+The reported seeds (`--seeds`, default 1000-1009) are kept apart from the seeds the
+default method's parameters were chosen on (0-99): `--tune` runs the latter.
+
+The paper method runs with its indoor defaults indoors and with parameters retuned for
+distance outdoors (`PAPER_OUTDOOR`), as the paper itself had to.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+RANGES_M: dict[str, tuple[float, float]] = {"indoor": (0.2, 0.3), "outdoor": (0.5, 1.6)}
+REPORT_SEEDS = range(1000, 1010)
+TUNE_SEEDS = range(0, 100)
+FRONT_OFFSET_M = 0.06  # half the canopy slab's depth: the camera's range is to its front
+# The paper retuned for distance: a farther background cut, coarser voxels, larger eps,
+# fewer MinPoints (*unverified* values, chosen for 0.5-1.6 m).
+PAPER_OUTDOOR = {
+    "max_distance_m": 2.0,
+    "voxel_m": 0.008,
+    "eps_m": 0.02,
+    "min_points": 6,
+    "min_cluster_points": 10,
+}
+
+
+@dataclass(frozen=True)
+class Scene:
+    """One rendered frame and its truth, all in the camera frame."""
+
+    seed: int
+    range_name: str
+    distance_m: float
+    depth_m: np.ndarray
+    intrinsics: tuple[float, float, float, float, int, int]
+    leaf_id: np.ndarray
+    leaves: tuple  # of scoring.TruthLeaf
+
+
+def make_scene(seed: int, range_name: str, *, sunlight_factor: float = 1.5) -> Scene:
+    """Render the scene `seed` of `range_name` ('indoor' or 'outdoor')."""
+    from leafbot.services.perception.scoring import TruthLeaf
+    from leafbot.services.world.canopy import generate_canopy
+    from leafbot.services.world.render import (
+        D435Model,
+        DepthRenderer,
+        intrinsics_d435,
+        look_at_quat,
+        visible_fraction,
+    )
+
+    lo, hi = RANGES_M[range_name]
+    rng = np.random.default_rng([seed, 0 if range_name == "indoor" else 1])
+    canopy = generate_canopy(seed)
+    distance = float(rng.uniform(lo, hi))
+    facing = canopy.facing
+    lateral = np.cross([0.0, 0.0, 1.0], facing)
+    up = np.array([0.0, 0.0, 1.0])
+    target = canopy.centre_m + rng.uniform(-0.12, 0.12) * lateral + rng.uniform(-0.1, 0.1) * up
+    view = facing + rng.uniform(-0.25, 0.25) * lateral + rng.uniform(-0.2, 0.2) * up
+    view /= np.linalg.norm(view)
+    cam = target + (distance + FRONT_OFFSET_M) * view
+    quat = look_at_quat(cam, target)
+    outdoor = range_name == "outdoor"
+    model = D435Model(sunlight_factor=sunlight_factor if outdoor else 1.0)
+    renderer = DepthRenderer(
+        canopy, background="outdoor" if outdoor else "indoor", model=model, seed=seed
+    )
+    k = intrinsics_d435()
+    frame = renderer.render(cam, quat, k, np.random.default_rng([seed, 7]))
+    vis = visible_fraction(frame.leaf_id, canopy, cam, quat, k)
+    from scipy.spatial.transform import Rotation
+
+    rot = Rotation.from_quat(quat).as_matrix()
+
+    def to_cam(p: np.ndarray) -> np.ndarray:
+        return (np.asarray(p) - cam) @ rot
+
+    leaves = []
+    for leaf in canopy.leaves:
+        if leaf.leaf_id not in vis:
+            continue
+        verts = to_cam(leaf.blade_vertices_m)
+        in_front = verts[:, 2] > 1e-3
+        u = k.fx * verts[:, 0] / np.where(in_front, verts[:, 2], 1.0) + k.cx
+        v = k.fy * verts[:, 1] / np.where(in_front, verts[:, 2], 1.0) + k.cy
+        inside = in_front & (u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)
+        leaves.append(
+            TruthLeaf(
+                leaf_id=leaf.leaf_id,
+                centre_m=to_cam(leaf.centre_m),
+                normal=leaf.normal @ rot,
+                axis=leaf.axis @ rot,
+                stem_m=to_cam(leaf.blade_start_m),
+                length_m=leaf.length_m,
+                width_m=leaf.width_m,
+                # Seen fraction of the blade, times the fraction inside the image.
+                visible=vis[leaf.leaf_id] * float(np.mean(inside)),
+            )
+        )
+    return Scene(seed, range_name, distance, frame.depth_m, tuple(k), frame.leaf_id,
+                 tuple(leaves))  # fmt: skip
+
+
+def _paper_params(range_name: str) -> dict:
+    return dict(PAPER_OUTDOOR) if range_name == "outdoor" else {}
+
+
+def run_bench(
+    seeds: Sequence[int],
+    ranges: Sequence[str],
+    methods: Sequence[str],
+    *,
+    default_params: dict | None = None,
+    sunlight_factor: float = 1.5,
+    repeats: int = 1,
+    progress: bool = False,
+) -> dict[tuple[str, str], dict[str, float]]:
+    """Score each method on each range; returns {(method, range): summary}."""
+    from leafbot.services.perception.scoring import Score, score_frame
+    from leafbot.services.perception.service import make_detector
+
+    out: dict[tuple[str, str], dict[str, float]] = {}
+    for range_name in ranges:
+        detectors = {
+            m: make_detector(m, _paper_params(range_name) if m == "paper" else default_params)
+            for m in methods
+        }
+        scores = {m: Score() for m in methods}
+        times: dict[str, list[float]] = {m: [] for m in methods}
+        for seed in seeds:
+            scene = make_scene(seed, range_name, sunlight_factor=sunlight_factor)
+            for m, det in detectors.items():
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    result = det.detect(scene.depth_m, scene.intrinsics)
+                    times[m].append((time.perf_counter() - t0) * 1e3)
+                frame = score_frame(result.detections, scene.leaves, leaf_id_image=scene.leaf_id)
+                scores[m].add(frame)
+                if progress:
+                    print(
+                        f"  {range_name} seed {seed} {m}: {frame.found_visible}/"
+                        f"{frame.visible_leaves} found, {frame.correct_detections}/"
+                        f"{frame.detections} right, {times[m][-1]:.0f} ms",
+                        flush=True,
+                    )
+        for m in methods:
+            summary = scores[m].summary()
+            summary["median_ms"] = float(np.median(times[m]))
+            summary["p90_ms"] = float(np.percentile(times[m], 90))
+            out[(m, range_name)] = summary
+    return out
+
+
+_COLUMNS = (
+    ("recall", "recall", "{:.3f}"),
+    ("precision", "prec", "{:.3f}"),
+    ("dx_mm", "|dx|mm", "{:.1f}"),
+    ("dy_mm", "|dy|mm", "{:.1f}"),
+    ("dz_mm", "|dz|mm", "{:.1f}"),
+    ("pos_mm", "pos mm", "{:.1f}"),
+    ("normal_deg", "normal°", "{:.1f}"),
+    ("midrib_deg", "midrib°", "{:.1f}"),
+    ("stem_median_mm", "stem p50mm", "{:.1f}"),
+    ("median_ms", "p50 ms", "{:.1f}"),
+    ("p90_ms", "p90 ms", "{:.1f}"),
+)
+
+
+def format_table(results: dict[tuple[str, str], dict[str, float]]) -> str:
+    header = f"{'method':<8} {'range':<8} {'leaves':>6} " + " ".join(
+        f"{h:>10}" for _, h, _ in _COLUMNS
+    )
+    lines = [header, "-" * len(header)]
+    for (method, range_name), s in results.items():
+        cells = []
+        for key, _, fmt in _COLUMNS:
+            value = s.get(key, float("nan"))
+            cells.append(f"{'-' if math.isnan(value) else fmt.format(value):>10}")
+        lines.append(f"{method:<8} {range_name:<8} {int(s['visible']):>6} " + " ".join(cells))
+    ranges = sorted({r for _, r in results}, key=list(RANGES_M).index)
+    for range_name in ranges:
+        paper = results.get(("paper", range_name))
+        default = results.get(("default", range_name))
+        if paper and default and default["median_ms"] > 0:
+            lines.append(
+                f"time ratio paper/default ({range_name}, median): "
+                f"{paper['median_ms'] / default['median_ms']:.1f}x"
+            )
+    return "\n".join(lines)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seeds", type=int, nargs="+", help="scene seeds (default 1000-1009)")
+    p.add_argument("--count", type=int, help="use this many seeds from the first one")
+    p.add_argument("--tune", action="store_true", help="the tuning seeds 0-99 instead")
+    p.add_argument("--ranges", nargs="+", choices=list(RANGES_M), default=list(RANGES_M))
+    p.add_argument(
+        "--methods", nargs="+", choices=("paper", "default"), default=["paper", "default"]
+    )
+    p.add_argument("--set", dest="params", action="append", default=[], metavar="KEY=VALUE",
+                   help="a parameter of the default method (repeatable)")  # fmt: skip
+    p.add_argument("--sunlight", type=float, default=1.5, help="outdoor noise factor")
+    p.add_argument("--repeats", type=int, default=1, help="timed runs per frame and method")
+    p.add_argument("--progress", action="store_true", help="print each frame's outcome")
+
+
+def run(args: argparse.Namespace) -> int:
+    from leafbot.services.perception.leafseg import parse_params
+
+    seeds = list(args.seeds) if args.seeds else list(TUNE_SEEDS if args.tune else REPORT_SEEDS)
+    if args.count:
+        seeds = list(range(seeds[0], seeds[0] + args.count)) if not args.seeds else seeds
+        seeds = seeds[: args.count]
+    results = run_bench(
+        seeds,
+        args.ranges,
+        args.methods,
+        default_params=parse_params(args.params),
+        sunlight_factor=args.sunlight,
+        repeats=args.repeats,
+        progress=args.progress,
+    )
+    print(f"seeds {seeds[0]}..{seeds[-1]} ({len(seeds)} scenes per range); wall-clock times")
+    print(format_table(results))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="leafbot bench perception", description=__doc__)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,178 @@
+"""Scoring leaf detections against known leaves (simulation truth), in the camera frame.
+
+A detection is matched to the leaf most of its pixels show (`leaf_id` image, when both
+are known), else to the nearest leaf centre within `max_distance_m`; each leaf takes at
+most one detection (the one with most overlap, or the nearest) and any further
+detection of it counts against precision. Recall counts only the leaves that are
+"visible": at least `min_visible` of the blade seen (default 0.5, as issue 3 asks).
+Precision counts a detection as right when it lies on any leaf, visible or not, since a
+correct detection of a mostly hidden leaf is not a false one.
+
+Errors, over the matched visible leaves: position (blade centroid) per axis and
+Euclidean; the angle between normals (the truth normal turned towards the camera);
+the angle between midribs (stem to tip, so a reversed midrib counts 180 deg); the
+distance between stem points.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .types import Detection
+
+
+@dataclass(frozen=True)
+class TruthLeaf:
+    """One known leaf in the camera frame. `visible` is the fraction of its blade seen."""
+
+    leaf_id: int
+    centre_m: np.ndarray
+    normal: np.ndarray
+    axis: np.ndarray
+    stem_m: np.ndarray
+    length_m: float
+    width_m: float
+    visible: float
+
+
+@dataclass
+class FrameScore:
+    """The outcome of one frame; `Score.add` sums them."""
+
+    visible_leaves: int = 0
+    found_visible: int = 0
+    detections: int = 0
+    correct_detections: int = 0
+    position_err_m: list[np.ndarray] = field(default_factory=list)  # (dx, dy, dz) each
+    normal_err_deg: list[float] = field(default_factory=list)
+    midrib_err_deg: list[float] = field(default_factory=list)
+    stem_err_m: list[float] = field(default_factory=list)
+    matches: dict[int, int] = field(default_factory=dict)  # detection index -> leaf id
+
+
+def _angle_deg(u: np.ndarray, v: np.ndarray) -> float:
+    nu, nv = np.linalg.norm(u), np.linalg.norm(v)
+    if nu < 1e-12 or nv < 1e-12:
+        return 180.0
+    return float(np.degrees(np.arccos(np.clip(np.dot(u, v) / (nu * nv), -1.0, 1.0))))
+
+
+def _match_by_pixels(
+    detections: Sequence[Detection], leaf_id_image: np.ndarray, known: set[int]
+) -> dict[int, int]:
+    flat = np.asarray(leaf_id_image).reshape(-1)
+    candidates: list[tuple[int, int, int]] = []  # (overlap, detection, leaf)
+    for i, d in enumerate(detections):
+        if d.pixel_indices is None or len(d.pixel_indices) == 0:
+            continue
+        labels = flat[d.pixel_indices]
+        labels = labels[labels >= 0]
+        if labels.size == 0:
+            continue
+        ids, counts = np.unique(labels, return_counts=True)
+        best = int(np.argmax(counts))
+        # The leaf must make up at least half of the detection's pixels.
+        if counts[best] * 2 >= len(d.pixel_indices) and int(ids[best]) in known:
+            candidates.append((int(counts[best]), i, int(ids[best])))
+    return _greedy(candidates, reverse=True)
+
+
+def _match_by_distance(
+    detections: Sequence[Detection], leaves: Sequence[TruthLeaf], max_distance_m: float
+) -> dict[int, int]:
+    candidates: list[tuple[float, int, int]] = []
+    for i, d in enumerate(detections):
+        for leaf in leaves:
+            dist = float(np.linalg.norm(d.position_m - leaf.centre_m))
+            if dist <= max(max_distance_m, 0.25 * leaf.length_m):
+                candidates.append((dist, i, leaf.leaf_id))
+    return _greedy(candidates, reverse=False)
+
+
+def _greedy(candidates: list, *, reverse: bool) -> dict[int, int]:
+    candidates.sort(key=lambda c: c[0], reverse=reverse)
+    taken_det: set[int] = set()
+    taken_leaf: set[int] = set()
+    out: dict[int, int] = {}
+    for _, i, leaf_id in candidates:
+        if i in taken_det or leaf_id in taken_leaf:
+            continue
+        out[i] = leaf_id
+        taken_det.add(i)
+        taken_leaf.add(leaf_id)
+    return out
+
+
+def score_frame(
+    detections: Sequence[Detection],
+    leaves: Sequence[TruthLeaf],
+    *,
+    leaf_id_image: np.ndarray | None = None,
+    min_visible: float = 0.5,
+    max_distance_m: float = 0.02,
+) -> FrameScore:
+    """Match and score one frame's detections (see the module docs)."""
+    by_id = {leaf.leaf_id: leaf for leaf in leaves}
+    if leaf_id_image is not None:
+        matches = _match_by_pixels(detections, leaf_id_image, set(by_id))
+    else:
+        matches = _match_by_distance(detections, leaves, max_distance_m)
+    out = FrameScore(detections=len(detections), correct_detections=len(matches))
+    out.matches = matches
+    out.visible_leaves = sum(1 for leaf in leaves if leaf.visible >= min_visible)
+    for i, leaf_id in matches.items():
+        leaf = by_id[leaf_id]
+        if leaf.visible < min_visible:
+            continue
+        d = detections[i]
+        out.found_visible += 1
+        out.position_err_m.append(np.abs(np.asarray(d.position_m) - leaf.centre_m))
+        normal = leaf.normal if np.dot(leaf.normal, -leaf.centre_m) >= 0 else -leaf.normal
+        out.normal_err_deg.append(_angle_deg(d.normal, normal))
+        out.midrib_err_deg.append(_angle_deg(d.midrib, leaf.axis))
+        if d.stem_m is not None:
+            out.stem_err_m.append(float(np.linalg.norm(np.asarray(d.stem_m) - leaf.stem_m)))
+    return out
+
+
+@dataclass
+class Score:
+    """Sums of `FrameScore`s and the figures the bench prints."""
+
+    frames: list[FrameScore] = field(default_factory=list)
+
+    def add(self, frame: FrameScore) -> None:
+        self.frames.append(frame)
+
+    def summary(self) -> dict[str, float]:
+        visible = sum(f.visible_leaves for f in self.frames)
+        found = sum(f.found_visible for f in self.frames)
+        dets = sum(f.detections for f in self.frames)
+        correct = sum(f.correct_detections for f in self.frames)
+        pos = [e for f in self.frames for e in f.position_err_m]
+        pos_arr = np.array(pos).reshape(-1, 3) * 1e3
+        normal = [e for f in self.frames for e in f.normal_err_deg]
+        midrib = [e for f in self.frames for e in f.midrib_err_deg]
+        stem = [e * 1e3 for f in self.frames for e in f.stem_err_m]
+
+        def mean(values: Sequence[float] | np.ndarray) -> float:
+            return float(np.mean(values)) if len(values) else float("nan")
+
+        return {
+            "visible": float(visible),
+            "recall": found / visible if visible else float("nan"),
+            "precision": correct / dets if dets else float("nan"),
+            "detections": float(dets),
+            "dx_mm": mean(pos_arr[:, 0]),
+            "dy_mm": mean(pos_arr[:, 1]),
+            "dz_mm": mean(pos_arr[:, 2]),
+            "pos_mm": mean(np.linalg.norm(pos_arr, axis=1)),
+            "normal_deg": mean(normal),
+            "midrib_deg": mean(midrib),
+            "midrib_median_deg": float(np.median(midrib)) if midrib else float("nan"),
+            "stem_median_mm": float(np.median(stem)) if stem else float("nan"),
+            "stem_found": len(stem) / found if found else float("nan"),
+        }

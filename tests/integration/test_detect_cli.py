@@ -1,0 +1,101 @@
+"""`leafbot detect` end to end, as a process: .npz, .ply, .mcap inputs, bad files."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+
+from leafbot.bench.perception import make_scene
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene(11, "indoor")
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory, scene):
+    folder = tmp_path_factory.mktemp("inputs")
+    depth_mm = np.round(scene.depth_m * 1000).astype(np.uint16)
+    np.savez(folder / "frame.npz", depth_mm=depth_mm, intrinsics=np.array(scene.intrinsics))
+    np.savez(folder / "zeros.npz", depth_mm=np.zeros_like(depth_mm),
+             intrinsics=np.array(scene.intrinsics))  # fmt: skip
+    np.savez(folder / "mismatch.npz", depth_mm=depth_mm[:, :640],
+             intrinsics=np.array(scene.intrinsics))  # fmt: skip
+    (folder / "corrupt.npz").write_bytes(b"not a zip at all")
+    (folder / "corrupt.mcap").write_bytes(b"\x89MCAP0\r\n garbage")
+    import open3d as o3d
+
+    from leafbot.services.perception.cloud import depth_to_points
+
+    points, _ = depth_to_points(scene.depth_m, scene.intrinsics)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[::2]))
+    o3d.io.write_point_cloud(str(folder / "cloud.ply"), cloud)
+    return folder
+
+
+def run(cmd: list[str], *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*cmd, "detect", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_npz_to_json_and_png(leafbot_cmd, inputs, tmp_path) -> None:
+    proc = run(leafbot_cmd, str(inputs / "frame.npz"), str(inputs / "cloud.ply"),
+               "--out", str(tmp_path), "--image")  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads((tmp_path / "frame.json").read_text())
+    assert len(data["candidates"]) >= 10
+    c = data["candidates"][0]
+    assert len(c["position"]) == 3 and len(c["orientation"]) == 4 and len(c["size"]) == 3
+    assert c["stem"] is None or len(c["stem"]) == 3
+    assert data["timing_ms"]["total"] > 0
+    assert (tmp_path / "frame.png").stat().st_size > 1000
+    cloud = json.loads((tmp_path / "cloud.json").read_text())
+    assert len(cloud["candidates"]) >= 5
+
+
+def test_stdout_and_paper_method(leafbot_cmd, inputs) -> None:
+    proc = run(leafbot_cmd, str(inputs / "frame.npz"), "--method", "paper")
+    assert proc.returncode == 0, proc.stderr
+    assert "candidates" in json.loads(proc.stdout)
+
+
+def test_bad_inputs_are_reported_not_crashed(leafbot_cmd, inputs, tmp_path) -> None:
+    proc = run(leafbot_cmd, str(inputs / "zeros.npz"))
+    assert proc.returncode == 0 and json.loads(proc.stdout)["candidates"] == []
+    for name in ("mismatch.npz", "corrupt.npz", "corrupt.mcap", "missing.npz"):
+        proc = run(leafbot_cmd, str(inputs / name), "--out", str(tmp_path))
+        assert proc.returncode == 1, (name, proc.stderr)
+        assert "Traceback" not in proc.stderr and name in proc.stderr
+    proc = run(leafbot_cmd, str(inputs / "frame.npz"), "--set", "nonsense=1")
+    assert proc.returncode == 2 and "nonsense" in proc.stderr
+
+
+def test_mcap_frames(leafbot_cmd, scene, tmp_path) -> None:
+    pytest.importorskip("mcap")
+    from mcap.writer import Writer
+
+    from leafbot.schemas import DepthFrame, Header, Intrinsics, NDArray, Pose, encode
+
+    depth_mm = np.round(scene.depth_m * 1000).astype(np.uint16)
+    path = tmp_path / "rec.mcap"
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        schema = writer.register_schema("DepthFrame", "jsonschema", b"{}")
+        channel = writer.register_channel("leafbot/r1/camera/depth", "msgpack", schema)
+        for seq in range(2):
+            frame = DepthFrame(
+                header=Header(stamp_ns=seq, seq=seq, frame_id="camera", source="test"),
+                depth=NDArray.from_numpy(depth_mm),
+                intrinsics=Intrinsics(425.0, 425.0, 423.0, 240.0, 848, 480),
+                camera_pose=Pose.from_arrays(np.zeros(3), np.array([0, 0, 0, 1.0])),
+            )
+            writer.add_message(channel, log_time=seq, data=encode(frame), publish_time=seq)
+        writer.finish()
+    out = tmp_path / "out"
+    proc = run(leafbot_cmd, str(path), "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in out.glob("*.json")) == ["rec_00000.json", "rec_00001.json"]

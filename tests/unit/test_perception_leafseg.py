@@ -1,0 +1,153 @@
+"""leafbot's default detector (leafseg) on simulated D435i frames and on bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from leafbot.bench.perception import make_scene
+from leafbot.services.perception.errors import (
+    CloudTooLargeError,
+    IntrinsicsMismatchError,
+    InvalidInputError,
+    ParamsError,
+)
+from leafbot.services.perception.leafseg import LeafSegDetector, LeafSegParams, parse_params
+from leafbot.services.perception.scoring import Score, score_frame
+from leafbot.services.perception.service import make_detector
+from leafbot.services.perception.types import LeafDetector
+
+K = (425.0, 425.0, 423.0, 240.0, 848, 480)
+
+
+@pytest.fixture(scope="module")
+def indoor():
+    return make_scene(7, "indoor")
+
+
+@pytest.fixture(scope="module")
+def indoor_result(indoor):
+    return LeafSegDetector().detect(indoor.depth_m, indoor.intrinsics)
+
+
+def test_the_service_builds_it_by_name() -> None:
+    detector = make_detector("default", {"min_score": 0.4})
+    assert isinstance(detector, LeafSegDetector) and isinstance(detector, LeafDetector)
+    assert detector.name == "default" and detector.params.min_score == 0.4
+
+
+def test_finds_most_visible_leaves_of_a_dense_indoor_canopy(indoor, indoor_result) -> None:
+    frame = score_frame(indoor_result.detections, indoor.leaves, leaf_id_image=indoor.leaf_id)
+    summary = Score([frame]).summary()
+    assert summary["recall"] >= 0.6, summary
+    assert summary["precision"] >= 0.75, summary
+    assert summary["normal_deg"] < 10.0, summary
+
+
+def test_detections_are_well_formed(indoor, indoor_result) -> None:
+    assert indoor_result.detections
+    scores = [d.score for d in indoor_result.detections]
+    assert scores == sorted(scores, reverse=True)
+    for d in indoor_result.detections:
+        r = d.rotation
+        np.testing.assert_allclose(r.T @ r, np.eye(3), atol=1e-6)
+        assert np.dot(d.normal, -d.position_m) > 0
+        assert 0.0 <= d.score <= 1.0 and d.points > 0
+        assert d.stem_m is not None and np.linalg.norm(d.stem_m - d.position_m) < 0.2
+        length, width, thickness = d.size_m
+        assert length >= width >= 0 and thickness >= 0
+        assert d.pixel_indices is not None and d.pixel_indices.max() < 848 * 480
+    stages = {"prepare", "smooth", "normals", "edges", "label", "fit", "total"}
+    assert set(indoor_result.timing_ms) == stages
+
+
+@pytest.mark.xfail(
+    reason="known shortfall: 0.5-1.6 m frames fragment (noise, grazing ground); see issue 3",
+    strict=False,
+)
+def test_same_defaults_work_far_away() -> None:
+    scene = make_scene(7, "outdoor")
+    result = LeafSegDetector().detect(scene.depth_m, scene.intrinsics)
+    frame = score_frame(result.detections, scene.leaves, leaf_id_image=scene.leaf_id)
+    summary = Score([frame]).summary()
+    assert summary["recall"] >= 0.4 and summary["precision"] >= 0.7, summary
+
+
+def test_unorganised_cloud_gives_leaves(indoor) -> None:
+    from leafbot.services.perception.cloud import depth_to_points
+
+    points, _ = depth_to_points(indoor.depth_m, indoor.intrinsics)
+    shuffled = np.random.default_rng(0).permutation(points)
+    result = LeafSegDetector().detect_points(shuffled)
+    assert len(result.detections) >= 10
+    for d in result.detections[:5]:
+        assert d.pixel_indices is not None and d.pixel_indices.max() < len(points)
+
+
+@pytest.mark.parametrize(
+    "depth",
+    [
+        np.zeros((480, 848), np.float32),
+        np.full((480, 848), np.nan, np.float32),
+        np.full((480, 848), np.inf, np.float32),
+        np.full((480, 848), 0.4, np.float32),  # one flat wall filling the view
+    ],
+    ids=["zeros", "nan", "inf", "flat"],
+)
+def test_degenerate_images_give_empty_or_valid_results(depth) -> None:
+    result = LeafSegDetector().detect(depth, K)
+    assert result.detections == [] or all(0 <= d.score <= 1 for d in result.detections)
+    assert "total" in result.timing_ms
+
+
+def test_single_flat_leaf_shaped_patch_is_found() -> None:
+    depth = np.zeros((480, 848), np.float32)
+    rr, cc = np.mgrid[0:480, 0:848]
+    inside = ((rr - 240) / 55.0) ** 2 + ((cc - 420) / 100.0) ** 2 <= 1.0  # 24 x 47 px at 0.25 m
+    depth[inside] = 0.25
+    result = LeafSegDetector().detect(depth, K)
+    assert len(result.detections) == 1
+    d = result.detections[0]
+    np.testing.assert_allclose(d.normal, [0, 0, -1], atol=0.02)
+    assert d.size_m[0] == pytest.approx(0.118, rel=0.25)
+
+
+def test_bad_inputs_raise_clear_errors() -> None:
+    detector = LeafSegDetector()
+    with pytest.raises(IntrinsicsMismatchError):
+        detector.detect(np.zeros((480, 640), np.float32), K)
+    with pytest.raises(InvalidInputError):
+        detector.detect(np.zeros((480, 848), np.uint16), K)
+    with pytest.raises(InvalidInputError):
+        detector.detect(np.zeros((480, 848), np.float32), (0.0, 1.0, 2.0))
+    with pytest.raises(InvalidInputError):
+        detector.detect_points(np.zeros((5, 2)))
+    assert detector.detect_points(np.zeros((0, 3))).detections == []
+    nan_cloud = np.full((100, 3), np.nan)
+    assert detector.detect_points(nan_cloud).detections == []
+    flat = np.c_[np.random.default_rng(0).uniform(-0.02, 0.02, (500, 2)), np.full(500, 0.3)]
+    assert isinstance(detector.detect_points(flat).detections, list)
+
+
+def test_too_many_points_fail_fast() -> None:
+    detector = LeafSegDetector(LeafSegParams(max_points=1000))
+    with pytest.raises(CloudTooLargeError):
+        detector.detect_points(np.zeros((1001, 3)))
+    with pytest.raises(CloudTooLargeError):
+        detector.detect(np.zeros((480, 848), np.float32), K)
+
+
+def test_params_are_checked() -> None:
+    with pytest.raises(ParamsError):
+        LeafSegParams.from_dict({"no_such_key": 1})
+    with pytest.raises(ParamsError):
+        LeafSegParams(min_length_m=0.2, max_length_m=0.1)
+    with pytest.raises(ParamsError):
+        LeafSegParams(depth_edge_sigmas=-1.0)
+    with pytest.raises(ParamsError):
+        LeafSegParams(noise_factor=float("nan"))
+    assert LeafSegParams.from_dict(LeafSegParams().to_dict()) == LeafSegParams()
+    assert LeafSegParams.from_dict({"decimation": 1.0}).decimation == 1
+    assert parse_params(["a=1", "b=x", "c=0.5"]) == {"a": 1, "b": "x", "c": 0.5}
+    with pytest.raises(ParamsError):
+        parse_params(["novalue"])
