@@ -91,6 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="the MCAP file to write (default runs/session.mcap)")
     p.add_argument("--keys", nargs="+", metavar="PATTERN", help="key expressions to record")
     p.add_argument("--exclude", nargs="+", metavar="PATTERN", default=None)
+    p.add_argument("--split-size", type=int, metavar="BYTES", help="new file past this size")
+    p.add_argument("--split-duration", type=float, metavar="S", help="new file past this time")
 
     p = sub.add_parser("router", help="run a Zenoh router (for running services by hand)")
     p.add_argument("--listen", default="tcp/127.0.0.1:7447", help="endpoint to listen on")
@@ -159,6 +161,10 @@ def _dispatch(args: argparse.Namespace) -> int:
             extra.append(f"recorder.keys={json.dumps(args.keys)}")
         if args.exclude:
             extra.append(f"recorder.exclude={json.dumps(args.exclude)}")
+        if args.split_size is not None:
+            extra.append(f"recorder.split_size_bytes={args.split_size}")
+        if args.split_duration is not None:
+            extra.append(f"recorder.split_duration_s={args.split_duration}")
         return run_service("recorder", args, extra)
     if cmd == "router":
         from leafbot.router import run_router

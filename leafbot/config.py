@@ -90,6 +90,7 @@ class CutterSection(_Section, frozen=True):
 class OrchestratorSection(_Section, frozen=True):
     auto_start: bool = False
     command_timeout_s: Positive = 30.0
+    check_timeout_s: Positive = 10.0
     perception_timeout_s: Positive = 20.0
     max_attempts: Annotated[int, msgspec.Meta(ge=1)] = 20
     min_leaf_length_m: NonNegative = 0.04
@@ -104,6 +105,8 @@ class RecorderSection(_Section, frozen=True):
     exclude: list[str] = []
     compression: Literal["zstd", "lz4", "none"] = "zstd"
     chunk_size_bytes: Annotated[int, msgspec.Meta(ge=1024)] = 4 * 1024 * 1024
+    split_size_bytes: Annotated[int, msgspec.Meta(ge=0)] = 0  # 0 = one file
+    split_duration_s: NonNegative = 0.0  # 0 = one file
 
 
 class Config(_Section, frozen=True):

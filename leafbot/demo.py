@@ -297,6 +297,14 @@ class Conductor:
             if time.monotonic() > deadline:
                 raise DemoError(f"trial {trial} did not end within {timeout_s:.0f} s")
 
+    def reset_orchestrator(self) -> None:
+        cmd = OrchestratorCommand(
+            header=self.bus.header("base"), command_id=uuid.uuid4().hex[:8], kind="reset"
+        )
+        reply = self.bus.request(keys.ORCHESTRATOR_CMD, cmd, OrchestratorReply, timeout_s=5.0)
+        if not reply.accepted:
+            raise DemoError(f"orchestrator would not reset: {reply.reason}")
+
     def estop(self) -> None:
         cmd = OrchestratorCommand(
             header=self.bus.header("base"),
@@ -366,6 +374,9 @@ def run_demo(args: argparse.Namespace) -> int:
             print(f"trial {i}/{args.trials}: scene {scene}", flush=True)
             conductor.reset_world(scene, cluster)
             summary = conductor.run_trial(i, cluster, timeout_s=600.0)
+            if summary.ended_because.startswith("fault"):
+                print(f"  trial {i} faulted ({summary.ended_because}); resetting", flush=True)
+                conductor.reset_orchestrator()
             scored = score_trial(summary, conductor.take_outcomes())
             scored["scene_seed"] = scene
             trials.append(scored)

@@ -12,7 +12,7 @@ from mcap.reader import SeekingReader
 from .errors import RecorderError, RecordingError
 from .reading import Recording
 
-__all__ = ["RecordingError", "info", "info_command", "attempts"]
+__all__ = ["RecordingError", "attempts", "info", "info_command"]
 
 
 def _channel_entry(ch, messages: int) -> dict:
@@ -131,8 +131,10 @@ def info_command(path: str, as_json: bool = False) -> int:
     lb = data["metadata"].get("leafbot", [])
     if lb:
         m = lb[0]
-        print(f"robot:     {m.get('robot', '')}  leafbot {m.get('leafbot_version', '')}"
-              f"  commit {m.get('git_commit', '')[:12]}")
+        print(
+            f"robot:     {m.get('robot', '')}  leafbot {m.get('leafbot_version', '')}"
+            f"  commit {m.get('git_commit', '')[:12]}"
+        )
     if data["attempts"]:
         print(f"attempts:  {data['attempts']} (replay one with --attempt N)")
     return 0

@@ -37,11 +37,14 @@ class Recorder:
         self._thread.start()
 
     def on_sample(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
+        self.on_payload(str(sample.key_expr), sample.payload.to_bytes())
+
+    def on_payload(self, key: str, payload: bytes) -> None:
+        """Queue one received message for the writer thread (stamped with receive time)."""
         if self._excluded is not None and self._excluded(key):
             return
         self.received += 1
-        self.queue.put((key, sample.payload.to_bytes(), time.time_ns()))
+        self.queue.put((key, payload, time.time_ns()))
 
     def _drain(self) -> None:
         last_flush = time.monotonic()
@@ -100,8 +103,8 @@ def run(ctx: ServiceContext) -> None:
         chunk_size_bytes=cfg.chunk_size_bytes,
         config=ctx.config.to_dict(),
         # (optional settings: absent from older configurations)
-        split_size_bytes=int(getattr(cfg, "split_size_bytes", 0)),
-        split_duration_s=float(getattr(cfg, "split_duration_s", 0.0)),
+        split_size_bytes=cfg.split_size_bytes,
+        split_duration_s=cfg.split_duration_s,
     )
     rec = Recorder(writer, list(cfg.exclude))
     for pattern in cfg.keys:

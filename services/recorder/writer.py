@@ -19,12 +19,12 @@ from pathlib import Path
 from typing import BinaryIO
 
 import msgspec
-from leafbot.schemas import Header, keys
-from leafbot.schemas.codec import message_type_by_name
-from leafbot.schemas.jsonschema_gen import schema_for
 from mcap.writer import CompressionType, Writer
 
 from leafbot import __version__
+from leafbot.schemas import Header, keys
+from leafbot.schemas.codec import message_type_by_name
+from leafbot.schemas.jsonschema_gen import schema_for
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
@@ -109,7 +109,9 @@ class SessionWriter:
 
     def _open_part(self, path: Path) -> None:
         self._file: BinaryIO = path.open("xb")
-        self._writer = Writer(self._file, chunk_size=self._chunk_size, compression=self._compression)
+        self._writer = Writer(
+            self._file, chunk_size=self._chunk_size, compression=self._compression
+        )
         self._writer.start(profile=PROFILE, library=f"leafbot {__version__}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
