@@ -61,7 +61,11 @@ class Planner:
         self.box = ChamberBox()
         self.margin_m = clearance_margin_m
         self.max_hits = max_cloud_hits  # a few stray (flying) pixels are not a branch
-        self.max_candidate_probes = 6
+        self.max_candidate_probes = 3
+        # IK is the cost of a check: at most this many clear approaches get one, each with
+        # this many random restarts (after the current joints and home)
+        self.max_ik_variants = 8
+        self.ik_restarts = 2
 
     def joint_move(self, q: np.ndarray, goal: np.ndarray):
         return plan_joint_move(
@@ -123,11 +127,13 @@ class Planner:
         variants.sort(key=lambda v: (v[0], v[1]))
         first_reason = ""
         candidate = False
+        tried = 0
         for colliding, _, hits, r, variant in variants:
-            if colliding:
+            if colliding or tried >= self.max_ik_variants:
                 break
+            tried += 1
             quat = r.as_quat()
-            ik_cut = self.model.ik(origin, quat, "cutter", q, n_random_seeds=4)
+            ik_cut = self.model.ik(origin, quat, "cutter", q, n_random_seeds=self.ik_restarts)
             if ik_cut.joints is None:
                 first_reason = first_reason or f"cut pose unreachable ({ik_cut.reason})"
                 continue
@@ -138,7 +144,7 @@ class Planner:
             z = r.as_matrix()[:, 2]
             off_v = Pose.from_arrays(origin - z * travel_m, quat)
             ik_off = self.model.ik(
-                off_v.position_array(), quat, "cutter", ik_cut.joints, n_random_seeds=4
+                off_v.position_array(), quat, "cutter", ik_cut.joints, n_random_seeds=0
             )
             if ik_off.joints is None:
                 first_reason = first_reason or f"offset pose unreachable ({ik_off.reason})"
@@ -165,7 +171,7 @@ class Planner:
         if not candidate:
             # label the leaf a candidate if the cutter can be placed at all, even colliding
             for _, _, _, r, _ in variants[: self.max_candidate_probes]:
-                if self.model.ik(origin, r.as_quat(), "cutter", q, n_random_seeds=2).ok:
+                if self.model.ik(origin, r.as_quat(), "cutter", q, n_random_seeds=0).ok:
                     candidate = True
                     break
         if variants and variants[0][0]:
@@ -231,6 +237,7 @@ class CloudCache:
         self.stride = stride
         self._frame: DepthFrame | None = None
         self._leaves: LeafCandidates | None = None
+        self._obstacles: tuple[tuple[int, int], np.ndarray] | None = None
         self.leaf_margin_m = 0.004
         self._cached: tuple[int, np.ndarray] | None = None
         self._lock = threading.Lock()
@@ -252,6 +259,9 @@ class CloudCache:
             leaves = self._leaves
         if points is None or leaves is None:
             return points
+        key = (self._cached[0] if self._cached else -1, leaves.header.seq)
+        if self._obstacles is not None and self._obstacles[0] == key:
+            return self._obstacles[1]
         for c in leaves.candidates:
             points = exclude_leaf(
                 points,
@@ -262,6 +272,7 @@ class CloudCache:
                 c.pose_base.position_array(),
                 margin_m=self.leaf_margin_m,
             )
+        self._obstacles = (key, points)
         return points
 
     def points(self) -> np.ndarray | None:
