@@ -235,8 +235,10 @@ class Orchestrator:
     def arm(self, kind: str, **fields) -> ArmReply:
         cid = _cid(kind)
         cmd = ArmCommand(header=self.state_pub.header("base"), command_id=cid, kind=kind, **fields)
+        # a motion command is answered at once; a check plans, which takes longer
+        timeout_s = self.cfg.check_timeout_s if kind == "check" else 2.0
         try:
-            reply = self.ctx.bus.request(keys.ARM_CMD, cmd, ArmReply, timeout_s=2.0)
+            reply = self.ctx.bus.request(keys.ARM_CMD, cmd, ArmReply, timeout_s=timeout_s)
         except RequestError as exc:
             raise StepFailed(f"arm {kind}: {exc}") from exc
         return reply
