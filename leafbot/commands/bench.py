@@ -12,6 +12,7 @@ import importlib
 BENCHES: dict[str, tuple[str, str]] = {
     "perception": ("leafbot.bench.perception", "both perception methods on simulated canopies"),
     "record": ("leafbot.bench.record", "recorder throughput, replay speed, loss"),
+    "bus": ("leafbot.bench.bus", "depth frames through a router: Bus vs raw zenoh"),
 }
 
 

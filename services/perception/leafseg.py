@@ -4,39 +4,60 @@ The depth image is a grid: neighbours in pixels are neighbours on a surface unle
 depth or the surface direction jumps between them. The pipeline works on that grid and
 lets the D435i noise model set every scale, so one set of defaults serves 0.2 m and 1.6 m:
 
-1. `prepare`: valid pixels inside [min_range_m, max_range_m].
+1. `prepare`: valid pixels inside [min_range_m, max_range_m]; a range gate drops depths
+   more than `max_depth_span_m` behind the nearest surface (the 1st percentile of the
+   valid depths: walls, ground and far trees behind the canopy); the image is cropped to
+   the remaining pixels' bounding box (the intrinsics follow). The foreground depth z_ref
+   is the `foreground_percentile` of what is left; the image is decimated by block means
+   (up to `decimation`, only while a decimated pixel stays under `max_pixel_m` at z_ref,
+   so far frames keep their full resolution).
 2. `smooth`: a masked box mean of the depth over a window whose size makes the normal
-   noise about `normal_noise_deg` at the frame's foreground depth z_ref (a plane fit
-   over n x n pixels has slope noise ~ 3.5 sigma(z) / (pixel size * n^2), with
-   sigma(z) = z^2 * subpixel / (fx * baseline) * noise_factor and the depth unit's
-   quantisation added).
+   noise about `normal_noise_deg` at z_ref (a plane fit over n x n pixels has slope noise
+   ~ 3.5 sigma(z) / (pixel size * n^2), with sigma(z) = z^2 * subpixel / (fx * baseline)
+   * noise_factor and the depth unit's quantisation added).
 3. `normals`: per-pixel normals from the smoothed depth's central differences.
 4. `edges`: a pixel is an edge where the depth's second difference across the window
    exceeds `depth_edge_sigmas` times its noise at that pixel's own depth (a crease or a
    step, never a tilt), where the normals across the window differ by more than
    `normal_edge_deg` (curvature: branches and petioles are cylinders of a few mm), where
    two neighbours' raw depths jump by more than `jump_sigmas` sigma(z) plus
-   `jump_pixels` pixel footprints, and where the window is mostly invalid.
-5. `opening`: smooth pixels are opened with a square whose side is `cut_width_m` at
-   z_ref, which cuts the remaining thin bridges (petioles, twigs, overlap slivers).
-6. `label`: connected components (4-connected) in pixel space.
-7. `split`: a component bigger or longer than the largest leaf, or much less planar than
-   a leaf, is split by a distance-transform watershed (one marker per core wider than
-   `split_core_m`).
-8. `fit`: each region is grown back over its edge band (pixels within `grow_sigmas`
-   sigma(z) of its plane), then fitted: the blade centroid, a plane by PCA (z = normal
-   towards the camera, x = the long in-plane axis), length and width from the second
-   moments of the outline (an obovate blade is 4.16 sigma long and 4.08 sigma wide),
-   thickness from the residuals. The stem end of the midrib is the narrow end: the
-   outline's width grows towards the tip and its mass is skewed towards it (obovate); a
-   thin structure (petiole) leaving the blade votes for its end. The stem point is the
-   midline at the stem end.
-9. `score`: shape priors (length, width, aspect ratio, planarity) and occlusion (a patch
-   of background seen through a gap is behind all its neighbours) give the confidence;
-   regions under `min_score` are dropped.
+   `jump_pixels` pixel footprints, and where the window is mostly invalid. The smooth
+   pixels are then opened with a square whose side is `cut_width_m` at z_ref, which cuts
+   the remaining thin bridges (petioles, twigs, overlap slivers).
+5. `label`: connected components (4-connected) of the smooth pixels, grown back over the
+   edge bands by a watershed on the raw depth jumps.
+6. `fit`, all regions at once (labelled sums with `np.bincount`, batched `eigh`; no
+   per-region Python loop except for the few regions that are split):
+   - speckle: regions under `min_pixels`, or under `min_area_fraction` of the smallest
+     leaf's length x width at their depth, are dropped before anything else;
+   - split: a region bigger or longer than the largest leaf is split by a
+     distance-transform watershed (one marker per core wider than `split_core_m`);
+   - plane: unweighted PCA, then the points within 3 sigma(z) + 2 mm of that plane are
+     refitted with weights z^2 (the area a pixel covers): the blade centroid, the normal
+     (z, towards the camera), the long in-plane axis (x); length and width from the
+     outline's second moments (an obovate blade is 4.16 sigma long and 4.08 sigma
+     wide), thickness from the residuals less the depth noise along the normal;
+   - score: soft shape priors (length, width, aspect ratio, thickness / width) times an
+     occlusion term (the fraction of the 2-pixel ring around the region that lies in
+     front of its plane: a patch of background seen through a gap is behind all its
+     neighbours); regions under `min_score` are dropped.
+7. Stem end: the sign of x is a vote of antisymmetric cues, weights fitted by logistic
+   regression on the tuning scenes (about 88 % right there):
+   - `towards_weight`: tips are held out of the canopy towards the viewer, so the tip
+     end is the nearer one (tanh of -x_z / 0.15);
+   - `logit_weight`: the obovate outline's mass lies towards the tip: the mean logit of
+     the position along x between the outline's 1st and 99th percentiles;
+   - `widen_weight`: the outline widens towards the tip;
+   - `behind_weight`: beyond the tip the depth image shows something behind the blade's
+     plane more often than beyond the stem end, where the petiole runs on at the blade's
+     depth (samples 2-20 mm beyond each end in the full-resolution depth);
+   - `skew_weight`, `thin_vote_weight` (off by default): the outline's third moment, and
+     thin unsmooth structures at the leaf's depth leaving one end.
+   The stem point is the outline's midline at the stem end (the 1st percentile along x).
 
-Detections are sorted by score, best first. `points` counts the depth pixels of the
-leaf; `pixel_indices` are their flat indices.
+Detections are sorted by score, best first. `points` counts the (decimated) depth
+pixels of the blade fit; `pixel_indices` are the flat indices of the full-resolution
+pixels under them.
 """
 
 from __future__ import annotations
@@ -60,6 +81,16 @@ from .types import Detection, DetectionResult, Intrinsics
 # along the midrib and width / sigma across it.
 LENGTH_PER_SIGMA = 4.16
 WIDTH_PER_SIGMA = 4.08
+_MAY_BE_ZERO = (
+    "min_score",
+    "depth_unit_m",
+    "skew_weight",
+    "widen_weight",
+    "thin_vote_weight",
+    "towards_weight",
+    "logit_weight",
+    "behind_weight",
+)
 _EMPTY_STAGES = ("prepare", "smooth", "normals", "edges", "label", "fit")
 
 
@@ -74,6 +105,11 @@ class LeafSegParams:
     depth_unit_m: float = 0.001
     min_range_m: float = 0.10
     max_range_m: float = 3.0
+    # Range gate: depths more than this behind the nearest surface (the 1st percentile
+    # of the valid depths) are background (walls, ground, far trees).
+    max_depth_span_m: float = 0.35
+    # Decimate only while a decimated pixel stays under this footprint at z_ref.
+    max_pixel_m: float = 0.0015
     # Foreground depth: this percentile of the valid depths sets the window sizes.
     foreground_percentile: float = 25.0
     normal_noise_deg: float = 4.0
@@ -96,9 +132,20 @@ class LeafSegParams:
     max_width_m: float = 0.10
     max_aspect: float = 5.0
     max_thickness_ratio: float = 0.25  # residual thickness / width
+    # Regions with fewer pixels than this, or smaller than this fraction of the smallest
+    # leaf's length x width at their depth, are speckle (dropped before fitting).
+    min_pixels: int = 24
+    min_area_fraction: float = 0.15
     split_core_m: float = 0.008
     grow_sigmas: float = 4.0
-    thin_vote_weight: float = 0.6
+    # Stem-end vote (see the module docs): weights of its cues.
+    # Fitted by logistic regression on the tuning scenes (seeds 0-9, both ranges).
+    towards_weight: float = 2.0
+    logit_weight: float = 1.9
+    widen_weight: float = 1.0
+    behind_weight: float = 1.25
+    skew_weight: float = 0.0
+    thin_vote_weight: float = 0.0
     min_score: float = 0.3
     # Refuse inputs with more valid points than this (CloudTooLargeError).
     max_points: int = 2_000_000
@@ -117,7 +164,7 @@ class LeafSegParams:
                 raise ParamsError(f"{f.name} must be an integer, got {value!r}")
             if not math.isfinite(value):
                 raise ParamsError(f"{f.name} must be finite, got {value!r}")
-            if value < 0 or (value == 0 and f.name not in ("min_score", "depth_unit_m")):
+            if value < 0 or (value == 0 and f.name not in _MAY_BE_ZERO):
                 raise ParamsError(f"{f.name} must be positive, got {value!r}")
         for low, high in (
             ("min_range_m", "max_range_m"),
@@ -225,17 +272,13 @@ class _Frame:
     n: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # unit normals, to camera
     smooth: np.ndarray | None = None
     normal_edge_deg: float = 0.0
+    v0: int = 0  # the crop's origin and width in the input image
+    u0: int = 0
+    image_width: int = 0
 
     def sigma(self, params: LeafSegParams, z_m: np.ndarray | float) -> np.ndarray | float:
         """Noise of one (decimated) pixel at depth `z_m`."""
         return params.sigma_m(z_m, self.full_k.fx_px) / self.d
-
-
-def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
-    """Binary dilation by a (2 radius + 1) square."""
-    if radius <= 0:
-        return mask
-    return ndimage.uniform_filter(mask.astype(np.float32), 2 * radius + 1, mode="constant") > 1e-3
 
 
 class LeafSegDetector:
@@ -338,8 +381,18 @@ class LeafSegDetector:
         dropped = {"invalid": int(depth.size - n_valid)}
         if n_valid < 64:
             return self._empty(clock, n_valid)
+        # Range gate: keep the canopy's front, drop what lies far behind it.
+        z_near = float(np.percentile(z[valid][::7], 1.0))
+        valid &= z <= z_near + p.max_depth_span_m
+        dropped["background"] = n_valid - int(np.count_nonzero(valid))
         z[~valid] = 0.0
-        f = _Frame(k, z, valid)
+        # Crop to the valid pixels' bounding box (the intrinsics follow).
+        rows = np.flatnonzero(valid.any(axis=1))
+        cols = np.flatnonzero(valid.any(axis=0))
+        v0, v1, u0, u1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+        kc = Intrinsics(k.fx_px, k.fy_px, k.cx_px - u0, k.cy_px - v0, u1 - u0, v1 - v0)
+        f = _Frame(kc, z[v0:v1, u0:u1], valid[v0:v1, u0:u1], v0=v0, u0=u0,
+                   image_width=k.width_px)  # fmt: skip
         self._prepare(f)
         clock.lap("prepare")
         if f.z is None or int(np.count_nonzero(f.valid)) < 16:
@@ -364,7 +417,9 @@ class LeafSegDetector:
         k = f.full_k
         sample = f.full_z[f.full_valid][::7]
         f.z_ref = float(np.percentile(sample, p.foreground_percentile))
-        d = p.decimation if k.width_px >= 400 else 1
+        d = p.decimation if f.image_width >= 400 else 1
+        while d > 1 and d * f.z_ref / k.fx_px > p.max_pixel_m:
+            d -= 1
         f.d = d
         if d == 1:
             f.k, f.z, f.valid = k, f.full_z, f.full_valid
@@ -497,50 +552,245 @@ class LeafSegDetector:
     def _fit(
         self, f: _Frame, labels: np.ndarray, n_regions: int
     ) -> tuple[list[Detection], dict[str, int]]:
+        """All regions at once: labelled sums (bincount) give each region's moments."""
         p = self.params
         k = f.k
         rejected = {"small": 0, "shape": 0, "score": 0}
         if n_regions == 0:
             return [], rejected
-        counts = np.bincount(labels.reshape(-1), minlength=n_regions + 1)
-        pix_area = (f.z_ref / k.fx_px) ** 2
-        min_pixels = max(6, int(0.15 * p.min_length_m * p.min_width_m / pix_area))
-        slices = ndimage.find_objects(labels)
-        detections: list[Detection] = []
-        h, w = labels.shape
-        grow = 1
-        for index, sl in enumerate(slices, start=1):
-            if sl is None or counts[index] < min_pixels:
-                rejected["small"] += 1
-                continue
-            vs = slice(max(0, sl[0].start - grow - 2), min(h, sl[0].stop + grow + 2))
-            us = slice(max(0, sl[1].start - grow - 2), min(w, sl[1].stop + grow + 2))
-            crop_labels = labels[vs, us]
-            mask = crop_labels == index
-            for part in self._split(f, mask, vs, us):
-                det = self._fit_region(f, part, crop_labels, index, vs, us)
-                if det is None:
-                    rejected["shape"] += 1
-                elif det.score < p.min_score:
-                    rejected["score"] += 1
-                else:
-                    detections.append(det)
+        w = labels.shape[1]
+        flat = labels.reshape(-1)
+        counts = np.bincount(flat, minlength=n_regions + 1)
+        zmean = np.bincount(flat, f.z.reshape(-1), n_regions + 1) / np.maximum(counts, 1)
+        pix = np.maximum(zmean, 1e-3) / k.fx_px
+        # Speckle: fewer pixels than a small fraction of the smallest leaf at its depth.
+        min_area = p.min_area_fraction * p.min_length_m * p.min_width_m
+        min_px = np.maximum(p.min_pixels, min_area / pix**2)
+        keep = counts >= min_px
+        keep[0] = False
+        rejected["small"] = int(n_regions - np.count_nonzero(keep))
+        ids = np.flatnonzero(keep)
+        if len(ids) == 0:
+            return [], rejected
+        remap = np.zeros(n_regions + 1, np.int32)
+        remap[ids] = np.arange(1, len(ids) + 1, dtype=np.int32)
+        lab = remap[labels]
+        n = len(ids)
+        # Split regions too big or too long for one leaf (few: a loop is fine).
+        area = counts[ids] * pix[ids] ** 2
+        slices = ndimage.find_objects(lab)
+        extent = np.array([max(s[0].stop - s[0].start, s[1].stop - s[1].start) for s in slices])
+        extent_m = extent * pix[ids]
+        big = (area > 0.75 * p.max_length_m * p.max_width_m) | (extent_m > p.max_length_m)
+        for i in np.flatnonzero(big):
+            vs, us = slices[i]
+            crop = lab[vs, us]
+            parts = self._split(f, crop == i + 1, vs, us)
+            for part in parts[1:]:
+                n += 1
+                crop[part] = n
+        # Per-pixel points of every region.
+        idx = np.flatnonzero(lab.reshape(-1) > 0)
+        lp = lab.reshape(-1)[idx].astype(np.int64)
+        zp = f.z.reshape(-1)[idx].astype(np.float64)
+        rr, cc = np.divmod(idx, w)
+        pts = np.empty((len(idx), 3))
+        pts[:, 0] = (cc - k.cx_px) * zp / k.fx_px
+        pts[:, 1] = (rr - k.cy_px) * zp / k.fy_px
+        pts[:, 2] = zp
+        m = n + 1
+        # Pass 1: plane by unweighted PCA; keep the points near it.
+        _, centre, cov = _moments(lp, pts, np.ones(len(lp)), m)
+        _, vecs = _eigh(cov)
+        normal = vecs[:, :, 0]
+        off = np.abs(np.einsum("ij,ij->i", pts - centre[lp], normal[lp]))
+        inl = off <= 3.0 * f.sigma(p, zp) + 0.002
+        lp, pts, zp, idx = lp[inl], pts[inl], zp[inl], idx[inl]
+        # Pass 2: each pixel covers an area ~ z^2 on the blade: weight by it.
+        wts = zp**2
+        wsum, centre, cov = _moments(lp, pts, wts, m)
+        npts = np.bincount(lp, minlength=m)
+        vals, vecs = _eigh(cov)
+        vals = np.maximum(vals, 0.0)
+        xax, yax, zax = vecs[:, :, 2], vecs[:, :, 1], vecs[:, :, 0]
+        away = np.einsum("ij,ij->i", zax, -centre) < 0
+        zax[away] = -zax[away]
+        length = LENGTH_PER_SIGMA * np.sqrt(vals[:, 2])
+        width = WIDTH_PER_SIGMA * np.sqrt(vals[:, 1])
+        # Thickness from the residuals, less the depth noise (along the normal).
+        noise_var = np.bincount(lp, wts * np.square(f.sigma(p, zp)), m) / np.maximum(wsum, 1e-300)
+        cos_n = np.abs(zax[:, 2])
+        thickness = 4.0 * np.sqrt(np.maximum(vals[:, 0] - noise_var * cos_n**2, 0.0))
+        ok = (
+            (npts >= p.min_pixels // 2)
+            & (length >= p.min_length_m * 0.6)
+            & (length <= p.max_length_m * 1.3)
+            & (width >= p.min_width_m * 0.6)
+            & (width <= p.max_width_m * 1.3)
+        )
+        ok[0] = False
+        score = (
+            _ramps(length, p.min_length_m * 0.6, p.min_length_m)
+            * _ramps(-length, -p.max_length_m * 1.3, -p.max_length_m)
+            * _ramps(width, p.min_width_m * 0.6, p.min_width_m)
+            * _ramps(-width, -p.max_width_m * 1.3, -p.max_width_m)
+            * _ramps(-length / np.maximum(width, 1e-9), -p.max_aspect * 1.4, -p.max_aspect)
+            * _ramps(
+                -thickness / np.maximum(width, 1e-9),
+                -p.max_thickness_ratio * 1.6,
+                -p.max_thickness_ratio,
+            )
+        )
+        # The ring: valid pixels of other regions or of none within 2 px of a region.
+        ring_l, ring_q = _ring(lab, f.valid, 2)
+        zq = f.z.reshape(-1)[ring_q].astype(np.float64)
+        rq, cq = np.divmod(ring_q, w)
+        rays = np.stack([(cq - k.cx_px) / k.fx_px, (rq - k.cy_px) / k.fy_px, np.ones(len(rq))], 1)
+        qpts = rays * zq[:, None]
+        # Occlusion: the fraction of the outline where something is in front of the plane.
+        denom = np.einsum("ij,ij->i", rays, zax[ring_l])
+        safe = np.where(np.abs(denom) > 1e-6, denom, 1.0)
+        plane_z = np.where(
+            np.abs(denom) > 1e-6, np.einsum("ij,ij->i", centre[ring_l], zax[ring_l]) / safe, zq
+        )
+        margin = 3.0 * f.sigma(p, zq) + 0.003
+        ring_n = np.bincount(ring_l, minlength=m)
+        occ = np.bincount(ring_l, zq < plane_z - margin, m) / np.maximum(ring_n, 1)
+        score *= np.where(ring_n > 0, _ramps(-occ, -0.95, -0.8), 1.0)
+        rejected["shape"] = int(np.count_nonzero(~ok[1:]))
+        good = ok & (score >= p.min_score)
+        rejected["score"] = int(np.count_nonzero(ok & ~good))
+        # Stem end (see the module docs): a vote of antisymmetric cues along +x.
+        local = pts - centre[lp]
+        sx = np.einsum("ij,ij->i", local, xax[lp])
+        sy = np.einsum("ij,ij->i", local, yax[lp])
+        wn = wts / wsum[lp]
+        var_x, var_y = np.maximum(vals[:, 2], 1e-12), np.maximum(vals[:, 1], 1e-12)
+        sd_x = np.sqrt(var_x)
+        skew = np.bincount(lp, wn * sx**3, m) / sd_x**3
+        widen = np.bincount(lp, wn * sx * (sy**2 - var_y[lp]), m) / (sd_x * var_y)
+        # Thin structures (not smooth) at the leaf's depth beyond either end.
+        thin = ~f.smooth.reshape(-1)[ring_q]
+        s_q = np.einsum("ij,ij->i", qpts - centre[ring_l], xax[ring_l])
+        near_depth = np.abs(zq - centre[ring_l, 2]) < 0.15 * length[ring_l] + 0.01
+        sel = thin & near_depth
+        tip = np.bincount(ring_l, sel & (s_q > 0.35 * length[ring_l]), m)
+        base = np.bincount(ring_l, sel & (s_q < -0.35 * length[ring_l]), m)
+        thin_vote = np.where(tip + base >= 3, (tip - base) / np.maximum(tip + base, 1), 0.0)
+        # The ends of the outline along x (1st and 99th percentiles of sx) and what lies
+        # beyond them in the full-resolution depth: the petiole continues the blade's
+        # surface beyond the stem end; beyond the tip lies something else.
+        order = np.lexsort((sx, lp))
+        sx_sorted = sx[order]
+        starts = np.r_[0, np.cumsum(npts)[:-1]]
+        has = npts > 0
+        span = np.maximum(npts - 1, 0)
+        lo = np.zeros(m)
+        hi = np.zeros(m)
+        lo[has] = sx_sorted[(starts + np.floor(0.01 * span).astype(np.int64))[has]]
+        hi[has] = sx_sorted[(starts + np.ceil(0.99 * span).astype(np.int64))[has]]
+        u = np.clip((sx - lo[lp]) / np.maximum(hi - lo, 1e-9)[lp], 0.02, 0.98)
+        logit = np.bincount(lp, wn * np.log(u / (1.0 - u)), m)
+        behind_p = self._beyond(f, centre, xax, zax, hi, good, +1.0)
+        behind_m = self._beyond(f, centre, xax, zax, lo, good, -1.0)
+        towards = -xax[:, 2]
+        # Leaves on a canopy's face hold their tips out towards the viewer.
+        vote = (
+            p.towards_weight * np.tanh(towards / 0.15)
+            + p.logit_weight * logit
+            + p.widen_weight * widen
+            + p.behind_weight * (behind_p - behind_m)
+            + p.skew_weight * -skew
+            + p.thin_vote_weight * thin_vote
+        )
+        flip = vote < 0
+        xax[flip] = -xax[flip]
+        sx = np.where(flip[lp], -sx, sx)
+        yax = np.cross(zax, xax)
+        # Stem point: the midline at the stem end (the 1st percentile of sx).
+        lo = np.where(flip, -hi, lo)
+        near = sx <= lo[lp] + 0.1 * length[lp]
+        sy = np.where(flip[lp], -sy, sy)
+        n_near = np.bincount(lp, near, m)
+        stem_y = np.bincount(lp, near * sy, m) / np.maximum(n_near, 1)
+        stem = centre + lo[:, None] * xax + stem_y[:, None] * yax
+        frames = np.stack([xax, yax, zax], axis=2)
+        quats = Rotation.from_matrix(frames[good]).as_quat()
+        pixels = self._full_pixels(f, lp, idx, good, m) if p.trace_pixels else None
+        detections = []
+        for j, i in enumerate(np.flatnonzero(good)):
+            detections.append(
+                Detection(
+                    position_m=centre[i],
+                    quat_xyzw=quats[j],
+                    size_m=(float(length[i]), float(width[i]), float(thickness[i])),
+                    stem_m=stem[i],
+                    points=int(npts[i]),
+                    score=float(score[i]),
+                    pixel_indices=None if pixels is None else pixels[i],
+                )
+            )
         return detections, rejected
+
+    def _beyond(
+        self,
+        f: _Frame,
+        centre: np.ndarray,
+        xax: np.ndarray,
+        zax: np.ndarray,
+        end: np.ndarray,
+        good: np.ndarray,
+        sign: float,
+    ) -> np.ndarray:
+        """Per region, beyond its end at `end` along `sign` * x (samples 2-20 mm out on
+        the midline and 1.5 mm either side of it, in the full-resolution depth): the
+        fraction of the valid samples that lie behind the blade's plane (by more than
+        4 sigma + 3 mm). A free tip sticks out over what is behind it; the stem end
+        runs on into the petiole at the blade's own depth."""
+        p = self.params
+        m = len(centre)
+        behind = np.zeros(m)
+        ids = np.flatnonzero(good)
+        if len(ids) == 0:
+            return behind
+        yax = np.cross(zax[ids], xax[ids])
+        along = np.linspace(0.002, 0.020, 7)
+        side = np.array([-0.0015, 0.0, 0.0015])
+        a, b = np.meshgrid(along, side, indexing="ij")
+        a, b = a.reshape(-1), b.reshape(-1)
+        x = xax[ids] * sign
+        pts = (
+            centre[ids, None, :]
+            + (end[ids, None] * sign + a[None, :])[:, :, None] * x[:, None, :]
+            + b[None, :, None] * yax[:, None, :]
+        )
+        kf = f.full_k
+        zs = np.maximum(pts[:, :, 2], 1e-3)
+        uu = np.round(pts[:, :, 0] / zs * kf.fx_px + kf.cx_px).astype(np.int64)
+        vv = np.round(pts[:, :, 1] / zs * kf.fy_px + kf.cy_px).astype(np.int64)
+        hh, ww = f.full_z.shape
+        inside = (uu >= 0) & (uu < ww) & (vv >= 0) & (vv < hh)
+        zpix = f.full_z[np.clip(vv, 0, hh - 1), np.clip(uu, 0, ww - 1)]
+        ok = inside & (zpix > 0)
+        # The plane's depth along each sample's ray.
+        rays = np.stack(
+            [(uu - kf.cx_px) / kf.fx_px, (vv - kf.cy_px) / kf.fy_px, np.ones(uu.shape)], -1
+        )
+        n = zax[ids]
+        denom = np.einsum("ijk,ik->ij", rays, n)
+        plane = np.einsum("ik,ik->i", centre[ids], n)[:, None] / np.where(
+            np.abs(denom) > 1e-6, denom, 1e-6
+        )
+        tol = 4.0 * p.sigma_m(zpix, kf.fx_px) + 0.003
+        n_ok = np.maximum(ok.sum(axis=1), 1)
+        behind[ids] = (ok & (zpix > plane + tol)).sum(axis=1) / n_ok
+        return behind
 
     def _split(self, f: _Frame, mask: np.ndarray, vs: slice, us: slice) -> list[np.ndarray]:
         """Split a region too big or too long for one leaf (a watershed on its distance
         transform, one marker per wide core)."""
         p = self.params
-        count = int(np.count_nonzero(mask))
-        z_med = float(np.median(f.z[vs, us][mask]))
-        pixel_m = z_med / f.k.fx_px
-        area_m2 = count * pixel_m**2
-        rows = np.flatnonzero(mask.any(axis=1))
-        cols = np.flatnonzero(mask.any(axis=0))
-        extent_m = max(rows[-1] - rows[0], cols[-1] - cols[0]) * pixel_m
-        max_area = 0.75 * p.max_length_m * p.max_width_m
-        if area_m2 <= max_area and extent_m <= p.max_length_m:
-            return [mask]
+        pixel_m = float(np.median(f.z[vs, us][mask])) / f.k.fx_px
         dist = ndimage.distance_transform_cdt(mask, metric="chessboard").astype(np.float32)
         dist *= pixel_m
         top = float(dist.max())
@@ -556,181 +806,74 @@ class LeafSegDetector:
         ws = ndimage.watershed_ift(ridge, markers)
         return [(ws == i) & mask for i in range(1, n_cores + 1)]
 
-    def _fit_region(
-        self,
-        f: _Frame,
-        mask: np.ndarray,
-        crop_labels: np.ndarray,
-        index: int,
-        vs: slice,
-        us: slice,
-    ) -> Detection | None:
-        p = self.params
-        if np.count_nonzero(mask) < 6:
-            return None
-        zc = f.z[vs, us]
-        pts = _points(f.k, zc, mask, vs.start, us.start)
-        centre, axes, _ = _pca(pts)
-        normal = axes[:, 2]
-        grown = mask
-        pts = _points(f.k, zc, grown, vs.start, us.start)
-        off = np.abs((pts - centre) @ normal)
-        inl = off <= 3.0 * f.sigma(p, pts[:, 2]) + 0.002
-        if np.count_nonzero(inl) < 6:
-            return None
-        pts = pts[inl]
-        rr, cc = np.nonzero(grown)
-        grown = np.zeros_like(grown)
-        grown[rr[inl], cc[inl]] = True
-        # Each pixel covers an area ~ z^2 on the blade: weight by it.
-        weights = pts[:, 2] ** 2
-        weights /= weights.sum()
-        centre = weights @ pts
-        local = pts - centre
-        cov = (local * weights[:, None]).T @ local
-        vals, vecs = np.linalg.eigh(cov)
-        x, y, zax = vecs[:, 2], vecs[:, 1], vecs[:, 0]
-        if np.dot(zax, -centre) < 0:
-            zax = -zax
-        sx = local @ x
-        sy = local @ y
-        var_x, var_y = float(vals[2]), float(vals[1])
-        length = LENGTH_PER_SIGMA * math.sqrt(max(var_x, 0.0))
-        width = WIDTH_PER_SIGMA * math.sqrt(max(var_y, 0.0))
-        thickness = 4.0 * math.sqrt(max(float(vals[0]), 0.0))
-        ring = _dilate(mask, 2) & ~mask & f.valid[vs, us]
-        score = self._score(length, width, thickness, f, ring, vs, us, centre, zax)
-        if score is None:
-            return None
-        # Stem end: the narrow end. Obovate outlines have mass skewed towards the tip and
-        # widen towards it; a thin structure leaving one end votes for it.
-        sd_x = math.sqrt(max(var_x, 1e-12))
-        skew = float(weights @ sx**3) / sd_x**3
-        widen = float(weights @ (sx * (sy**2 - var_y))) / (sd_x * max(var_y, 1e-12))
-        thin_vote = self._thin_vote(f, ring, vs, us, centre, x, length)
-        if -skew + 0.8 * widen + p.thin_vote_weight * thin_vote < 0:
-            x = -x
-            sx = -sx
-        y = np.cross(zax, x)
-        x = np.cross(y, zax)
-        frame = np.column_stack([x, y, zax])
-        lo = float(np.percentile(sx, 1.0))
-        near = sx <= lo + 0.1 * length
-        stem_y = float(np.median(sy[near])) if np.any(near) else 0.0
-        stem = centre + lo * x + stem_y * y
-        pixel_indices = self._full_pixels(f, grown, vs, us) if p.trace_pixels else None
-        return Detection(
-            position_m=centre,
-            quat_xyzw=Rotation.from_matrix(frame).as_quat(),
-            size_m=(length, width, thickness),
-            stem_m=stem,
-            points=len(pts),
-            score=score,
-            pixel_indices=pixel_indices,
-        )
-
-    def _full_pixels(self, f: _Frame, mask: np.ndarray, vs: slice, us: slice) -> np.ndarray:
-        """Flat full-resolution indices of the valid pixels under a decimated mask."""
+    def _full_pixels(
+        self, f: _Frame, lp: np.ndarray, idx: np.ndarray, good: np.ndarray, m: int
+    ) -> dict[int, np.ndarray]:
+        """Flat indices into the input image of the valid full-resolution pixels under
+        each good region's (decimated, cropped) pixels."""
         d = f.d
+        sel = good[lp]
+        lp, idx = lp[sel], idx[sel]
+        rr, cc = np.divmod(idx, f.k.width_px)
         if d > 1:
-            mask = np.repeat(np.repeat(mask, d, axis=0), d, axis=1)
-        v0, u0 = vs.start * d, us.start * d
-        mask = mask & f.full_valid[v0 : v0 + mask.shape[0], u0 : u0 + mask.shape[1]]
-        rr, cc = np.nonzero(mask)
-        return (rr + v0) * f.full_k.width_px + (cc + u0)
-
-    def _thin_vote(
-        self,
-        f: _Frame,
-        ring: np.ndarray,
-        vs: slice,
-        us: slice,
-        centre: np.ndarray,
-        x: np.ndarray,
-        length: float,
-    ) -> float:
-        """+1 if thin valid structures at the leaf's depth leave the +x end, -1 if they
-        leave the other end, 0 when neither or both."""
-        thin = ring & ~f.smooth[vs, us]
-        if not thin.any():
-            return 0.0
-        pts = _points(f.k, f.z[vs, us], thin, vs.start, us.start)
-        near_depth = np.abs(pts[:, 2] - centre[2]) < 0.15 * length + 0.01
-        s = (pts[near_depth] - centre) @ x
-        tip = np.count_nonzero(s > 0.35 * length)
-        base = np.count_nonzero(s < -0.35 * length)
-        if tip + base < 3:
-            return 0.0
-        return float((tip - base) / (tip + base))
-
-    def _score(
-        self,
-        length: float,
-        width: float,
-        thickness: float,
-        f: _Frame,
-        ring: np.ndarray,
-        vs: slice,
-        us: slice,
-        centre: np.ndarray,
-        normal: np.ndarray,
-    ) -> float | None:
-        p = self.params
-        if not (p.min_length_m * 0.6 <= length <= p.max_length_m * 1.3):
-            return None
-        if not (p.min_width_m * 0.6 <= width <= p.max_width_m * 1.3):
-            return None
-        s_len = _ramp(length, p.min_length_m * 0.6, p.min_length_m) * _ramp(
-            -length, -p.max_length_m * 1.3, -p.max_length_m
-        )
-        s_wid = _ramp(width, p.min_width_m * 0.6, p.min_width_m) * _ramp(
-            -width, -p.max_width_m * 1.3, -p.max_width_m
-        )
-        aspect = length / max(width, 1e-9)
-        s_asp = _ramp(-aspect, -p.max_aspect * 1.4, -p.max_aspect)
-        ratio = thickness / max(width, 1e-9)
-        s_flat = _ramp(-ratio, -p.max_thickness_ratio * 1.6, -p.max_thickness_ratio)
-        # Occlusion: the fraction of the region's outline where something is in front.
-        s_occ = 1.0
-        if ring.any():
-            k = f.k
-            zr = f.z[vs, us][ring]
-            rr, cc = np.nonzero(ring)
-            rays = np.stack(
-                [(cc + us.start - k.cx_px) / k.fx_px, (rr + vs.start - k.cy_px) / k.fy_px,
-                 np.ones(len(rr))], axis=1)  # fmt: skip
-            denom = rays @ normal
-            safe = np.where(np.abs(denom) > 1e-6, denom, 1.0)
-            plane_z = np.where(np.abs(denom) > 1e-6, (centre @ normal) / safe, zr)
-            margin = 3.0 * f.sigma(p, zr) + 0.003
-            occluded = np.count_nonzero(zr < plane_z - margin) / len(zr)
-            s_occ = _ramp(-occluded, -0.95, -0.8)
-        return float(s_len * s_wid * s_asp * s_flat * s_occ)
+            oi, oj = np.divmod(np.arange(d * d), d)
+            rr = (rr[:, None] * d + oi[None, :]).reshape(-1)
+            cc = (cc[:, None] * d + oj[None, :]).reshape(-1)
+            lp = np.repeat(lp, d * d)
+            inside = (rr < f.full_valid.shape[0]) & (cc < f.full_valid.shape[1])
+            rr, cc, lp = rr[inside], cc[inside], lp[inside]
+            ok = f.full_valid[rr, cc]
+            rr, cc, lp = rr[ok], cc[ok], lp[ok]
+        flat = (rr + f.v0) * f.image_width + (cc + f.u0)
+        order = np.argsort(lp, kind="stable")
+        lp, flat = lp[order], flat[order]
+        bounds = np.searchsorted(lp, np.arange(m + 1))
+        return {int(i): flat[bounds[i] : bounds[i + 1]] for i in np.flatnonzero(good)}
 
 
-def _points(k: Intrinsics, z_crop: np.ndarray, mask: np.ndarray, v0: int, u0: int) -> np.ndarray:
-    rr, cc = np.nonzero(mask)
-    z = z_crop[rr, cc].astype(np.float64)
-    pts = np.empty((len(z), 3))
-    pts[:, 0] = (cc + u0 - k.cx_px) * z / k.fx_px
-    pts[:, 1] = (rr + v0 - k.cy_px) * z / k.fy_px
-    pts[:, 2] = z
-    return pts
+def _moments(
+    labels: np.ndarray, pts: np.ndarray, wts: np.ndarray, m: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per label: weight sum, weighted centroid (m, 3), weighted covariance (m, 3, 3)."""
+    wsum = np.bincount(labels, wts, m)
+    inv = 1.0 / np.maximum(wsum, 1e-300)
+    centre = np.stack([np.bincount(labels, wts * pts[:, j], m) for j in range(3)], 1)
+    centre *= inv[:, None]
+    q = pts - centre[labels]
+    cov = np.empty((m, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            cov[:, a, b] = cov[:, b, a] = np.bincount(labels, wts * q[:, a] * q[:, b], m) * inv
+    return wsum, centre, cov
 
 
-def _ramp(x: float, zero_at: float, one_at: float) -> float:
-    if one_at == zero_at:
-        return 1.0 if x >= one_at else 0.0
-    return float(np.clip((x - zero_at) / (one_at - zero_at), 0.0, 1.0))
+def _eigh(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Batched eigen-decomposition (ascending values), safe on empty labels."""
+    cov = np.where(np.isfinite(cov), cov, 0.0)
+    return np.linalg.eigh(cov + np.eye(3) * 1e-18)
 
 
-def _pca(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Centroid, axes (columns, largest variance first, right-handed), std devs."""
-    centre = points.mean(axis=0)
-    local = points - centre
-    cov = local.T @ local / max(1, len(points))
-    vals, vecs = np.linalg.eigh(cov)
-    vecs = vecs[:, ::-1].copy()
-    if np.linalg.det(vecs) < 0:
-        vecs[:, 2] = -vecs[:, 2]
-    return centre, vecs, np.sqrt(np.maximum(vals[::-1], 0.0))
+def _ring(lab: np.ndarray, valid: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """(label, flat pixel) pairs: valid pixels not of the label within `radius` pixels
+    (Chebyshev) of one of its pixels, each pair once."""
+    h, w = lab.shape
+    keys = []
+    for dv in range(-radius, radius + 1):
+        for du in range(-radius, radius + 1):
+            if max(abs(dv), abs(du)) != radius:
+                continue  # the outer square of offsets covers the band in between
+            a = lab[max(0, -dv) : h - max(0, dv), max(0, -du) : w - max(0, du)]
+            b = lab[max(0, dv) : h - max(0, -dv), max(0, du) : w - max(0, -du)]
+            vb = valid[max(0, dv) : h - max(0, -dv), max(0, du) : w - max(0, -du)]
+            hit = (a > 0) & (a != b) & vb
+            r, c = np.nonzero(hit)
+            q = (r + max(0, dv)) * w + (c + max(0, du))
+            keys.append(a[r, c].astype(np.int64) * (h * w) + q)
+    if not keys:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    uniq = np.unique(np.concatenate(keys))
+    return uniq // (h * w), uniq % (h * w)
+
+
+def _ramps(x: np.ndarray, zero_at: float, one_at: float) -> np.ndarray:
+    return np.clip((x - zero_at) / (one_at - zero_at), 0.0, 1.0)

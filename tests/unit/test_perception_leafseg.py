@@ -151,3 +151,81 @@ def test_params_are_checked() -> None:
     assert parse_params(["a=1", "b=x", "c=0.5"]) == {"a": 1, "b": "x", "c": 0.5}
     with pytest.raises(ParamsError):
         parse_params(["novalue"])
+
+
+def _obovate_leaf_depth(tip_towards_camera: bool) -> tuple:
+    """A flat obovate blade (90 x 48 mm, half-width ~ u^0.8 (1-u)^0.5) 0.25 m away, its
+    midrib along the image's y axis and tilted 30 deg about the image's x axis; returns
+    the depth image, the true midrib (stem to tip) and the true stem point."""
+    angle = np.radians(30.0)
+    tip_dir = np.array(
+        [0.0, np.cos(angle), -np.sin(angle) if tip_towards_camera else np.sin(angle)]
+    )
+    centre = np.array([0.0, 0.0, 0.25])
+    side = np.array([1.0, 0.0, 0.0])
+    normal = np.cross(side, tip_dir)
+    length, width = 0.09, 0.048
+    u = np.linspace(0, 1, 2001)
+    g = u**0.8 * (1 - u) ** 0.5
+    centroid_u = float(np.sum(u * g) / np.sum(g))
+    stem = centre - centroid_u * length * tip_dir
+    rr, cc = np.mgrid[0:480, 0:848]
+    rays = np.stack([(cc - K[2]) / K[0], (rr - K[3]) / K[1], np.ones_like(rr, float)], -1)
+    t = (centre @ normal) / (rays @ normal)
+    p = rays * t[..., None]
+    along = (p - stem) @ tip_dir / length
+    across = (p - stem) @ side
+    a = np.clip(along, 0, 1)
+    half = 0.5 * width * a**0.8 * (1 - a) ** 0.5 / g.max()
+    inside = (along > 0) & (along < 1) & (np.abs(across) <= half)
+    depth = np.where(inside, p[..., 2], 0.0).astype(np.float32)
+    return np.round(depth * 1000) / 1000, tip_dir, stem
+
+
+@pytest.mark.parametrize("towards", [True, False], ids=["tip-near", "tip-far"])
+def test_stem_end_of_a_lone_obovate_blade(towards: bool) -> None:
+    depth, tip_dir, stem = _obovate_leaf_depth(towards)
+    result = LeafSegDetector().detect(depth, K)
+    assert len(result.detections) == 1
+    d = result.detections[0]
+    if towards:  # every cue agrees: the narrow end, farther away, with nothing beyond
+        assert np.degrees(np.arccos(np.clip(d.midrib @ tip_dir, -1, 1))) < 10.0
+        assert np.linalg.norm(d.stem_m - stem) < 0.01
+    else:  # the depth cue disagrees with the outline: the axis is right either way
+        assert abs(d.midrib @ tip_dir) > np.cos(np.radians(10.0))
+
+
+def test_range_gate_drops_a_far_wall_behind_a_leaf() -> None:
+    depth, _, _ = _obovate_leaf_depth(True)
+    wall = np.full_like(depth, 1.2)
+    wall[:, :200] = 0.0
+    depth = np.where(depth > 0, depth, wall)
+    result = LeafSegDetector().detect(depth, K)
+    assert len(result.detections) == 1
+    assert result.dropped_points["background"] > 0.5 * depth.size
+    assert result.detections[0].position_m[2] < 0.3
+
+
+def test_region_moments_match_numpy() -> None:
+    from leafbot.services.perception.leafseg import _eigh, _moments
+
+    rng = np.random.default_rng(3)
+    labels = rng.integers(1, 4, 600)
+    pts = rng.normal(size=(600, 3)) * [3.0, 1.0, 0.1]
+    wts = rng.uniform(0.5, 2.0, 600)
+    wsum, centre, cov = _moments(labels, pts, wts, 4)
+    for i in (1, 2, 3):
+        sel = labels == i
+        np.testing.assert_allclose(wsum[i], wts[sel].sum())
+        np.testing.assert_allclose(centre[i], np.average(pts[sel], axis=0, weights=wts[sel]))
+        ref = np.cov(pts[sel].T, aweights=wts[sel], bias=True)
+        np.testing.assert_allclose(cov[i], ref, atol=1e-12)
+    vals, _ = _eigh(cov)
+    assert np.all(np.diff(vals[1:], axis=1) >= 0)
+
+
+def test_midrib_directions_of_an_indoor_canopy(indoor, indoor_result) -> None:
+    frame = score_frame(indoor_result.detections, indoor.leaves, leaf_id_image=indoor.leaf_id)
+    errors = np.array(frame.midrib_err_deg)
+    assert np.median(errors) < 15.0
+    assert np.mean(errors > 90.0) < 0.2  # reversed midribs (stem and tip swapped)
