@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
 from leafbot.services.cutter import protocol as p
 from leafbot.services.cutter.driver import CutterLink, LinkDownError
 from leafbot.services.cutter.firmware_host import FirmwareHost, build_host

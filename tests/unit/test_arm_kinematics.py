@@ -9,6 +9,8 @@ from importlib import resources
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+
 from leafbot.services.arm.errors import (
     ArmError,
     InvalidJointsError,
@@ -25,7 +27,6 @@ from leafbot.services.arm.kinematics import (
     dh_fk,
     wrap_to_seed,
 )
-from scipy.spatial.transform import Rotation
 
 PI = math.pi
 

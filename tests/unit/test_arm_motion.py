@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation, Slerp
+
 from leafbot.services.arm.errors import (
     DiscontinuityError,
     InvalidJointsError,
@@ -26,7 +28,6 @@ from leafbot.services.arm.motion import (
     plan_joint_move,
     plan_linear_move,
 )
-from scipy.spatial.transform import Rotation, Slerp
 
 
 @pytest.fixture(scope="module")

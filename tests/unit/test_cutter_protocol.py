@@ -9,6 +9,7 @@ import time
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from leafbot.services.cutter import protocol as p
 from leafbot.services.cutter.driver import (
     CutterLink,

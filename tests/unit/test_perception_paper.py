@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
 from leafbot.services.perception import paper
 from leafbot.services.perception.cloud import depth_to_points, transform_points
 from leafbot.services.perception.errors import (
@@ -19,7 +21,6 @@ from leafbot.services.perception.errors import (
 )
 from leafbot.services.perception.paper import PaperDetector, PaperParams, pca_box
 from leafbot.services.perception.types import Detection, DetectionResult, Intrinsics, LeafDetector
-from scipy.spatial.transform import Rotation
 
 D435I = Intrinsics(425.0, 425.0, 423.0, 240.0, 848, 480)
 WALL_M = 1.5

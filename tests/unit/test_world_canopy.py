@@ -2,6 +2,7 @@ import math
 
 import numpy as np
 import pytest
+
 from leafbot.services.world.canopy import CROPS, generate_canopy
 from leafbot.services.world.errors import (
     InvalidParameterError,

@@ -1,9 +1,10 @@
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+
 from leafbot.services.world.canopy import Branch, Canopy, build_leaf, generate_canopy
 from leafbot.services.world.errors import InvalidParameterError, UnknownLeafError, WorldError
 from leafbot.services.world.judge import ideal_cut_pose, judge_cut
-from scipy.spatial.transform import Rotation
 
 
 def _one_leaf_canopy(branches=()):

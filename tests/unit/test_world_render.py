@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+
 from leafbot.services.world.canopy import Canopy, generate_canopy
 from leafbot.services.world.errors import InvalidIntrinsicsError, UnknownLeafError, WorldError
 from leafbot.services.world.render import (
