@@ -322,9 +322,9 @@ class LeafSegDetector:
         """Detect leaves in an unorganised (N, 3) camera-frame cloud.
 
         The cloud is projected into a virtual depth image (the nearest point per pixel,
-        the focal length chosen so that a pixel is ~1 mm at the cloud's median depth, at
-        most 848 x 480) and segmented like a depth image; `pixel_indices` are rows of the
-        input.
+        the focal length chosen so that a pixel is ~1 mm at the cloud's median depth but
+        no finer than the points' density, at most 848 x 480) and segmented like a
+        depth image; `pixel_indices` are rows of the input.
         """
         clock = _Clock()
         points = as_points(points_m)
@@ -341,6 +341,8 @@ class LeafSegDetector:
         hi = np.percentile(np.c_[xn, yn], 99.5, axis=0)
         span = np.maximum(hi - lo, 1e-6)
         fx = float(np.clip(np.median(pts[:, 2]) / 0.001, 50.0, 1e4))
+        # No finer than the points' own density (a sparse cloud would leave holes).
+        fx = min(fx, 0.7 * math.sqrt(len(pts) / (span[0] * span[1])))
         fx = min(fx, 846.0 / span[0], 478.0 / span[1])
         width = int(np.clip(np.ceil(span[0] * fx) + 2, 16, 848))
         height = int(np.clip(np.ceil(span[1] * fx) + 2, 16, 480))
