@@ -86,6 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--out", help="the MCAP file to write")
         if name == "cutter":
             p.add_argument("--port", help="serial port path or USB id (serial backend)")
+            from leafbot.commands.cutter_tools import add_tools
+
+            add_tools(p)
     p = sub.add_parser("record", help="record bus traffic to MCAP (the recorder service)")
     _config_args(p)
     p.add_argument("--out", help="the MCAP file to write (default runs/session.mcap)")
@@ -146,6 +149,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _dispatch(args: argparse.Namespace) -> int:
     cmd = args.command
+    if cmd == "cutter" and getattr(args, "cutter_tool", None):
+        return int(args.func(args))
     if cmd in SERVICES:
         extra = []
         if cmd == "recorder" and args.out:

@@ -81,7 +81,7 @@ class ArmSection(_Section, frozen=True):
 class CutterSection(_Section, frozen=True):
     backend: Literal["emulator", "serial"] = "emulator"
     port: str = ""
-    status_rate_hz: Annotated[float, msgspec.Meta(ge=10, le=200)] = 10.0
+    status_rate_hz: Annotated[float, msgspec.Meta(ge=10, le=200)] = 20.0
     heartbeat_timeout_s: Annotated[float, msgspec.Meta(gt=0, le=5)] = 0.3
     close_time_s: Positive = 0.25
     switch_armed: bool = True

@@ -13,6 +13,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "perception": ("leafbot.bench.perception", "both perception methods on simulated canopies"),
     "record": ("leafbot.bench.record", "recorder throughput, replay speed, loss"),
     "bus": ("leafbot.bench.bus", "depth frames through a router: Bus vs raw zenoh"),
+    "cutter": ("leafbot.bench.cutter", "command round trip over the pty, cut to gates closed"),
 }
 
 

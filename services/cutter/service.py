@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from typing import Protocol
 
 from leafbot.runtime import RateLoop, ServiceContext
@@ -100,7 +101,8 @@ def make_backend(ctx: ServiceContext) -> CutterBackend:
 def run(ctx: ServiceContext) -> None:
     backend = make_backend(ctx)
     pub = ctx.bus.publisher(keys.CUTTER_STATUS)
-    last: dict[str, object] = {"status": None, "command_id": "", "published": 0.0}
+    period_s = 1.0 / ctx.config.cutter.status_rate_hz  # real time: the rate on the wire
+    last: dict[str, object] = {"status": None, "command_id": "", "next_due": 0.0}
     lock = threading.Lock()
 
     def handle(cmd: CutterCommand) -> CutterReply:
@@ -118,13 +120,13 @@ def run(ctx: ServiceContext) -> None:
         status = backend.poll()
         with lock:
             changed = status != last["status"]
-            due = ctx.clock.robot_s() - float(last["published"]) >= (
-                ctx.clock.time_scale / ctx.config.cutter.status_rate_hz
-            )
+            now = time.monotonic()
+            due = now >= float(last["next_due"])
             if not (force or changed or due):
                 return
             last["status"] = status
-            last["published"] = ctx.clock.robot_s()
+            if due:  # keep the schedule (no drift), but never fall behind by more than a period
+                last["next_due"] = max(float(last["next_due"]) + period_s, now)
             cid = str(last["command_id"])
         pub.put(_status_message(pub, status, backend.firmware_version, cid))
 

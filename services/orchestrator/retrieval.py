@@ -109,14 +109,17 @@ class CandidateQueue:
 
     `refresh()` takes a new perception: leaves seen before keep their labels (matched by
     position), leaves that vanished or moved are dropped, new leaves join as potential.
-    The distinct leaves ever seen are counted for the trial's statistics.
+    The trial's statistics count the leaves of its first perception, as the paper counted
+    the leaves of the one cloud each trial took (later views find the same leaves again
+    with other ids and slightly other poses, and would count them twice).
     """
 
     def __init__(self, petiole_margin_m: float = 0.008, match_tolerance_m: float = 0.02) -> None:
         self.petiole_margin_m = petiole_margin_m
         self.match_tolerance_m = match_tolerance_m
         self.targets: list[Target] = []
-        self.seen: list[Target] = []  # every distinct leaf of this trial, for counting
+        self.seen: list[Target] = []  # every distinct leaf of this trial
+        self.counted: list[Target] | None = None  # the first perception's leaves
 
     def refresh(self, candidates: list[LeafCandidate]) -> None:
         fresh: list[Target] = []
@@ -130,6 +133,8 @@ class CandidateQueue:
                 t = Target(candidate=c, plan=plan_retrieval(c, self.petiole_margin_m))
                 fresh.append(t)
                 self.seen.append(t)
+        if self.counted is None:
+            self.counted = list(fresh)
         self.targets = fresh
 
     def _match(self, c: LeafCandidate, pool: list[Target]) -> Target | None:
@@ -158,9 +163,10 @@ class CandidateQueue:
         )
 
     def counts(self) -> dict[str, int]:
-        potential = len(self.seen)
-        candidate = sum(1 for t in self.seen if t.label in ("candidate", "viable"))
-        viable = sum(1 for t in self.seen if t.label == "viable")
+        counted = self.counted or []
+        potential = len(counted)
+        candidate = sum(1 for t in counted if t.label in ("candidate", "viable"))
+        viable = sum(1 for t in counted if t.label == "viable")
         return {"potential": potential, "candidate": candidate, "viable": viable}
 
     def __len__(self) -> int:

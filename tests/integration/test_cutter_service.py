@@ -1,0 +1,119 @@
+"""The cutter service on the bus, backed by the firmware's host build behind a real pty."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from leafbot.demo import free_port
+from leafbot.router import open_router
+from leafbot.schemas import CutterCommand, CutterReply, CutterStatus, keys
+from leafbot.services.bus import Bus, ZenohSettings
+
+pytestmark = [
+    pytest.mark.integration,
+    pytest.mark.skipif(shutil.which("g++") is None, reason="g++ builds the firmware host"),
+]
+
+
+def _wait(pred, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_service_over_the_firmware_pty(tmp_path: Path) -> None:
+    link = tmp_path / "cutter"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(endpoint)
+    emu = subprocess.Popen(
+        [sys.executable, "-m", "leafbot", "cutter", "emulate", "--link", str(link)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    procs = [emu]
+    bus = Bus.open(ZenohSettings(mode="client", connect=(endpoint,)), "r1", "orchestrator")
+    try:
+        _wait(link.exists, 30, "the pty link")
+        probe = subprocess.run(
+            [sys.executable, "-m", "leafbot", "cutter", "status", "--port", str(link), "--json"],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        assert probe.returncode == 0, probe.stderr
+        first = json.loads(probe.stdout)
+        assert first["state"] == "SAFE" and first["armed"] is False and first["switch"] == "armed"
+
+        statuses: list[CutterStatus] = []
+        bus.subscribe(keys.CUTTER_STATUS, CutterStatus, statuses.append)
+        token = bus.declare_alive()  # the cutter disarms when this goes
+        svc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "leafbot",
+                "cutter",
+                "--port",
+                str(link),
+                "--set",
+                f'zenoh.connect=["{endpoint}"]',
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        procs.append(svc)
+        _wait(lambda: statuses and statuses[-1].link_ok, 30, "status from the service")
+
+        def cmd(kind: str) -> CutterReply:
+            return bus.request(
+                keys.CUTTER_CMD,
+                CutterCommand(header=bus.header(), command_id=kind, kind=kind),
+                CutterReply,
+                timeout_s=3.0,
+            )
+
+        refused = cmd("cut")
+        assert not refused.accepted and "not_armed" in refused.reason
+        assert cmd("arm").accepted
+        # after power-up the firmware first drives the gates open (~1/3 s): it refuses a cut
+        # until they are, with a reason
+        first_cut = cmd("cut")
+        if not first_cut.accepted:
+            assert first_cut.reason == "gates_not_open"
+            time.sleep(0.5)
+            assert cmd("cut").accepted
+        done = _wait(
+            lambda: statuses[-1].cut_count == 1 and statuses[-1].gates_closed and statuses[-1],
+            5,
+            "the gates closed",
+        )
+        assert done.state == "ARMED"
+        # status at >= 10 Hz
+        n0, t0 = len(statuses), time.monotonic()
+        time.sleep(1.0)
+        assert (len(statuses) - n0) / (time.monotonic() - t0) >= 10
+        # the orchestrator's liveliness goes: the cutter disarms
+        token.undeclare()
+        _wait(lambda: statuses[-1].state == "SAFE", 3, "SAFE after the orchestrator left")
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        bus.close()
+        router.close()
