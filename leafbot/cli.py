@@ -84,6 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
         _config_args(p)
         if name == "recorder":
             p.add_argument("--out", help="the MCAP file to write")
+        if name == "arm":
+            from leafbot.commands.arm_tools import add_tools as add_arm_tools
+
+            add_arm_tools(p)
         if name == "cutter":
             p.add_argument("--port", help="serial port path or USB id (serial backend)")
             from leafbot.commands.cutter_tools import add_tools
@@ -149,7 +153,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _dispatch(args: argparse.Namespace) -> int:
     cmd = args.command
-    if cmd == "cutter" and getattr(args, "cutter_tool", None):
+    if getattr(args, "cutter_tool", None) or getattr(args, "arm_tool", None):
         return int(args.func(args))
     if cmd in SERVICES:
         extra = []

@@ -14,6 +14,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "record": ("leafbot.bench.record", "recorder throughput, replay speed, loss"),
     "bus": ("leafbot.bench.bus", "depth frames through a router: Bus vs raw zenoh"),
     "cutter": ("leafbot.bench.cutter", "command round trip over the pty, cut to gates closed"),
+    "arm": ("leafbot.bench.arm", "IK, viability check against a cloud, retrieval motion time"),
 }
 
 
