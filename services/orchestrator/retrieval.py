@@ -111,7 +111,8 @@ class CandidateQueue:
     position), leaves that vanished or moved are dropped, new leaves join as potential.
     The trial's statistics count the leaves of its first perception, as the paper counted
     the leaves of the one cloud each trial took (later views find the same leaves again
-    with other ids and slightly other poses, and would count them twice).
+    with other ids and slightly other poses, and would count them twice), plus any leaf a
+    later view found that the robot then attempted.
     """
 
     def __init__(self, petiole_margin_m: float = 0.008, match_tolerance_m: float = 0.02) -> None:
@@ -155,6 +156,8 @@ class CandidateQueue:
         untried.sort(key=lambda t: rank_key(t, home_position_m))
         target = untried[0]
         target.tried = True
+        if self.counted is not None and target not in self.counted:
+            self.counted.append(target)  # attempted: it counts, so captured <= viable holds
         return target
 
     def still_there(self, target: Target) -> bool:
