@@ -152,3 +152,16 @@ def test_stats_describe_and_rates() -> None:
     assert r["clean_of_cut"] == pytest.approx(0.190, abs=1e-3)
     text = stats.format_tables(stats.PAPER_COUNTS, {"perception": d}, trials=46)
     assert "69.2 %" in text and "captured" in text
+
+
+def test_counts_are_the_first_view_plus_what_was_attempted() -> None:
+    q = CandidateQueue(match_tolerance_m=0.02)
+    q.refresh([leaf(1, (0.5, 0, 0.3))])
+    q.refresh([leaf(1, (0.5, 0, 0.3)), leaf(2, (0.7, 0, 0.3)), leaf(3, (0.9, 0, 0.3))])
+    assert q.counts()["potential"] == 1  # later views do not add leaves by themselves
+    for t in q.targets:
+        t.checked, t.label = True, "viable"
+    q.targets[0].tried = True
+    picked = q.next(np.zeros(3))
+    assert picked is not None
+    assert q.counts() == {"potential": 2, "candidate": 2, "viable": 2}
