@@ -64,7 +64,7 @@ class CameraSection(_Section, frozen=True):
 
 
 class PerceptionSection(_Section, frozen=True):
-    method: Literal["paper", "default"] = "paper"
+    method: Literal["paper", "default"] = "default"
     max_points: Annotated[int, msgspec.Meta(gt=0)] = 2_000_000
     paper: dict[str, Any] = {}
 

@@ -54,11 +54,11 @@ def exclude_leaf(
     """The cloud without the target leaf's blade (its box, grown by `margin_m`) and its
     petiole (points within `margin_m` of the segment from the stem to the cut point)."""
     local = to_frame(points_m, leaf_position_m, leaf_quat_xyzw)
-    length, width, _ = leaf_size_m
+    length, width, thickness = leaf_size_m
     in_blade = (
         (np.abs(local[:, 0]) <= length / 2 + margin_m)
         & (np.abs(local[:, 1]) <= width / 2 + margin_m)
-        & (np.abs(local[:, 2]) <= margin_m + 0.01)
+        & (np.abs(local[:, 2]) <= max(thickness / 2, 0.003) + margin_m)
     )
     keep = ~in_blade
     if stem_m is not None:

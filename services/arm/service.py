@@ -212,9 +212,14 @@ class CheckResult:
 
 
 def approach_variants(
-    max_yaw_rad: float = np.radians(25), max_tilt_rad: float = np.radians(15), steps: int = 2
+    max_yaw_rad: float = np.radians(25), max_tilt_rad: float = np.radians(8), steps: int = 2
 ) -> list[tuple[float, float, float]]:
-    """(yaw, tilt, flip) triples in order of increasing deviation from the nominal approach."""
+    """(yaw, tilt, flip) triples in order of increasing deviation from the nominal approach.
+
+    Yaw turns the leaf within the chamber's 110 mm plane (a 91 x 48 mm leaf turned 25 deg
+    still fits it); tilt lifts the tip out of the 45 mm slot (8 deg lifts a 150 mm leaf's
+    tip 21 mm), so it stays small.
+    """
     yaws = np.linspace(-max_yaw_rad, max_yaw_rad, 2 * steps + 1)
     tilts = np.linspace(-max_tilt_rad, max_tilt_rad, 2 * steps + 1)
     out = [(float(a), float(b), float(f)) for a in yaws for b in tilts for f in (0.0, np.pi)]

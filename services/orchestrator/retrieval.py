@@ -77,10 +77,29 @@ class Target:
         return self.candidate.pose_base.position_array()
 
 
-def same_leaf(a: LeafCandidate, b: LeafCandidate, tolerance_m: float = 0.02) -> bool:
-    """Whether two detections (maybe from different frames) are the same leaf."""
+def same_leaf(
+    a: LeafCandidate,
+    b: LeafCandidate,
+    tolerance_m: float = 0.02,
+    max_normal_deg: float | None = None,
+    max_length_ratio: float | None = None,
+) -> bool:
+    """Whether two detections (maybe from different frames) are the same leaf: centres
+    within `tolerance_m`, and (where given) normals within `max_normal_deg` and lengths
+    within a factor `max_length_ratio` (in a dense canopy a neighbour is often that close)."""
     da = a.pose_base.position_array() - b.pose_base.position_array()
-    return bool(np.linalg.norm(da) <= tolerance_m)
+    if np.linalg.norm(da) > tolerance_m:
+        return False
+    if max_normal_deg is not None:
+        na = Rotation.from_quat(a.pose_base.quat_array()).as_matrix()[:, 2]
+        nb = Rotation.from_quat(b.pose_base.quat_array()).as_matrix()[:, 2]
+        if np.degrees(np.arccos(np.clip(abs(float(na @ nb)), -1.0, 1.0))) > max_normal_deg:
+            return False
+    if max_length_ratio is not None:
+        la, lb = max(a.size_m[0], 1e-6), max(b.size_m[0], 1e-6)
+        if max(la, lb) / min(la, lb) > max_length_ratio:
+            return False
+    return True
 
 
 def size_ok(candidate: LeafCandidate, min_length_m: float, max_length_m: float) -> tuple[bool, str]:
@@ -160,9 +179,12 @@ class CandidateQueue:
             self.counted.append(target)  # attempted: it counts, so captured <= viable holds
         return target
 
-    def still_there(self, target: Target) -> bool:
+    def still_there(self, seen_before: LeafCandidate) -> bool:
+        """Whether the latest view still shows a leaf seen before: a detection at its place,
+        facing the same way, of about its length (a neighbour at the same place is not it)."""
         return any(
-            same_leaf(t.candidate, target.candidate, self.match_tolerance_m) for t in self.targets
+            same_leaf(t.candidate, seen_before, self.match_tolerance_m, 25.0, 1.3)
+            for t in self.targets
         )
 
     def counts(self) -> dict[str, int]:

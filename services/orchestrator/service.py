@@ -455,9 +455,10 @@ class Orchestrator:
         assert run is not None and run.target is not None
         status = self.cutter_status.get()
         cut_reported = bool(status and status.gates_closed)
+        before = run.target.candidate  # the refresh below re-points the target
         msg = self.perceive_fresh()
         run.queue.refresh(msg.candidates)
-        gone = not run.queue.still_there(run.target)
+        gone = not run.queue.still_there(before)
         run.target_cut = gone and cut_reported
         self.cutter("open")  # drop the leaf into the collection bin
         self._record_attempt(viable=True, reason="", believed_cut=run.target_cut)

@@ -132,7 +132,8 @@ def test_queue_keeps_labels_across_refreshes_and_drops_vanished_leaves() -> None
     # the leaf moved 5 mm and got a new id: same target, label kept; leaf 1 vanished
     q.refresh([leaf(7, (0.605, 0, 0.3))])
     assert len(q.targets) == 1 and q.targets[0].label == "viable" and q.targets[0].tried
-    assert q.still_there(first)
+    assert q.still_there(leaf(2, (0.6, 0, 0.3)))
+    assert not q.still_there(leaf(2, (0.6, 0, 0.3), length=0.2))  # a neighbour, not it
     assert q.next(np.zeros(3)) is None
     assert q.counts() == {"potential": 2, "candidate": 1, "viable": 1}
 
