@@ -58,7 +58,8 @@ def exclude_leaf(
     in_blade = (
         (np.abs(local[:, 0]) <= length / 2 + margin_m)
         & (np.abs(local[:, 1]) <= width / 2 + margin_m)
-        & (np.abs(local[:, 2]) <= max(thickness / 2, 0.003) + margin_m)
+        # the blade's thickness as measured, plus 10 mm for its cup and bend and the noise
+        & (np.abs(local[:, 2]) <= thickness / 2 + margin_m + 0.01)
     )
     keep = ~in_blade
     if stem_m is not None:

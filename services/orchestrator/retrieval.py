@@ -137,6 +137,8 @@ class CandidateQueue:
     def __init__(self, petiole_margin_m: float = 0.008, match_tolerance_m: float = 0.02) -> None:
         self.petiole_margin_m = petiole_margin_m
         self.match_tolerance_m = match_tolerance_m
+        # the same view again: a leaf still there is seen within noise of where it was
+        self.verify_tolerance_m = min(match_tolerance_m, 0.012)
         self.targets: list[Target] = []
         self.seen: list[Target] = []  # every distinct leaf of this trial
         self.counted: list[Target] | None = None  # the first perception's leaves
@@ -183,7 +185,7 @@ class CandidateQueue:
         """Whether the latest view still shows a leaf seen before: a detection at its place,
         facing the same way, of about its length (a neighbour at the same place is not it)."""
         return any(
-            same_leaf(t.candidate, seen_before, self.match_tolerance_m, 25.0, 1.3)
+            same_leaf(t.candidate, seen_before, self.verify_tolerance_m, 25.0, 1.3)
             for t in self.targets
         )
 

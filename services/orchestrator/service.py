@@ -62,6 +62,7 @@ class TrialRun:
     perception_s: float = 0.0
     target: Target | None = None
     target_cut: bool = False
+    gates_closed_on_target: bool = False
     attempt_perception_s: float = 0.0
     attempt_actuation_s: float = 0.0
     attempt_start_ns: int = 0
@@ -378,6 +379,7 @@ class Orchestrator:
             run.attempt_start_ns = time.time_ns()
             run.attempt_actuation_s = 0.0
             run.target_cut = False
+            run.gates_closed_on_target = False
             c = run.target.candidate
             self.send("selected", f"leaf {c.candidate_id} (score {c.score:.2f})")
 
@@ -433,6 +435,7 @@ class Orchestrator:
         if s is None:
             self.send("failed", "the gates did not report closed within 5 s")
             return
+        self.run.gates_closed_on_target = True  # type: ignore[union-attr]
         self.send("severed", "gates closed")
 
     def do_retreat(self) -> None:
@@ -453,8 +456,7 @@ class Orchestrator:
     def do_verify(self) -> None:
         run = self.run
         assert run is not None and run.target is not None
-        status = self.cutter_status.get()
-        cut_reported = bool(status and status.gates_closed)
+        cut_reported = run.gates_closed_on_target  # (disarming opened them again since)
         before = run.target.candidate  # the refresh below re-points the target
         msg = self.perceive_fresh()
         run.queue.refresh(msg.candidates)

@@ -140,13 +140,14 @@ class World:
                 best, best_d = i, d
         return best
 
-    def on_cutter(self, status: CutterStatus, pub: TypedPublisher) -> None:
+    def on_cutter(self, status: CutterStatus, pub: TypedPublisher) -> bool:
+        """Judge a cut when the cutter reports one; True if it did."""
         with self.lock:
             first = self.last_cut_count is None
             new_cut = not first and status.cut_count > (self.last_cut_count or 0)
             self.last_cut_count = status.cut_count
             if not new_cut or self.last_pose is None:
-                return
+                return False
             pose = self.last_pose
             sweep = list(self.sweep)
             self.sweep.clear()
@@ -186,6 +187,7 @@ class World:
             ", collision" if outcome.collision else "",
         )
         pub.put(outcome)
+        return True
 
 
 def run(ctx: ServiceContext) -> None:
@@ -211,7 +213,11 @@ def run(ctx: ServiceContext) -> None:
 
     ctx.bus.subscribe(keys.ARM_STATE, ArmState, world.on_arm)
     ctx.bus.subscribe(keys.ORCHESTRATOR_STATE, OrchestratorState, world.on_orchestrator)
-    ctx.bus.subscribe(keys.CUTTER_STATUS, CutterStatus, lambda s: world.on_cutter(s, outcome_pub))
+    def on_cutter(status: CutterStatus) -> None:
+        if world.on_cutter(status, outcome_pub):
+            publish_truth()  # the camera drops the severed leaves from its next frame
+
+    ctx.bus.subscribe(keys.CUTTER_STATUS, CutterStatus, on_cutter)
     ctx.bus.serve(keys.WORLD_CMD, WorldCommand, handle)
     ctx.bus.declare_alive()
     log.info("world ready: scene %d, %d leaves", world.seed, len(world.canopy.leaves))
