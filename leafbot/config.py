@@ -84,6 +84,7 @@ class CutterSection(_Section, frozen=True):
     status_rate_hz: Annotated[float, msgspec.Meta(ge=10, le=200)] = 20.0
     heartbeat_timeout_s: Annotated[float, msgspec.Meta(gt=0, le=5)] = 0.3
     close_time_s: Positive = 0.25
+    orchestrator_timeout_s: Annotated[float, msgspec.Meta(gt=0.2, le=10)] = 1.0
     switch_armed: bool = True
 
 

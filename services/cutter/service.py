@@ -13,7 +13,7 @@ import time
 from typing import Protocol
 
 from leafbot.runtime import RateLoop, ServiceContext
-from leafbot.schemas import CutterCommand, CutterReply, CutterStatus, keys
+from leafbot.schemas import CutterCommand, CutterReply, CutterStatus, OrchestratorState, keys
 
 from .core import CoreStatus, CutterCore, CutterState, ServoConfig
 
@@ -137,12 +137,31 @@ def run(ctx: ServiceContext) -> None:
             publish(force=True)
 
     ctx.bus.serve(keys.CUTTER_CMD, CutterCommand, handle)
+    # The orchestrator's state is its heartbeat to the cutter: liveliness alone is only as
+    # quick as the Zenoh lease (seconds on a dropped Wi-Fi link), so an armed cutter also
+    # disarms when no orchestrator state has arrived for `orchestrator_timeout_s`.
+    orchestrator_seen = [time.monotonic()]
+    timeout_s = ctx.config.cutter.orchestrator_timeout_s
+
+    def on_orchestrator(_state: OrchestratorState) -> None:
+        orchestrator_seen[0] = time.monotonic()
+
+    def tick() -> None:
+        status = last["status"]
+        silent_s = time.monotonic() - orchestrator_seen[0]
+        if isinstance(status, CoreStatus) and status.armed and silent_s > timeout_s:
+            log.warning("no orchestrator state for %.1f s while armed: disarming", silent_s)
+            backend.command("disarm")
+            publish(force=True)
+        publish()
+
+    ctx.bus.subscribe(keys.ORCHESTRATOR_STATE, OrchestratorState, on_orchestrator)
     ctx.bus.watch_alive(on_alive)
     ctx.bus.declare_alive()
     log.info("cutter ready (backend %s)", ctx.config.cutter.backend)
     try:
         # poll fast (100 Hz) so a cut's end is seen promptly; publish at the status rate
-        RateLoop(100.0, ctx.stop).run(publish)
+        RateLoop(100.0, ctx.stop).run(tick)
     finally:
         backend.close()
         publish(force=True)

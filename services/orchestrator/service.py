@@ -44,6 +44,7 @@ from .retrieval import CandidateQueue, Target, size_ok
 log = logging.getLogger("leafbot.orchestrator")
 
 REQUIRED = ("arm", "cutter", "camera", "perception")
+STATE_PERIOD_S = 0.2
 
 
 class StepFailed(Exception):
@@ -631,7 +632,8 @@ def run(ctx: ServiceContext) -> None:
     log.info("orchestrator ready")
     worker = threading.Thread(target=orch.loop, name="orchestrator", daemon=True)
     worker.start()
-    while not ctx.stop.wait(1.0):
+    # the state at 5 Hz is also the cutter's sign that the orchestrator is there
+    while not ctx.stop.wait(STATE_PERIOD_S):
         orch.publish_state()
     orch._safe_stop()
     worker.join(timeout=5.0)

@@ -213,6 +213,7 @@ def run(ctx: ServiceContext) -> None:
 
     ctx.bus.subscribe(keys.ARM_STATE, ArmState, world.on_arm)
     ctx.bus.subscribe(keys.ORCHESTRATOR_STATE, OrchestratorState, world.on_orchestrator)
+
     def on_cutter(status: CutterStatus) -> None:
         if world.on_cutter(status, outcome_pub):
             publish_truth()  # the camera drops the severed leaves from its next frame

@@ -6,6 +6,7 @@ import json
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -13,7 +14,7 @@ import pytest
 
 from leafbot.demo import free_port
 from leafbot.router import open_router
-from leafbot.schemas import CutterCommand, CutterReply, CutterStatus, keys
+from leafbot.schemas import CutterCommand, CutterReply, CutterStatus, OrchestratorState, keys
 from leafbot.services.bus import Bus, ZenohSettings
 
 pytestmark = [
@@ -59,6 +60,22 @@ def test_service_over_the_firmware_pty(tmp_path: Path) -> None:
         statuses: list[CutterStatus] = []
         bus.subscribe(keys.CUTTER_STATUS, CutterStatus, statuses.append)
         token = bus.declare_alive()  # the cutter disarms when this goes
+        # ... or when the orchestrator's state stops arriving: feed it as the orchestrator does
+        feeding, stop_feed = threading.Event(), threading.Event()
+        feeding.set()
+        state_pub = bus.publisher(keys.ORCHESTRATOR_STATE)
+
+        def feed() -> None:
+            while not stop_feed.wait(0.2):
+                if feeding.is_set():
+                    state_pub.put(
+                        OrchestratorState(
+                            header=state_pub.header(), state="CUT", trial=1, attempt=1
+                        )
+                    )
+
+        feeder = threading.Thread(target=feed, daemon=True)
+        feeder.start()
         svc = subprocess.Popen(
             [
                 sys.executable,
@@ -105,10 +122,22 @@ def test_service_over_the_firmware_pty(tmp_path: Path) -> None:
         n0, t0 = len(statuses), time.monotonic()
         time.sleep(1.0)
         assert (len(statuses) - n0) / (time.monotonic() - t0) >= 10
-        # the orchestrator's liveliness goes: the cutter disarms
+        # the orchestrator falls silent (its token still there): disarmed after ~1 s
+        feeding.clear()
+        t_silent = time.monotonic()
+        _wait(lambda: statuses[-1].state == "SAFE", 3, "SAFE after the orchestrator fell silent")
+        assert 0.8 < time.monotonic() - t_silent < 2.5
+        # it comes back and re-arms; then its liveliness token goes: disarmed at once
+        feeding.set()
+        time.sleep(0.3)
+        assert cmd("arm").accepted
+        _wait(lambda: statuses[-1].state == "ARMED", 2, "ARMED again")
+        t_gone = time.monotonic()
         token.undeclare()
         _wait(lambda: statuses[-1].state == "SAFE", 3, "SAFE after the orchestrator left")
+        assert time.monotonic() - t_gone < 0.8  # the liveliness path, not the silence timeout
     finally:
+        stop_feed.set()
         for p in reversed(procs):
             p.terminate()
             try:
