@@ -267,20 +267,87 @@ class Bus:
         self._entities.append(token)
         return token
 
-    def watch_alive(self, callback: Callable[[str, bool], None]) -> Any:
+    def watch_alive(
+        self, callback: Callable[[str, bool], None], reconcile_s: float = 1.0
+    ) -> AliveWatcher:
         """Call `callback(service, alive)` for every service of this robot that appears or goes.
 
-        Services already alive are reported at once (liveliness history).
+        Services already alive are reported at once (liveliness history). A token declared
+        while the subscriber itself is being declared can be missed by the history query
+        (seen with a router between clients), so every `reconcile_s` the watcher also asks
+        for the live tokens and reports any it has not seen. Each change is reported once.
         """
-        prefix = keys.key(self.robot, keys.ALIVE) + "/"
+        watcher = AliveWatcher(self, callback, reconcile_s)
+        self._entities.append(watcher)
+        return watcher
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            name = str(sample.key_expr)[len(prefix) :]
-            callback(name, sample.kind == zenoh.SampleKind.PUT)
 
-        sub = self.session.liveliness().declare_subscriber(prefix + "*", on_sample, history=True)
-        self._entities.append(sub)
-        return sub
+class AliveWatcher:
+    """The state behind `Bus.watch_alive`: which services are alive, reported on change."""
+
+    def __init__(self, bus: Bus, callback: Callable[[str, bool], None], reconcile_s: float) -> None:
+        self._bus = bus
+        self._callback = callback
+        self._prefix = keys.key(bus.robot, keys.ALIVE) + "/"
+        self._lock = threading.RLock()
+        self._alive: dict[str, bool] = {}
+        self._events: Counter[str] = Counter()  # subscriber samples per service
+        self._stop = threading.Event()
+        self._sub = bus.session.liveliness().declare_subscriber(
+            self._prefix + "*", self._on_sample, history=True
+        )
+        self._thread: threading.Thread | None = None
+        if reconcile_s > 0:
+            self._thread = threading.Thread(
+                target=self._reconcile_loop, args=(reconcile_s,), daemon=True, name="alive-watch"
+            )
+            self._thread.start()
+
+    def alive(self) -> set[str]:
+        with self._lock:
+            return {name for name, up in self._alive.items() if up}
+
+    def _report(self, name: str, up: bool) -> None:
+        # called with the lock held, so reports keep their order
+        if self._alive.get(name) == up:
+            return
+        self._alive[name] = up
+        try:
+            self._callback(name, up)
+        except Exception as exc:
+            log.warning("liveliness callback for %s failed: %s", name, exc)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr)[len(self._prefix) :]
+        with self._lock:
+            self._events[name] += 1
+            self._report(name, sample.kind == zenoh.SampleKind.PUT)
+
+    def _reconcile_loop(self, period_s: float) -> None:
+        while not self._stop.wait(period_s):
+            try:
+                self.reconcile()
+            except Exception as exc:  # the session closing under us, a lost router
+                if self._stop.is_set():
+                    return
+                log.debug("liveliness reconcile: %s", exc)
+
+    def reconcile(self, timeout_s: float = 1.0) -> None:
+        """Report tokens that are alive but were never reported (no sample raced the ask)."""
+        with self._lock:
+            before = dict(self._events)
+        found: set[str] = set()
+        for reply in self._bus.session.liveliness().get(self._prefix + "*", timeout=timeout_s):
+            if reply.ok is not None:
+                found.add(str(reply.ok.key_expr)[len(self._prefix) :])
+        with self._lock:
+            for name in sorted(found):
+                if self._events[name] == before.get(name, 0) and not self._alive.get(name):
+                    self._report(name, True)
+
+    def undeclare(self) -> None:
+        self._stop.set()
+        self._sub.undeclare()
 
 
 class Latest(Generic[T]):

@@ -154,6 +154,17 @@ class TwoHosts:
         )
         log.close()
 
+    def wait_ready(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        for name in self.procs:
+            if name == "router":
+                continue
+            log = self.tmp / f"{name}.log"
+            while not any(w in log.read_text(errors="replace") for w in (" ready", "recording ")):
+                assert self.procs[name].poll() is None, f"{name} exited\n{self.logs()}"
+                assert time.monotonic() < deadline, f"{name} not ready\n{self.logs()}"
+                time.sleep(0.1)
+
     def observer(self, ns: str) -> Observer:
         zcfg = REPO / "config" / "zenoh" / "laptop-client.json5"
         p = subprocess.Popen(
@@ -252,6 +263,11 @@ def hosts(tmp_path: Path) -> Iterator[TwoHosts]:
         time.sleep(1.0)
         for name in (*ROBOT_SERVICES, *LAPTOP_SERVICES):
             h.start(name)
+        # Observers join once every service has declared itself. With zenoh 1.10.2 a client
+        # that declares its subscribers while another client is still declaring its own was
+        # seen (1 run in 3) to get nothing from that one, liveliness and data alike, for the
+        # rest of the run, while other clients got it; see issue 9's notes.
+        h.wait_ready(60.0)
         yield h
     finally:
         h.kill_all()
@@ -278,7 +294,8 @@ def test_kill_9_of_each_service_is_seen_within_1_s_and_it_rejoins(
 ) -> None:
     obs = hosts.observer(hosts.laptop)
     for name in (*ROBOT_SERVICES, *LAPTOP_SERVICES):
-        assert obs.wait(60.0, kind="alive", name=name, up=True), f"{name} never alive"
+        alive = obs.wait(60.0, kind="alive", name=name, up=True)
+        assert alive, f"{name} never alive\n{obs.events}\n{hosts.logs(30)}"
     for name in (*ROBOT_SERVICES, *LAPTOP_SERVICES):
         killed = time.time()
         os.killpg(hosts.procs[name].pid, signal.SIGKILL)
@@ -317,7 +334,7 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
 ) -> None:
     robot_side = hosts.observer(hosts.robot)
     laptop_side = hosts.observer(hosts.laptop)
-    assert robot_side.wait(60.0, kind="armed", value=True) or True
+    assert robot_side.wait(60.0, kind="armed"), "no cutter status on the robot's side"
     trial = threading.Thread(target=lambda: _try_conduct(hosts), daemon=True)
     trial.start()
     # wait for the orchestrator to be under way, then cut the link
