@@ -24,8 +24,10 @@ $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 
+# pyrealsense2 ships wheels for x86_64 Linux only; elsewhere its tests skip.
 $(STAMP): pyproject.toml $(VENV)/bin/python
-	$(BIN)/python -m pip install -q -e '.[all,dev]'
+	extras=all,dev; [ "$$(uname -m)" = x86_64 ] && extras=$$extras,realsense; \
+	$(BIN)/python -m pip install -q -e ".[$$extras]"
 	@touch $(STAMP)
 
 $(SYSSTAMP): Makefile

@@ -29,7 +29,6 @@ import numpy as np
 RANGES_M: dict[str, tuple[float, float]] = {"indoor": (0.2, 0.3), "outdoor": (0.5, 1.6)}
 REPORT_SEEDS = range(1000, 1010)
 TUNE_SEEDS = range(0, 100)
-FRONT_OFFSET_M = 0.06  # half the canopy slab's depth: the camera's range is to its front
 # The paper retuned for distance: a farther background cut, coarser voxels, larger eps,
 # fewer MinPoints (*unverified* values, chosen for 0.5-1.6 m).
 PAPER_OUTDOOR = {
@@ -58,26 +57,14 @@ def make_scene(seed: int, range_name: str, *, sunlight_factor: float = 1.5) -> S
     """Render the scene `seed` of `range_name` ('indoor' or 'outdoor')."""
     from leafbot.services.perception.scoring import TruthLeaf
     from leafbot.services.world.canopy import generate_canopy
-    from leafbot.services.world.render import (
-        D435Model,
-        DepthRenderer,
-        intrinsics_d435,
-        look_at_quat,
-        visible_fraction,
-    )
+    from leafbot.services.world.render import D435Model, DepthRenderer, intrinsics_d435
+    from leafbot.services.world.views import leaves_in_view, view_pose
 
     lo, hi = RANGES_M[range_name]
     rng = np.random.default_rng([seed, 0 if range_name == "indoor" else 1])
     canopy = generate_canopy(seed)
     distance = float(rng.uniform(lo, hi))
-    facing = canopy.facing
-    lateral = np.cross([0.0, 0.0, 1.0], facing)
-    up = np.array([0.0, 0.0, 1.0])
-    target = canopy.centre_m + rng.uniform(-0.12, 0.12) * lateral + rng.uniform(-0.1, 0.1) * up
-    view = facing + rng.uniform(-0.25, 0.25) * lateral + rng.uniform(-0.2, 0.2) * up
-    view /= np.linalg.norm(view)
-    cam = target + (distance + FRONT_OFFSET_M) * view
-    quat = look_at_quat(cam, target)
+    cam, quat = view_pose(canopy, distance, rng)
     outdoor = range_name == "outdoor"
     model = D435Model(sunlight_factor=sunlight_factor if outdoor else 1.0)
     renderer = DepthRenderer(
@@ -85,38 +72,20 @@ def make_scene(seed: int, range_name: str, *, sunlight_factor: float = 1.5) -> S
     )
     k = intrinsics_d435()
     frame = renderer.render(cam, quat, k, np.random.default_rng([seed, 7]))
-    vis = visible_fraction(frame.leaf_id, canopy, cam, quat, k)
-    from scipy.spatial.transform import Rotation
-
-    rot = Rotation.from_quat(quat).as_matrix()
-
-    def to_cam(p: np.ndarray) -> np.ndarray:
-        return (np.asarray(p) - cam) @ rot
-
-    leaves = []
-    for leaf in canopy.leaves:
-        if leaf.leaf_id not in vis:
-            continue
-        verts = to_cam(leaf.blade_vertices_m)
-        in_front = verts[:, 2] > 1e-3
-        u = k.fx * verts[:, 0] / np.where(in_front, verts[:, 2], 1.0) + k.cx
-        v = k.fy * verts[:, 1] / np.where(in_front, verts[:, 2], 1.0) + k.cy
-        inside = in_front & (u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)
-        leaves.append(
-            TruthLeaf(
-                leaf_id=leaf.leaf_id,
-                centre_m=to_cam(leaf.centre_m),
-                normal=leaf.normal @ rot,
-                axis=leaf.axis @ rot,
-                stem_m=to_cam(leaf.blade_start_m),
-                length_m=leaf.length_m,
-                width_m=leaf.width_m,
-                # Seen fraction of the blade, times the fraction inside the image.
-                visible=vis[leaf.leaf_id] * float(np.mean(inside)),
-            )
+    leaves = tuple(
+        TruthLeaf(
+            leaf_id=v.leaf_id,
+            centre_m=v.centre_m,
+            normal=v.normal,
+            axis=v.axis,
+            stem_m=v.blade_start_m,
+            length_m=v.length_m,
+            width_m=v.width_m,
+            visible=v.visible_fraction,  # seen fraction of the blade x fraction in the image
         )
-    return Scene(seed, range_name, distance, frame.depth_m, tuple(k), frame.leaf_id,
-                 tuple(leaves))  # fmt: skip
+        for v in leaves_in_view(canopy, frame.leaf_id, cam, quat, k)
+    )
+    return Scene(seed, range_name, distance, frame.depth_m, tuple(k), frame.leaf_id, leaves)
 
 
 def _paper_params(range_name: str) -> dict:

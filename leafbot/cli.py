@@ -84,6 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
         _config_args(p)
         if name == "recorder":
             p.add_argument("--out", help="the MCAP file to write")
+        if name == "world":
+            from leafbot.commands.world_tools import add_tools as add_world_tools
+
+            add_world_tools(p)
         if name == "arm":
             from leafbot.commands.arm_tools import add_tools as add_arm_tools
 
@@ -153,7 +157,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _dispatch(args: argparse.Namespace) -> int:
     cmd = args.command
-    if getattr(args, "cutter_tool", None) or getattr(args, "arm_tool", None):
+    if any(getattr(args, t, None) for t in ("cutter_tool", "arm_tool", "world_tool")):
         return int(args.func(args))
     if cmd in SERVICES:
         extra = []

@@ -61,6 +61,11 @@ class CameraSection(_Section, frozen=True):
     rate_hz: Annotated[float, msgspec.Meta(gt=0, le=90)] = 30.0
     mount_position_m: Vec3 = (0.0, 0.07, 0.03)
     mount_orientation: Quat = (0.0, 0.0, 1.0, 0.0)
+    # realsense backend only
+    serial: str = ""
+    preset: Literal["default", "high_accuracy", "high_density", "medium_density"] = "high_accuracy"
+    spatial_filter: bool = False
+    temporal_filter: bool = False
 
 
 class PerceptionSection(_Section, frozen=True):

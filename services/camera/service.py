@@ -95,12 +95,64 @@ class SyntheticCamera:
         pass
 
 
+class LiveCamera:
+    """A real camera's frames with the camera pose from the latest `arm/state` (tool pose x
+    mount). Frames taken before any arm state arrives are dropped: without a pose the cloud
+    cannot be put in the base frame."""
+
+    def __init__(self, ctx: ServiceContext, source: RealSenseSource) -> None:
+        from leafbot.services.world.layout import arm_model
+
+        self.model = arm_model(ctx.config)
+        self.source = source
+        self.lock = threading.Lock()
+        self.joints: np.ndarray | None = None
+        self.without_pose = 0
+
+    def on_arm(self, state: ArmState) -> None:
+        with self.lock:
+            self.joints = np.asarray(state.joints_rad, dtype=float)
+
+    def grab(self) -> tuple[np.ndarray, Intrinsics, Pose, str] | None:
+        got = self.source.read()
+        if got is None:
+            return None
+        with self.lock:
+            joints = self.joints
+        if joints is None:
+            self.without_pose += 1
+            if self.without_pose in (1, 30) or self.without_pose % 300 == 0:
+                log.warning(
+                    "no arm/state yet: dropped %d frame(s) without a pose", self.without_pose
+                )
+            return None
+        cam = self.model.fk(joints, "camera")
+        return got[0], got[1], Pose.from_arrays(cam.position, cam.quat_xyzw), ""
+
+    def close(self) -> None:
+        self.source.close()
+
+
+class RealSenseSource(Protocol):
+    def read(self) -> tuple[np.ndarray, Intrinsics] | None: ...
+
+    def close(self) -> None: ...
+
+
 def run(ctx: ServiceContext) -> None:
     cfg = ctx.config.camera
+    backend: CameraBackend
     if cfg.backend == "realsense":
-        from .realsense import RealSenseCamera
+        from .realsense import CameraNotFoundError, RealSenseCamera
 
-        backend: CameraBackend = RealSenseCamera.open(cfg)
+        try:
+            device = RealSenseCamera.open(cfg)
+        except CameraNotFoundError as exc:
+            log.error("%s", exc)
+            raise SystemExit(2) from exc
+        live = LiveCamera(ctx, device)
+        ctx.bus.subscribe(keys.ARM_STATE, ArmState, live.on_arm)
+        backend = live
     else:
         synthetic = SyntheticCamera(ctx)
         ctx.bus.subscribe(keys.WORLD_TRUTH, WorldTruth, synthetic.on_truth)

@@ -148,29 +148,20 @@ def write_png(path: Path, frame: Frame, result: DetectionResult) -> None:
     projection of their points."""
     from PIL import Image, ImageDraw
 
+    from leafbot.images import depth_rgb, outline, palette
+
     depth, k = frame.depth_m, frame.intrinsics
     if depth is None or k is None:
         depth, k = _project(frame.points_m if frame.points_m is not None else np.zeros((0, 3)))
-    valid = np.isfinite(depth) & (depth > 0)
-    grey = np.zeros(depth.shape, np.uint8)
-    if valid.any():
-        lo, hi = np.percentile(depth[valid], [1, 99])
-        scaled = 1.0 - (np.clip(depth, lo, hi) - lo) / max(hi - lo, 1e-6)
-        grey = np.where(valid, 40 + 215 * scaled, 0).astype(np.uint8)
-    image = Image.fromarray(grey).convert("RGB")
-    rgb = np.asarray(image).copy()
+    rgb = depth_rgb(depth)
     h, w = depth.shape
-    palette = np.random.default_rng(0).integers(80, 256, (max(1, len(result.detections)), 3))
+    colours = palette(len(result.detections))
     for i, d in enumerate(result.detections):
         if d.pixel_indices is None or frame.depth_m is None:
             continue
         mask = np.zeros(h * w, bool)
         mask[d.pixel_indices[d.pixel_indices < h * w]] = True
-        mask = mask.reshape(h, w)
-        edge = mask & ~(
-            np.roll(mask, 1, 0) & np.roll(mask, -1, 0) & np.roll(mask, 1, 1) & np.roll(mask, -1, 1)
-        )
-        rgb[edge] = palette[i]
+        rgb[outline(mask.reshape(h, w))] = colours[i]
     image = Image.fromarray(rgb)
     draw = ImageDraw.Draw(image)
 
@@ -180,7 +171,7 @@ def write_png(path: Path, frame: Frame, result: DetectionResult) -> None:
         return (k.fx_px * p[0] / p[2] + k.cx_px, k.fy_px * p[1] / p[2] + k.cy_px)
 
     for i, d in enumerate(result.detections):
-        colour = tuple(int(c) for c in palette[i])
+        colour = tuple(int(c) for c in colours[i])
         x = Rotation.from_quat(d.quat_xyzw).as_matrix()[:, 0]
         half = 0.5 * d.size_m[0]
         a, b = uv(d.position_m - half * x), uv(d.position_m + half * x)

@@ -1,0 +1,29 @@
+"""Small picture helpers shared by the tools that write PNGs (detect, world render, demo)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def depth_rgb(depth_m: np.ndarray) -> np.ndarray:
+    """A depth image as grey RGB (H x W x 3 uint8): near bright, far dark, invalid black."""
+    depth = np.asarray(depth_m, dtype=np.float64)
+    valid = np.isfinite(depth) & (depth > 0)
+    grey = np.zeros(depth.shape, np.uint8)
+    if valid.any():
+        lo, hi = np.percentile(depth[valid], [1, 99])
+        scaled = 1.0 - (np.clip(depth, lo, hi) - lo) / max(hi - lo, 1e-6)
+        grey = np.where(valid, 40 + 215 * scaled, 0).astype(np.uint8)
+    return np.repeat(grey[:, :, None], 3, axis=2)
+
+
+def outline(mask: np.ndarray) -> np.ndarray:
+    """The boundary pixels of a boolean mask (4-neighbourhood)."""
+    m = np.asarray(mask, bool)
+    inner = np.roll(m, 1, 0) & np.roll(m, -1, 0) & np.roll(m, 1, 1) & np.roll(m, -1, 1)
+    return m & ~inner
+
+
+def palette(n: int) -> np.ndarray:
+    """`n` distinguishable bright colours (n x 3 uint8), the same for the same n."""
+    return np.random.default_rng(0).integers(80, 256, (max(1, n), 3)).astype(np.uint8)
