@@ -32,6 +32,7 @@ from leafbot.runtime import setup_logging
 from leafbot.schemas import (
     CutOutcome,
     DepthFrame,
+    LeafCandidates,
     OrchestratorCommand,
     OrchestratorReply,
     OrchestratorState,
@@ -48,6 +49,7 @@ log = logging.getLogger("leafbot.demo")
 START_ORDER = ("recorder", "world", "arm", "cutter", "camera", "perception", "orchestrator")
 STOP_ORDER = ("orchestrator", "perception", "camera", "cutter", "arm", "world", "recorder")
 PR_SET_PDEATHSIG = 1
+RECENT_FRAMES = 10  # depth frames kept for the trial picture (perception lags a few)
 
 
 class DemoError(Exception):
@@ -225,11 +227,42 @@ class Conductor:
         self.frames: Latest[DepthFrame] = Latest()
         self.state: Latest[OrchestratorState] = Latest()
         self._lock = threading.Lock()
+        # for the trial's picture: recent frames by sequence number, the first frame of the
+        # trial that perception answered, and the targets the robot went for
+        self._recent: dict[int, DepthFrame] = {}
+        self._trial_active = False
+        self._scene: str | None = None
+        self.first_view: tuple[DepthFrame, LeafCandidates] | None = None
+        self.targets: list[tuple[int, tuple[float, float, float]]] = []
         bus.watch_alive(self._on_alive)
         bus.subscribe(keys.WORLD_OUTCOME, CutOutcome, self._on_outcome)
         bus.subscribe(keys.ORCHESTRATOR_TRIAL, TrialSummary, self.summaries.set)
-        bus.subscribe(keys.CAMERA_DEPTH, DepthFrame, self.frames.set)
-        bus.subscribe(keys.ORCHESTRATOR_STATE, OrchestratorState, self.state.set)
+        bus.subscribe(keys.CAMERA_DEPTH, DepthFrame, self._on_frame)
+        bus.subscribe(keys.ORCHESTRATOR_STATE, OrchestratorState, self._on_state)
+        bus.subscribe(keys.PERCEPTION_CANDIDATES, LeafCandidates, self._on_candidates)
+
+    def _on_frame(self, f: DepthFrame) -> None:
+        self.frames.set(f)
+        with self._lock:
+            self._recent[f.header.seq] = f
+            while len(self._recent) > RECENT_FRAMES:
+                del self._recent[min(self._recent)]
+
+    def _on_candidates(self, c: LeafCandidates) -> None:
+        with self._lock:
+            frame = self._recent.get(c.frame_seq)
+            if not self._trial_active or self.first_view is not None or frame is None:
+                return
+            if self._scene is None or frame.scene == self._scene:
+                self.first_view = (frame, c)
+
+    def _on_state(self, st: OrchestratorState) -> None:
+        self.state.set(st)
+        with self._lock:
+            if self._trial_active and st.target_stem_m is not None:
+                target = (st.attempt, st.target_stem_m)
+                if target not in self.targets:
+                    self.targets.append(target)
 
     def _on_alive(self, name: str, alive: bool) -> None:
         with self._lock:
@@ -272,8 +305,21 @@ class Conductor:
             if time.monotonic() > deadline:
                 raise DemoError(f"the camera did not show scene {scene_seed} in {timeout_s:.0f} s")
 
-    def run_trial(self, trial: int, cluster: Cluster, timeout_s: float) -> TrialSummary:
+    def run_trial(
+        self, trial: int, cluster: Cluster, timeout_s: float, scene: str | None = None
+    ) -> TrialSummary:
+        """Run one trial; `scene` (when given) is the only scene its picture may show."""
         self.take_outcomes()
+        with self._lock:
+            self._trial_active, self.first_view, self.targets = True, None, []
+            self._scene = scene
+        try:
+            return self._run_trial(trial, cluster, timeout_s)
+        finally:
+            with self._lock:
+                self._trial_active = False
+
+    def _run_trial(self, trial: int, cluster: Cluster, timeout_s: float) -> TrialSummary:
         cmd = OrchestratorCommand(
             header=self.bus.header("base"),
             command_id=uuid.uuid4().hex[:8],
@@ -373,12 +419,14 @@ def run_demo(args: argparse.Namespace) -> int:
             scene = args.seed + i - 1
             print(f"trial {i}/{args.trials}: scene {scene}", flush=True)
             conductor.reset_world(scene, cluster)
-            summary = conductor.run_trial(i, cluster, timeout_s=600.0)
+            summary = conductor.run_trial(i, cluster, timeout_s=600.0, scene=str(scene))
             if summary.ended_because.startswith("fault"):
                 print(f"  trial {i} faulted ({summary.ended_because}); resetting", flush=True)
                 conductor.reset_orchestrator()
-            scored = score_trial(summary, conductor.take_outcomes())
+            outcomes = conductor.take_outcomes()
+            scored = score_trial(summary, outcomes)
             scored["scene_seed"] = scene
+            scored["picture"] = _trial_picture(run_dir, i, conductor, outcomes, summary)
             trials.append(scored)
             c = scored["counts"]
             print(
@@ -408,6 +456,28 @@ def run_demo(args: argparse.Namespace) -> int:
     if not args.no_record:
         print(f"wrote {run_dir / 'session.mcap'}")
     return 130 if interrupted else 0
+
+
+def _trial_picture(
+    run_dir: Path, trial: int, conductor: Conductor, outcomes: list[CutOutcome], s: TrialSummary
+) -> str | None:
+    """`trial-NN.png` in the run folder (its name), or None when no frame was answered."""
+    from leafbot.trial_picture import draw_trial
+
+    if conductor.first_view is None:
+        return None
+    frame, candidates = conductor.first_view
+    path = run_dir / f"trial-{trial:02d}.png"
+    title = (
+        f"trial {trial}, scene {frame.scene}: {len(candidates.candidates)} candidates, "
+        f"{len(s.attempts)} attempts"
+    )
+    try:
+        draw_trial(path, frame, candidates, conductor.targets, outcomes, title)
+    except Exception as exc:  # a picture must never cost the run its numbers
+        log.warning("trial %d picture: %s", trial, exc)
+        return None
+    return path.name
 
 
 def _finish(cluster: Cluster, bus: Bus | None, router) -> None:

@@ -15,6 +15,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "bus": ("leafbot.bench.bus", "depth frames through a router: Bus vs raw zenoh"),
     "cutter": ("leafbot.bench.cutter", "command round trip over the pty, cut to gates closed"),
     "arm": ("leafbot.bench.arm", "IK, viability check against a cloud, retrieval motion time"),
+    "camera": ("leafbot.bench.camera", "synthetic D435i frames per second, moving and at rest"),
 }
 
 

@@ -10,8 +10,10 @@ import time
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import pytest
 from mcap.reader import make_reader
+from PIL import Image
 
 from leafbot import config as config_mod
 from leafbot.demo import START_ORDER, Cluster, Conductor, free_port
@@ -55,6 +57,14 @@ def test_demo_runs_a_trial_and_records_every_key(
     assert counts["viable"] <= counts["candidate"] <= counts["potential"]
     assert counts["captured"] <= sum(len(t["outcomes"]) for t in summary["trials"])
     assert set(summary["times_s"]) == {"perception", "actuation", "overall"}
+    # a picture per trial: the first frame of the trial with what was found and what came of it
+    for t in summary["trials"]:
+        assert t["picture"] == f"trial-{t['trial']:02d}.png"
+        with Image.open(out / t["picture"]) as picture:
+            assert picture.size == (848, 480)
+            marked = np.asarray(picture.convert("RGB"))
+            cyan = (marked[:, :, 0] < 10) & (marked[:, :, 1] > 200) & (marked[:, :, 2] > 240)
+            assert cyan.sum() > 10  # candidate circles were drawn on the depth image
 
     with (out / "session.mcap").open("rb") as f:
         reader = make_reader(f)
