@@ -341,6 +341,9 @@ class AliveWatcher:
             if reply.ok is not None:
                 found.add(str(reply.ok.key_expr)[len(self._prefix) :])
         with self._lock:
+            alive = {name for name, up in self._alive.items() if up}
+            if found != alive:
+                log.debug("liveliness: tokens %s, reported alive %s", sorted(found), sorted(alive))
             for name in sorted(found):
                 if self._events[name] == before.get(name, 0) and not self._alive.get(name):
                     self._report(name, True)

@@ -35,7 +35,10 @@ TIME_SCALE = 10
 # Runs in a namespace: prints one JSON line per liveliness change, orchestrator state and
 # cutter arming change (with time.time()), so the test can time what it sees.
 OBSERVER = r"""
-import json, sys, time
+import json, logging, sys, time
+logging.basicConfig(level=logging.DEBUG, format="%(asctime)s %(name)s %(message)s")
+for noisy in ("zenoh", "urllib3"):
+    logging.getLogger(noisy).setLevel(logging.WARNING)
 from leafbot.schemas import CutterStatus, OrchestratorState, keys
 from leafbot.services.bus import Bus, ZenohSettings
 s = ZenohSettings(config_file=sys.argv[2], mode="client", connect=(sys.argv[1],))
@@ -171,7 +174,7 @@ class TwoHosts:
             [*self.exec_prefix(ns), sys.executable, "-c", OBSERVER, ENDPOINT, str(zcfg)],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
+            stderr=(self.tmp / f"observer-{len(self.helpers)}.log").open("ab"),
             text=True,
         )
         self.helpers.append(p)
@@ -368,6 +371,63 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     assert laptop_side.wait(1.0, after=down, kind="orch", value="FAULT")
     summary = hosts.conduct(trial=2, seed=8, reset=True)
     assert summary["trial"] == 2
+
+
+# Runs in the laptop namespace: garbage on every key, and garbage queries on every command
+# key; prints how many queries got an error reply (not a timeout).
+GARBAGE = r"""
+import json, sys, time
+import zenoh
+from leafbot.schemas import keys
+from leafbot.services.bus import ZenohSettings, open_session
+s = open_session(ZenohSettings(config_file=sys.argv[2], mode="client", connect=(sys.argv[1],)))
+blobs = [b"", b"\xc1", b"\x93\x01\x02", b"not msgpack at all", bytes(range(256)) * 40,
+         b"\x81\xa4type\xa9NoSuchMsg"]
+subjects = [v for k, v in vars(keys).items() if k.isupper() and isinstance(v, str)
+            and "/" in v]
+for _ in range(5):
+    for suffix in subjects:
+        for blob in blobs:
+            s.put(keys.key("r1", suffix), blob)
+    time.sleep(0.05)
+errors = {}
+for suffix in (keys.ARM_CMD, keys.CUTTER_CMD, keys.ORCHESTRATOR_CMD, keys.WORLD_CMD):
+    for reply in s.get(keys.key("r1", suffix), payload=b"\xc1garbage", timeout=5.0):
+        errors[suffix] = reply.err is not None
+print(json.dumps({"subjects": len(subjects), "error_replies": errors}), flush=True)
+s.close()
+"""
+
+
+def test_garbage_on_every_key_is_counted_and_every_service_keeps_serving(
+    hosts: TwoHosts, record_property: object
+) -> None:
+    zcfg = REPO / "config" / "zenoh" / "laptop-client.json5"
+    done = subprocess.run(
+        [*hosts.exec_prefix(hosts.laptop), sys.executable, "-c", GARBAGE, ENDPOINT, str(zcfg)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    # every command key answered the garbage query with an error naming the problem
+    assert result["error_replies"] == {
+        "arm/cmd": True, "cutter/cmd": True, "orchestrator/cmd": True, "world/cmd": True,
+    }  # fmt: skip
+    time.sleep(1.0)
+    dropped = {}
+    for name in (*ROBOT_SERVICES, *LAPTOP_SERVICES):
+        assert hosts.procs[name].poll() is None, f"{name} died of garbage\n{hosts.logs()}"
+        text = (hosts.tmp / f"{name}.log").read_text(errors="replace")
+        dropped[name] = text.count("dropped a bad message")
+    report(record_property, "garbage_logged_drops_per_service", dropped)
+    # every service that subscribes to something logged the garbage it dropped (the recorder
+    # records raw bytes and drops nothing)
+    for name in ("world", "arm", "cutter", "camera", "perception", "orchestrator"):
+        assert dropped[name] > 0, f"{name} logged no dropped messages\n{hosts.logs()}"
+    summary = hosts.conduct(trial=1, seed=9)
+    assert summary["trial"] == 1
 
 
 def _try_conduct(hosts: TwoHosts) -> None:
