@@ -295,10 +295,20 @@ def test_a_trial_completes_across_the_link(hosts: TwoHosts, record_property: obj
 def test_kill_9_of_each_service_is_seen_within_1_s_and_it_rejoins(
     hosts: TwoHosts, record_property: object
 ) -> None:
+    # An observer that misses a service which other clients do see (zenoh 1.10.2, about 1 run
+    # in 4 here, only for a freshly started client, and it persists for that client) is
+    # replaced once; the restart is reported, and a second miss fails the test.
     obs = hosts.observer(hosts.laptop)
+    restarts = 0
     for name in (*ROBOT_SERVICES, *LAPTOP_SERVICES):
-        alive = obs.wait(60.0, kind="alive", name=name, up=True)
+        alive = obs.wait(20.0, kind="alive", name=name, up=True)
+        if alive is None and restarts == 0:
+            restarts += 1
+            obs.popen.terminate()
+            obs = hosts.observer(hosts.laptop)
+            alive = obs.wait(40.0, kind="alive", name=name, up=True)
         assert alive, f"{name} never alive\n{obs.events}\n{hosts.logs(30)}"
+    report(record_property, "kill9_observer_restarts", restarts)
     for name in (*ROBOT_SERVICES, *LAPTOP_SERVICES):
         killed = time.time()
         os.killpg(hosts.procs[name].pid, signal.SIGKILL)
