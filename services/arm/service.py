@@ -116,13 +116,18 @@ class Planner:
         )
         origin = cut.position_array()
         r_cut = Rotation.from_quat(cut.quat_array())
+        near: np.ndarray | None = None
+        if obstacles_m is not None and len(obstacles_m):
+            # Every variant's swept box lies in one ball about the cut pose (they share its
+            # origin): points outside it cannot count, so each variant tests only the rest.
+            rel = obstacles_m - origin
+            near = rel[np.einsum("ij,ij->i", rel, rel) <= self._swept_reach_m(travel_m) ** 2]
         variants = []
         for order, (yaw, tilt, flip) in enumerate(self.approach_variants):
             r = r_cut * Rotation.from_euler("yxz", [yaw, tilt, flip])
             hits = 0
-            if obstacles_m is not None and len(obstacles_m):
-                local = (obstacles_m - origin) @ r.as_matrix()
-                hits = points_in_swept_box(local, travel_m, self.box, self.margin_m)
+            if near is not None and len(near):
+                hits = points_in_swept_box(near @ r.as_matrix(), travel_m, self.box, self.margin_m)
             variants.append((hits > self.max_hits, order, hits, r, (yaw, tilt, flip)))
         variants.sort(key=lambda v: (v[0], v[1]))
         first_reason = ""
@@ -181,6 +186,12 @@ class Planner:
                 f"on every one of {len(variants)} approaches"
             )
         return CheckResult(False, first_reason, candidate, None, None, 0.0, None, -1)
+
+    def _swept_reach_m(self, travel_m: float) -> float:
+        """The radius about the cut pose's origin that holds the whole swept chamber."""
+        m, b = self.margin_m, self.box
+        along = b.depth_m + b.body_depth_m + travel_m + m
+        return float(np.sqrt((b.width_m / 2 + m) ** 2 + (b.height_m / 2 + m) ** 2 + along**2))
 
     def _joint_move_hits(self, trajectory, obstacles_m: np.ndarray, samples: int = 12) -> int:
         ts = np.linspace(0.0, trajectory.duration_s, samples)

@@ -69,3 +69,17 @@ def test_approach_variants_start_at_the_nominal_approach() -> None:
     v = approach_variants()
     assert v[0] == (0.0, 0.0, 0.0)
     assert len(v) == len(set(v)) == 50
+
+
+def test_the_clearance_ball_holds_every_corner_of_every_swept_box(model) -> None:
+    # the check tests only cloud points within this ball of the cut pose, for every variant
+    planner = Planner(model, MAXIMUM, 0.2)
+    travel = 0.12
+    reach = planner._swept_reach_m(travel)
+    b, m = planner.box, planner.margin_m
+    far_z = -(b.depth_m + b.body_depth_m + travel + m)
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            for z in (m, far_z):
+                corner = np.array([sx * (b.width_m / 2 + m), sy * (b.height_m / 2 + m), z])
+                assert np.linalg.norm(corner) <= reach + 1e-12
