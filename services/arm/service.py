@@ -2,8 +2,9 @@
 `arm/state` at `arm.state_rate_hz`.
 
 The backend here is the kinematic simulation (`sim.py`) on the Kinova model of
-`kinematics.py`; a hardware backend (kinova-ros actions, or Kinova's SDK) implements the same
-four calls: `joints()`, `execute(trajectory, command_id)`, `stop()`, `snapshot()`.
+`kinematics.py`; a hardware backend (kinova-ros, or Kinova's SDK) implements the
+`ArmBackend` interface of `backend.py` (start, step, stop, moving), which also says how
+kinova-ros would map onto it.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from leafbot.schemas import (
     keys,
 )
 
+from .backend import ArmBackend
 from .clearance import (
     ChamberBox,
     exclude_leaf,
@@ -319,7 +321,7 @@ def run(ctx: ServiceContext) -> None:
     cfg = ctx.config.arm
     model = arm_model(ctx.config)
     planner = Planner(model, SPEEDS[cfg.speed], cfg.linear_speed_m_s)
-    sim = SimArm(model.home_q)
+    sim: ArmBackend = SimArm(model.home_q)
     lock = threading.Lock()
     pub = ctx.bus.publisher(keys.ARM_STATE)
     clock = ctx.clock

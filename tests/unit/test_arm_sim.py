@@ -83,3 +83,10 @@ def test_the_clearance_ball_holds_every_corner_of_every_swept_box(model) -> None
             for z in (m, far_z):
                 corner = np.array([sx * (b.width_m / 2 + m), sy * (b.height_m / 2 + m), z])
                 assert np.linalg.norm(corner) <= reach + 1e-12
+
+
+def test_the_simulated_arm_implements_the_backend_interface(model) -> None:
+    from leafbot.services.arm.backend import ArmBackend
+
+    assert isinstance(SimArm(model.home_q), ArmBackend)
+    assert not isinstance(object(), ArmBackend)
