@@ -1,0 +1,102 @@
+"""The arm service as its own process on a loopback router: state rate, motion, stop, and
+commands it must refuse."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from leafbot.demo import Cluster, Conductor, free_port
+from leafbot.router import open_router
+from leafbot.schemas import ArmCommand, ArmReply, ArmState, Pose, keys
+from leafbot.services.bus import Bus, ZenohSettings
+
+pytestmark = pytest.mark.integration
+
+
+def _wait(pred, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if v := pred():
+            return v
+        time.sleep(0.01)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_arm_service_moves_stops_and_refuses(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(endpoint)
+    cluster = Cluster([f'zenoh.connect=["{endpoint}"]', "sim.time_scale=1"], tmp_path)
+    bus = Bus.open(ZenohSettings(mode="client", connect=(endpoint,)), "r1", "orchestrator")
+    states: list[tuple[float, ArmState]] = []
+    lock = threading.Lock()
+
+    def on_state(s: ArmState) -> None:
+        with lock:
+            states.append((time.monotonic(), s))
+
+    def latest() -> ArmState:
+        with lock:
+            return states[-1][1]
+
+    def cmd(kind: str, cid: str, **kw) -> ArmReply:
+        c = ArmCommand(header=bus.header(), command_id=cid, kind=kind, **kw)  # type: ignore[arg-type]
+        return bus.request(keys.ARM_CMD, c, ArmReply, timeout_s=10.0)
+
+    try:
+        bus.subscribe(keys.ARM_STATE, ArmState, on_state)
+        cluster.start("arm")
+        Conductor(bus).wait_alive(("arm",), cluster, 60.0)
+        _wait(lambda: len(states) > 30, 20, "arm/state")
+        with lock:
+            t = [s[0] for s in states[-26:]]
+        rate_hz = 25 / (t[-1] - t[0])
+        assert rate_hz >= 20.0, rate_hz
+        home = np.array(latest().joints_rad)
+
+        # a long joint move: accepted, moving, and a second motion while moving is refused
+        goal = home + np.array([0.6, 0.0, 0.0, 0.0, 0.0, 0.0])
+        r = cmd("move_joints", "m1", joints_rad=[float(v) for v in goal])
+        assert r.accepted and r.planned_duration_s > 1.0, r.reason
+        _wait(lambda: latest().moving and latest().command_id == "m1", 5, "moving")
+        busy = cmd("move_joints", "m2", joints_rad=[float(v) for v in home])
+        assert not busy.accepted and busy.reason
+        # stop halts within about one control cycle (40 ms at 25 Hz), here within 3 states
+        sent = time.monotonic()
+        assert cmd("stop", "s1").accepted
+        stopped = _wait(lambda: not latest().moving and latest(), 2, "stopped")
+        assert stopped.phase == "aborted"
+        with lock:
+            after = [s for tt, s in states if tt >= sent]
+        assert len([s for s in after if s.moving]) <= 3
+        q_stop = np.array(stopped.joints_rad)
+        time.sleep(0.3)
+        np.testing.assert_allclose(latest().joints_rad, q_stop, atol=1e-9)  # it stays put
+        assert 0.0 < abs(q_stop[0] - home[0]) < 0.6  # stopped part-way
+
+        # bad input: a rejection with a reason, never a motion
+        for kw in (
+            {"joints_rad": [0.0] * 5},
+            {"joints_rad": [math.nan] * 6},
+        ):
+            r = cmd("move_joints", "bad", **kw)
+            assert not r.accepted and r.reason, kw
+        for pose in (
+            Pose(position=(math.nan, 0.0, 0.4)),
+            Pose(position=(0.3, 0.0, 0.4), orientation=(0.0, 0.0, 0.0, 3.0)),
+            Pose(position=(3.0, 0.0, 0.4)),
+        ):
+            r = cmd("move_pose", "bad", pose=pose)
+            assert not r.accepted and r.reason, pose
+        time.sleep(0.2)
+        assert not latest().moving
+        np.testing.assert_allclose(latest().joints_rad, q_stop, atol=1e-9)
+    finally:
+        cluster.stop_all()
+        bus.close()
+        router.close()
