@@ -81,6 +81,9 @@ class ArmSection(_Section, frozen=True):
     state_rate_hz: Annotated[float, msgspec.Meta(ge=20, le=500)] = 25.0
     cutter_offset_m: Annotated[float, msgspec.Meta(ge=0, le=0.5)] = 0.205
     linear_speed_m_s: Annotated[float, msgspec.Meta(gt=0, le=0.5)] = 0.2
+    # Wood the camera cannot see: beyond every detected leaf's stem point, along its midrib
+    # away from the blade, this far is treated as an obstacle in the clearance check (0: off)
+    twig_prior_m: Annotated[float, msgspec.Meta(ge=0, le=0.1)] = 0.03
 
 
 class CutterSection(_Section, frozen=True):

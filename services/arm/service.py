@@ -41,6 +41,12 @@ from .motion import DRIVER_DEFAULT, MAXIMUM, SpeedLimits, plan_joint_move, plan_
 from .sim import SimArm
 
 log = logging.getLogger("leafbot.arm")
+# the twig prior (see `CloudCache.twig_points`)
+TWIG_START_M = 0.006
+TWIG_STEP_M = 0.004
+TWIG_SAME_M = (
+    0.02  # a candidate whose stem is this close to the target's is the target (frames differ)
+)
 
 SPEEDS = {"maximum": MAXIMUM, "driver_default": DRIVER_DEFAULT}
 
@@ -250,9 +256,10 @@ class CloudCache:
     """The latest depth frame as a voxel-downsampled cloud in the base frame, made on demand
     (only a viability check needs it) and once per frame."""
 
-    def __init__(self, voxel_m: float = 0.005, stride: int = 2) -> None:
+    def __init__(self, voxel_m: float = 0.005, stride: int = 2, twig_prior_m: float = 0.0) -> None:
         self.voxel_m = voxel_m
         self.stride = stride
+        self.twig_prior_m = twig_prior_m
         self._frame: DepthFrame | None = None
         self._leaves: LeafCandidates | None = None
         self._obstacles: tuple[tuple[int, int], np.ndarray] | None = None
@@ -292,6 +299,28 @@ class CloudCache:
             )
         self._obstacles = (key, points)
         return points
+
+    def twig_points(self, target_stem_m: np.ndarray | None, weight: int) -> np.ndarray:
+        """Points standing for the twig each detected leaf hangs on (none for the target):
+        from 6 mm to `twig_prior_m` beyond its stem point along -midrib, every 4 mm, each
+        `weight` times so that one of them inside the chamber is a collision."""
+        with self._lock:
+            leaves = self._leaves
+        if leaves is None or self.twig_prior_m <= 0:
+            return np.zeros((0, 3))
+        steps = np.arange(TWIG_START_M, self.twig_prior_m + 1e-9, TWIG_STEP_M)
+        out = []
+        for c in leaves.candidates:
+            if c.stem_base is None:
+                continue
+            stem = np.asarray(c.stem_base, dtype=float)
+            if target_stem_m is not None and np.linalg.norm(stem - target_stem_m) < TWIG_SAME_M:
+                continue
+            axis = Rotation.from_quat(c.pose_base.quat_array()).as_matrix()[:, 0]
+            out.append(stem - steps[:, None] * axis)
+        if not out:
+            return np.zeros((0, 3))
+        return np.repeat(np.vstack(out), weight, axis=0)
 
     def points(self) -> np.ndarray | None:
         with self._lock:
@@ -333,7 +362,7 @@ def run(ctx: ServiceContext) -> None:
             header=pub.header("base"), command_id=cmd.command_id, accepted=ok, reason=reason, **kw
         )
 
-    cloud = CloudCache(voxel_m=0.005)
+    cloud = CloudCache(voxel_m=0.005, twig_prior_m=cfg.twig_prior_m)
 
     def handle(cmd: ArmCommand) -> ArmReply:
         if cmd.kind == "check":
@@ -381,6 +410,10 @@ def run(ctx: ServiceContext) -> None:
                     None if cmd.stem_m is None else np.asarray(cmd.stem_m),
                     cmd.pose.position_array(),
                 )
+            if obstacles is not None:
+                stem = None if cmd.stem_m is None else np.asarray(cmd.stem_m, dtype=float)
+                twigs = cloud.twig_points(stem, planner.max_hits + 1)
+                obstacles = np.vstack([obstacles, twigs]) if len(twigs) else obstacles
             res = planner.check(q, cmd.pose, cmd.offset_pose, obstacles)
         except ArmError as exc:
             return reply(cmd, False, str(exc))

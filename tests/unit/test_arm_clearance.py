@@ -59,3 +59,34 @@ def test_voxel_downsample_keeps_one_point_per_voxel() -> None:
     pts = np.array([[0.001, 0.001, 0.001], [0.002, 0.002, 0.002], [0.011, 0.0, 0.0]])
     assert len(voxel_downsample(pts, 0.005)) == 2
     assert voxel_downsample(np.zeros((0, 3)), 0.005).shape == (0, 3)
+
+
+def test_the_twig_prior_puts_wood_beyond_every_stem_but_the_targets() -> None:
+    from leafbot.schemas import Header, LeafCandidate, LeafCandidates, Pose
+    from leafbot.services.arm.service import CloudCache
+
+    def leaf(cid: int, stem: tuple[float, float, float]) -> LeafCandidate:
+        # midrib along +x: the twig lies along -x beyond the stem
+        centre = (stem[0] + 0.05, stem[1], stem[2])
+        return LeafCandidate(candidate_id=cid, pose_camera=Pose(position=centre),
+                             pose_base=Pose(position=centre), size_m=(0.1, 0.05, 0.003),
+                             stem_base=stem, points=100, score=1.0)  # fmt: skip
+
+    cache = CloudCache(twig_prior_m=0.03)
+    cache.set_leaves(
+        LeafCandidates(
+            header=Header(stamp_ns=0, seq=1, frame_id="base", source="t"),
+            frame_seq=1,
+            frame_stamp_ns=0,
+            camera_pose=Pose(position=(0, 0, 0)),
+            method="t",
+            candidates=[leaf(1, (0.5, 0.0, 0.5)), leaf(2, (0.5, 0.2, 0.5))],
+            timing_ms={},
+        )
+    )
+    pts = cache.twig_points(np.array([0.5, 0.0, 0.5]), weight=4)  # leaf 1 is the target
+    assert len(pts) == 7 * 4  # 6, 10, ..., 30 mm beyond leaf 2's stem, 4 times each
+    assert np.allclose(pts[:, 1], 0.2) and np.all(pts[:, 0] < 0.5 - 0.005)
+    assert np.isclose(pts[:, 0].min(), 0.5 - 0.03)
+    assert len(cache.twig_points(None, weight=1)) == 14  # no target: both leaves' twigs
+    assert len(CloudCache(twig_prior_m=0.0).twig_points(None, 1)) == 0  # off
