@@ -83,6 +83,7 @@ LENGTH_PER_SIGMA = 4.16
 WIDTH_PER_SIGMA = 4.08
 _MAY_BE_ZERO = (
     "min_score",
+    "stem_extension",
     "depth_unit_m",
     "skew_weight",
     "widen_weight",
@@ -146,6 +147,11 @@ class LeafSegParams:
     behind_weight: float = 1.25
     skew_weight: float = 0.0
     thin_vote_weight: float = 0.0
+    # The narrow base of an obovate blade is thin in the image and loses pixels at depth
+    # edges, so the points' stem end lies inside the blade: the stem point (and the length)
+    # is extended beyond it by this fraction of the measured length. Measured on the tuning
+    # scenes (seeds 0-23 indoor): the stem end sat a median 0.138 x length inside the blade.
+    stem_extension: float = 0.13
     min_score: float = 0.3
     # Refuse inputs with more valid points than this (CloudTooLargeError).
     max_points: int = 2_000_000
@@ -715,7 +721,9 @@ class LeafSegDetector:
         sy = np.where(flip[lp], -sy, sy)
         n_near = np.bincount(lp, near, m)
         stem_y = np.bincount(lp, near * sy, m) / np.maximum(n_near, 1)
-        stem = centre + lo[:, None] * xax + stem_y[:, None] * yax
+        extend = p.stem_extension * length
+        stem = centre + (lo - extend)[:, None] * xax + stem_y[:, None] * yax
+        length = length + extend
         frames = np.stack([xax, yax, zax], axis=2)
         quats = Rotation.from_matrix(frames[good]).as_quat()
         pixels = self._full_pixels(f, lp, idx, good, m) if p.trace_pixels else None
