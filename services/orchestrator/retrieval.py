@@ -117,10 +117,18 @@ def size_ok(candidate: LeafCandidate, min_length_m: float, max_length_m: float) 
     return True, ""
 
 
+# A detection shorter than this is most likely part of a leaf: on the tuning scenes (seeds 0-11
+# indoor) the midrib was within 20 deg of the truth for 31 % of detections in the shortest
+# quarter (< 55 mm) and 78 % in the longest (> 94 mm); the avocado's mean length is 91 mm.
+FULL_LENGTH_M = 0.09
+
+
 def rank_key(target: Target, home_position_m: np.ndarray) -> tuple[float, ...]:
-    """Best first: higher confidence, then nearer the cutter's home position."""
+    """Best first: higher confidence times how complete the leaf looks (its detected length
+    up to `FULL_LENGTH_M`), then nearer the cutter's home position."""
     dist = float(np.linalg.norm(target.position - home_position_m))
-    return (-float(target.candidate.score), dist)
+    complete = min(1.0, float(target.candidate.size_m[0]) / FULL_LENGTH_M)
+    return (-round(float(target.candidate.score) * complete, 1), dist)
 
 
 class CandidateQueue:

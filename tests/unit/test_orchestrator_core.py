@@ -166,3 +166,22 @@ def test_counts_are_the_first_view_plus_what_was_attempted() -> None:
     picked = q.next(np.zeros(3))
     assert picked is not None
     assert q.counts() == {"potential": 2, "candidate": 2, "viable": 2}
+
+
+def test_ranking_prefers_leaves_that_look_whole_then_the_nearest() -> None:
+    from leafbot.services.orchestrator.retrieval import Target, rank_key
+
+    home = np.array([0.0, 0.0, 0.0])
+
+    def target(cid: int, x: float, length: float, score: float = 1.0) -> Target:
+        c = leaf(cid, (x, 0.0, 0.0), score=score, length=length)
+        return Target(candidate=c, plan=plan_retrieval(c))
+
+    ts = [
+        target(1, 0.30, 0.055),  # near, but most likely part of a leaf
+        target(2, 0.50, 0.095),  # far and whole
+        target(3, 0.40, 0.110),  # nearer and whole
+        target(4, 0.20, 0.100, score=0.4),  # whole but unsure
+    ]
+    order = [t.candidate.candidate_id for t in sorted(ts, key=lambda t: rank_key(t, home))]
+    assert order == [3, 2, 1, 4]
