@@ -24,6 +24,15 @@ def outline(mask: np.ndarray) -> np.ndarray:
     return m & ~inner
 
 
+def project_px(
+    p_cam: np.ndarray, fx: float, fy: float, cx: float, cy: float, min_z_m: float = 1e-6
+) -> tuple[float, float] | None:
+    """Pixel (u, v) of a camera-frame point (x right, y down, z forward), or None behind."""
+    if p_cam[2] <= min_z_m:
+        return None
+    return (float(fx * p_cam[0] / p_cam[2] + cx), float(fy * p_cam[1] / p_cam[2] + cy))
+
+
 def palette(n: int) -> np.ndarray:
     """`n` distinguishable bright colours (n x 3 uint8), the same for the same n."""
     return np.random.default_rng(0).integers(80, 256, (max(1, n), 3)).astype(np.uint8)

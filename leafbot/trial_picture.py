@@ -37,7 +37,7 @@ def draw_trial(
     chamber's centre coloured by its outcome, and a legend of the outcomes."""
     from PIL import Image, ImageDraw
 
-    from leafbot.images import depth_rgb
+    from leafbot.images import depth_rgb, project_px
 
     depth_m = frame.depth.to_numpy().astype(np.float32) * frame.depth_scale_m
     k = frame.intrinsics
@@ -45,12 +45,10 @@ def draw_trial(
     draw = ImageDraw.Draw(img)
 
     def uv(p_cam: np.ndarray) -> tuple[float, float] | None:
-        if p_cam[2] <= 1e-3:
+        q = project_px(p_cam, k.fx, k.fy, k.cx, k.cy, min_z_m=1e-3)
+        if q is None or not (-50 <= q[0] < k.width + 50 and -50 <= q[1] < k.height + 50):
             return None
-        u, v = k.fx * p_cam[0] / p_cam[2] + k.cx, k.fy * p_cam[1] / p_cam[2] + k.cy
-        return (
-            (float(u), float(v)) if -50 <= u < k.width + 50 and -50 <= v < k.height + 50 else None
-        )
+        return q
 
     if candidates is not None:
         for c in candidates.candidates:

@@ -8,8 +8,12 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from leafbot.services.world.views import View
 
 DRAW_VISIBLE_FRACTION = 0.2
 
@@ -73,11 +77,8 @@ def render_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def write_view(view: object, out: Path, name: str, image: bool = False) -> list[Path]:
+def write_view(view: View, out: Path, name: str, image: bool = False) -> list[Path]:
     """`<name>.npz` (depth_mm uint16, intrinsics), `<name>.ply`, `<name>.json` (+ `.png`)."""
-    from leafbot.services.world.views import View
-
-    assert isinstance(view, View)
     k = view.intrinsics
     depth_mm = np.round(view.depth_m * 1000.0).clip(0, 65535).astype(np.uint16)
     paths = [out / f"{name}.npz", out / f"{name}.ply", out / f"{name}.json"]
@@ -107,16 +108,14 @@ def write_ply(path: Path, points_m: np.ndarray) -> None:
         f.write(pts.tobytes())
 
 
-def write_truth_png(path: Path, view: object) -> None:
+def write_truth_png(path: Path, view: View) -> None:
     """The depth image with each true leaf's visible blade outlined and, for leaves at least
     `DRAW_VISIBLE_FRACTION` visible, the midrib drawn from the blade start (red dot) to the
     tip and the petiole base as a small square."""
     from PIL import Image, ImageDraw
 
-    from leafbot.images import depth_rgb, outline, palette
-    from leafbot.services.world.views import View
+    from leafbot.images import depth_rgb, outline, palette, project_px
 
-    assert isinstance(view, View)
     k = view.intrinsics
     rgb = depth_rgb(view.depth_m)
     colours = palette(len(view.leaves))
@@ -126,9 +125,7 @@ def write_truth_png(path: Path, view: object) -> None:
     draw = ImageDraw.Draw(img)
 
     def uv(p: np.ndarray) -> tuple[float, float] | None:
-        if p[2] <= 1e-6:
-            return None
-        return (k.fx * p[0] / p[2] + k.cx, k.fy * p[1] / p[2] + k.cy)
+        return project_px(p, k.fx, k.fy, k.cx, k.cy)
 
     for i, leaf in enumerate(view.leaves):
         if leaf.visible_fraction < DRAW_VISIBLE_FRACTION:

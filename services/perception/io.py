@@ -148,7 +148,7 @@ def write_png(path: Path, frame: Frame, result: DetectionResult) -> None:
     projection of their points."""
     from PIL import Image, ImageDraw
 
-    from leafbot.images import depth_rgb, outline, palette
+    from leafbot.images import depth_rgb, outline, palette, project_px
 
     depth, k = frame.depth_m, frame.intrinsics
     if depth is None or k is None:
@@ -166,9 +166,7 @@ def write_png(path: Path, frame: Frame, result: DetectionResult) -> None:
     draw = ImageDraw.Draw(image)
 
     def uv(p: np.ndarray) -> tuple[float, float] | None:
-        if p[2] <= 1e-6:
-            return None
-        return (k.fx_px * p[0] / p[2] + k.cx_px, k.fy_px * p[1] / p[2] + k.cy_px)
+        return project_px(p, k.fx_px, k.fy_px, k.cx_px, k.cy_px)
 
     for i, d in enumerate(result.detections):
         colour = tuple(int(c) for c in colours[i])

@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import pytest
 
-from leafbot.demo import free_port
-from leafbot.router import open_router
 from leafbot.schemas import (
     CutterCommand,
     CutterReply,
@@ -20,14 +18,6 @@ from leafbot.services.bus import Bus, ZenohSettings
 from leafbot.services.bus.errors import RequestError, RequestTimeout
 
 pytestmark = pytest.mark.integration
-
-
-@pytest.fixture
-def endpoint() -> Iterator[str]:
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    session = open_router(ep)
-    yield ep
-    session.close()
 
 
 def _bus(ep: str, name: str) -> Bus:
@@ -49,8 +39,8 @@ def _state(bus: Bus, state: str) -> OrchestratorState:
     )
 
 
-def test_garbage_on_a_key_is_counted_and_the_subscriber_keeps_serving(endpoint: str) -> None:
-    with _bus(endpoint, "a") as pub_bus, _bus(endpoint, "b") as sub_bus:
+def test_garbage_on_a_key_is_counted_and_the_subscriber_keeps_serving(router: str) -> None:
+    with _bus(router, "a") as pub_bus, _bus(router, "b") as sub_bus:
         got: list[str] = []
         sub_bus.subscribe(keys.ORCHESTRATOR_STATE, OrchestratorState, lambda m: got.append(m.state))
         pub = pub_bus.publisher(keys.ORCHESTRATOR_STATE)
@@ -66,8 +56,8 @@ def test_garbage_on_a_key_is_counted_and_the_subscriber_keeps_serving(endpoint: 
         assert "OrchestratorState" in sub_bus.stats.last_error
 
 
-def test_a_request_gets_its_reply_an_error_or_a_timeout(endpoint: str) -> None:
-    with _bus(endpoint, "cutter") as server, _bus(endpoint, "orchestrator") as client:
+def test_a_request_gets_its_reply_an_error_or_a_timeout(router: str) -> None:
+    with _bus(router, "cutter") as server, _bus(router, "orchestrator") as client:
 
         def handle(cmd: CutterCommand) -> CutterReply:
             if cmd.kind == "cut":
@@ -98,7 +88,7 @@ def test_a_request_gets_its_reply_an_error_or_a_timeout(endpoint: str) -> None:
 
 
 def test_liveliness_watch_reports_each_service_once_and_reconciles_a_missed_token(
-    endpoint: str,
+    router: str,
 ) -> None:
     seen: list[tuple[str, bool]] = []
     lock = threading.Lock()
@@ -107,13 +97,13 @@ def test_liveliness_watch_reports_each_service_once_and_reconciles_a_missed_toke
         with lock:
             seen.append((name, up))
 
-    with _bus(endpoint, "watcher") as watcher_bus:
-        early = _bus(endpoint, "arm")
+    with _bus(router, "watcher") as watcher_bus:
+        early = _bus(router, "arm")
         early.declare_alive()
         time.sleep(0.3)
         watcher = watcher_bus.watch_alive(on_alive, reconcile_s=0)  # reconcile by hand below
         assert _until(lambda: ("arm", True) in seen), seen  # history: alive before the watch
-        late = _bus(endpoint, "cutter")
+        late = _bus(router, "cutter")
         late.declare_alive()
         assert _until(lambda: ("cutter", True) in seen), seen
         late.close()

@@ -12,8 +12,6 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from leafbot.demo import free_port
-from leafbot.router import open_router
 from leafbot.schemas import LeafCandidates, decode, encode, keys
 from leafbot.services.bus import Bus, ZenohSettings
 from leafbot.services.recorder import synthetic
@@ -24,14 +22,6 @@ from leafbot.services.recorder.service import Recorder
 from leafbot.services.recorder.writer import SessionWriter
 
 pytestmark = pytest.mark.integration
-
-
-@pytest.fixture
-def router():
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    session = open_router(ep)
-    yield ep
-    session.close()
 
 
 def _bus(ep: str, name: str) -> Bus:
