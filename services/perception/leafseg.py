@@ -150,7 +150,7 @@ class LeafSegParams:
     # The narrow base of an obovate blade is thin in the image and loses pixels at depth
     # edges, so the points' stem end lies inside the blade: the stem point (and the length)
     # is extended beyond it by this fraction of the measured length. Measured on the tuning
-    # scenes (seeds 0-23 indoor): the stem end sat a median 0.138 x length inside the blade.
+    # scenes (seeds 12-23 indoor): the stem end sat a median 0.138 x length inside the blade.
     stem_extension: float = 0.13
     min_score: float = 0.3
     # Refuse inputs with more valid points than this (CloudTooLargeError).
