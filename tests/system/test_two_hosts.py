@@ -33,9 +33,11 @@ LAPTOP_SERVICES = ("recorder", "perception", "orchestrator")
 TIME_SCALE = 10
 
 # Runs in a namespace: prints one JSON line per liveliness change, orchestrator state and
-# cutter arming change (with time.time()), so the test can time what it sees.
+# cutter arming change (with time.time()), so the test can time what it sees. Zenoh calls back
+# from several threads, and print() writes the text and the newline separately: unlocked, two
+# events could share a line and both be lost (this was the "observer never sees a service").
 OBSERVER = r"""
-import json, logging, sys, time
+import json, logging, sys, threading, time
 logging.basicConfig(level=logging.DEBUG, format="%(asctime)s %(name)s %(message)s")
 for noisy in ("zenoh", "urllib3"):
     logging.getLogger(noisy).setLevel(logging.WARNING)
@@ -43,12 +45,17 @@ from leafbot.schemas import CutterStatus, OrchestratorState, keys
 from leafbot.services.bus import Bus, ZenohSettings
 s = ZenohSettings(config_file=sys.argv[2], mode="client", connect=(sys.argv[1],))
 last = {}
+lock = threading.Lock()
 def say(**kw):
-    print(json.dumps(dict(t=time.time(), **kw)), flush=True)
+    with lock:
+        sys.stdout.write(json.dumps(dict(t=time.time(), **kw)) + "\n")
+        sys.stdout.flush()
 def changed(kind, value):
-    if last.get(kind) != value:
+    with lock:
+        if last.get(kind) == value:
+            return
         last[kind] = value
-        say(kind=kind, value=value)
+    say(kind=kind, value=value)
 with Bus.open(s, "r1", "observer") as bus:
     bus.watch_alive(lambda name, up: say(kind="alive", name=name, up=up))
     bus.subscribe(keys.ORCHESTRATOR_STATE, OrchestratorState, lambda m: changed("orch", m.state))
@@ -91,6 +98,7 @@ def _sh(*cmd: str, check: bool = True) -> subprocess.CompletedProcess[str]:
 class Observer:
     popen: subprocess.Popen[str]
     events: list[dict] = field(default_factory=list)
+    garbled: list[str] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def start_reading(self) -> None:
@@ -100,6 +108,8 @@ class Observer:
                 try:
                     event = json.loads(line)
                 except ValueError:
+                    with self.lock:
+                        self.garbled.append(line)
                     continue
                 with self.lock:
                     self.events.append(event)
@@ -180,7 +190,7 @@ class TwoHosts:
         self.helpers.append(p)
         obs = Observer(p)
         obs.start_reading()
-        assert obs.wait(30.0, kind="ready"), "the observer did not start"
+        assert obs.wait(30.0, kind="ready"), f"the observer did not start {obs.garbled}"
         return obs
 
     def conduct(self, trial: int, seed: int, timeout_s: float = 240.0, reset: bool = False) -> dict:
@@ -266,10 +276,8 @@ def hosts(tmp_path: Path) -> Iterator[TwoHosts]:
         time.sleep(1.0)
         for name in (*ROBOT_SERVICES, *LAPTOP_SERVICES):
             h.start(name)
-        # Observers join once every service has declared itself. With zenoh 1.10.2 a client
-        # that declares its subscribers while another client is still declaring its own was
-        # seen (1 run in 3) to get nothing from that one, liveliness and data alike, for the
-        # rest of the run, while other clients got it; see issue 9's notes.
+        # observers join once every service has declared itself, so each test starts from a
+        # system that is up
         h.wait_ready(60.0)
         yield h
     finally:
@@ -295,20 +303,10 @@ def test_a_trial_completes_across_the_link(hosts: TwoHosts, record_property: obj
 def test_kill_9_of_each_service_is_seen_within_1_s_and_it_rejoins(
     hosts: TwoHosts, record_property: object
 ) -> None:
-    # An observer that misses a service which other clients do see (zenoh 1.10.2, about 1 run
-    # in 4 here, only for a freshly started client, and it persists for that client) is
-    # replaced once; the restart is reported, and a second miss fails the test.
     obs = hosts.observer(hosts.laptop)
-    restarts = 0
     for name in (*ROBOT_SERVICES, *LAPTOP_SERVICES):
         alive = obs.wait(20.0, kind="alive", name=name, up=True)
-        if alive is None and restarts == 0:
-            restarts += 1
-            obs.popen.terminate()
-            obs = hosts.observer(hosts.laptop)
-            alive = obs.wait(40.0, kind="alive", name=name, up=True)
-        assert alive, f"{name} never alive\n{obs.events}\n{hosts.logs(30)}"
-    report(record_property, "kill9_observer_restarts", restarts)
+        assert alive, f"{name} never alive\n{obs.events}\n{obs.garbled}\n{hosts.logs(30)}"
     for name in (*ROBOT_SERVICES, *LAPTOP_SERVICES):
         killed = time.time()
         os.killpg(hosts.procs[name].pid, signal.SIGKILL)
@@ -325,6 +323,7 @@ def test_kill_9_of_each_service_is_seen_within_1_s_and_it_rejoins(
         report(record_property, f"kill9_{name}_rejoined_s", round(back["t"] - restarted, 2))
     for name, p in hosts.procs.items():
         assert p.poll() is None, f"{name} hung or exited after the others were killed"
+    assert not obs.garbled, obs.garbled
 
 
 def test_trial_completes_with_100_ms_latency_and_5_percent_loss(
@@ -381,6 +380,7 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     assert laptop_side.wait(1.0, after=down, kind="orch", value="FAULT")
     summary = hosts.conduct(trial=2, seed=8, reset=True)
     assert summary["trial"] == 2
+    assert not robot_side.garbled and not laptop_side.garbled
 
 
 # Runs in the laptop namespace: garbage on every key, and garbage queries on every command
