@@ -220,7 +220,7 @@ def _router():
     return ep, open_router(ep)
 
 
-def bench_replay(out_dir: Path, seconds: float, compression: str = "zstd") -> dict[str, float]:
+def bench_replay(out_dir: Path, seconds: float, compression: str = "lz4") -> dict[str, float]:
     import zenoh
 
     from leafbot.schemas import ENCODING
@@ -354,7 +354,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--seconds", type=float, default=10.0, help="seconds of traffic for throughput and replay"
     )
-    p.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
+    p.add_argument(
+        "--compression",
+        choices=("zstd", "lz4", "none"),
+        default="lz4",
+        help="chunk compression (default lz4, the recorder's default)",
+    )
     p.add_argument(
         "--only", choices=("throughput", "replay", "loss"), action="append", help="run only these"
     )

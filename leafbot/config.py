@@ -106,13 +106,15 @@ class OrchestratorSection(_Section, frozen=True):
     max_leaf_length_m: Positive = 0.175
     petiole_margin_m: NonNegative = 0.008
     verify: bool = True
+    resume_after_fault: bool = True
+    resume_settle_s: NonNegative = 1.0
 
 
 class RecorderSection(_Section, frozen=True):
     out: str = "runs/session.mcap"
     keys: list[str] = msgspec.field(default_factory=lambda: ["leafbot/**"])
     exclude: list[str] = []
-    compression: Literal["zstd", "lz4", "none"] = "zstd"
+    compression: Literal["zstd", "lz4", "none"] = "lz4"
     chunk_size_bytes: Annotated[int, msgspec.Meta(ge=1024)] = 4 * 1024 * 1024
     split_size_bytes: Annotated[int, msgspec.Meta(ge=0)] = 0  # 0 = one file
     split_duration_s: NonNegative = 0.0  # 0 = one file

@@ -113,6 +113,9 @@ class ArmReply(Message, frozen=True, kw_only=True):
     # For `check`: the approach the arm chose (it searches around the one asked for).
     cut_pose: Pose | None = None
     offset_pose: Pose | None = None
+    # ... and the joints it validated at that offset pose (the move there included): a
+    # `move_joints` to them from where the check was made is the checked move
+    offset_joints_rad: list[float] | None = None
 
 
 # --- cutter -----------------------------------------------------------------------------

@@ -180,7 +180,9 @@ class Planner:
                     )
                     continue
             approach_s = float(to_offset.duration_s + line.duration_s)
-            return CheckResult(True, "", True, cut_v, off_v, approach_s, variant, hits)
+            return CheckResult(
+                True, "", True, cut_v, off_v, approach_s, variant, hits, ik_off.joints
+            )
         if not candidate:
             # label the leaf a candidate if the cutter can be placed at all, even colliding
             for _, _, _, r, _ in variants[: self.max_candidate_probes]:
@@ -219,6 +221,7 @@ class CheckResult:
     approach_s: float
     variant_rad: tuple[float, float, float] | None
     cloud_points_in_path: int = 0
+    offset_joints_rad: np.ndarray | None = None
 
     def detail(self) -> dict[str, object]:
         d: dict[str, object] = {"candidate": self.candidate}
@@ -425,6 +428,9 @@ def run(ctx: ServiceContext) -> None:
             detail=res.detail(),
             cut_pose=res.cut_pose,
             offset_pose=res.offset_pose,
+            offset_joints_rad=(
+                None if res.offset_joints_rad is None else [float(v) for v in res.offset_joints_rad]
+            ),
         )
 
     def publish() -> None:

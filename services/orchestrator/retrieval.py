@@ -66,6 +66,10 @@ class Target:
     tried: bool = False
     checked: bool = False
     detail: dict[str, object] = field(default_factory=dict)
+    # what the arm's check chose: the joints of the offset pose it validated (the joint move
+    # there from home included); `planned_from` is the plan the check started from
+    offset_joints_rad: tuple[float, ...] | None = None
+    planned_from: RetrievalPlan | None = None
 
     @property
     def selectable(self) -> bool:
@@ -100,6 +104,18 @@ def same_leaf(
         if max(la, lb) / min(la, lb) > max_length_ratio:
             return False
     return True
+
+
+def same_plan(
+    a: RetrievalPlan, b: RetrievalPlan, stem_tol_m: float = 0.008, axis_tol_deg: float = 15.0
+) -> bool:
+    """Whether two views of a leaf ask for the same retrieval: the stem point within
+    `stem_tol_m` and the approach axis within `axis_tol_deg`."""
+    if np.linalg.norm(np.subtract(a.stem_m, b.stem_m)) > stem_tol_m:
+        return False
+    za = Rotation.from_quat(a.cut_pose.quat_array()).as_matrix()[:, 2]
+    zb = Rotation.from_quat(b.cut_pose.quat_array()).as_matrix()[:, 2]
+    return float(np.degrees(np.arccos(np.clip(za @ zb, -1.0, 1.0)))) <= axis_tol_deg
 
 
 def size_ok(candidate: LeafCandidate, min_length_m: float, max_length_m: float) -> tuple[bool, str]:
@@ -157,7 +173,20 @@ class CandidateQueue:
             prior = self._match(c, self.targets) or self._match(c, self.seen)
             if prior is not None:
                 prior.candidate = c
-                prior.plan = plan_retrieval(c, self.petiole_margin_m)
+                plan = plan_retrieval(c, self.petiole_margin_m)
+                if not prior.checked:
+                    prior.plan = plan
+                elif not same_plan(prior.planned_from or prior.plan, plan):
+                    # seen otherwise now (another stem point or midrib): what the arm checked
+                    # is not this leaf's retrieval any more; check it again when it comes up
+                    prior.plan, prior.checked, prior.label, prior.reason = (
+                        plan,
+                        False,
+                        "potential",
+                        "",
+                    )
+                    prior.offset_joints_rad = prior.planned_from = None
+                # else: keep the approach the arm searched for and validated
                 fresh.append(prior)
             else:
                 t = Target(candidate=c, plan=plan_retrieval(c, self.petiole_margin_m))

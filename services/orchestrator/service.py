@@ -64,6 +64,7 @@ class TrialRun:
     target: Target | None = None
     target_cut: bool = False
     gates_closed_on_target: bool = False
+    reached_offset: bool = False  # this attempt's arm got to the offset pose
     attempt_perception_s: float = 0.0
     attempt_actuation_s: float = 0.0
     attempt_start_ns: int = 0
@@ -92,6 +93,11 @@ class Orchestrator:
         self._lock = threading.RLock()
         self._start = threading.Event()
         self._requested_trial = 0
+        # a fault from a lost service that resumes by itself once every required one is back
+        # (orchestrator.resume_after_fault); the trial's summary waits for the trial's end
+        self._resumable_fault = False
+        self._all_back_since: float | None = None
+        self._resume_reason = ""
         self.home_position = np.zeros(3)
         self.machine = RetrievalMachine(model=self)
         self.machine.add_listener(self)
@@ -163,7 +169,7 @@ class Orchestrator:
         if cmd.kind == "start":
             if state not in ("idle", "done"):
                 return reply(False, f"busy in {self.machine.state_name}")
-            missing = [s for s in REQUIRED if not self.alive.get(s)]
+            missing = self.missing()
             if missing:
                 return reply(False, f"not alive: {', '.join(missing)}")
             self._requested_trial = cmd.trial
@@ -172,6 +178,7 @@ class Orchestrator:
             return reply(True)
         if cmd.kind == "estop":
             self.emergency_stop("e-stop command")
+            self._end_resumable_fault()
             return reply(True)
         if cmd.kind == "pause":
             if state not in RetrievalMachineActive:
@@ -188,6 +195,7 @@ class Orchestrator:
         if cmd.kind == "reset":
             if state not in ("estop", "fault", "paused"):
                 return reply(False, f"reset only from E-STOP, FAULT or PAUSED, not {state}")
+            self._end_resumable_fault()
             self.send("reset", "reset command")
             return reply(True)
         return reply(False, f"unknown command {cmd.kind}")
@@ -225,9 +233,38 @@ class Orchestrator:
         self.alive[service] = alive
         if was and not alive and service in REQUIRED:
             log.warning("lost %s (liveliness)", service)
+            self._all_back_since = None
             if self.machine.state_id in RetrievalMachineActive:
-                self._interrupt_kind = f"lost {service}"
+                self._interrupt_kind = f"{LOST}{service}"
                 self._interrupt.set()
+        elif alive and service in REQUIRED and self.missing() == []:
+            self._all_back_since = time.monotonic()
+            if self._resumable_fault:
+                log.info(
+                    "every required service is back; resuming in %.1f s",
+                    self.cfg.resume_settle_s,
+                )
+
+    def missing(self) -> list[str]:
+        return [s for s in REQUIRED if not self.alive.get(s)]
+
+    def _auto_resume_due(self) -> bool:
+        """A resumable fault, and every required service back for `resume_settle_s`."""
+        since = self._all_back_since
+        return (
+            self._resumable_fault
+            and self.machine.state_id == "fault"
+            and since is not None
+            and not self.missing()
+            and time.monotonic() - since >= self.cfg.resume_settle_s
+        )
+
+    def _end_resumable_fault(self) -> None:
+        """A resumable fault ended by a reset or an e-stop: the trial ends here."""
+        with self._lock:
+            pending, self._resumable_fault = self._resumable_fault, False
+        if pending and self.run is not None:
+            self.trial_pub.put(self.summary())
 
     # --- helpers over the bus ---------------------------------------------------------
     def check_interrupt(self) -> None:
@@ -355,6 +392,7 @@ class Orchestrator:
             stem_m=t.plan.stem_m,
         )
         t.detail = dict(reply.detail)
+        t.planned_from = t.plan
         if reply.detail.get("candidate"):
             t.label = "candidate"
         if reply.viable:
@@ -362,6 +400,8 @@ class Orchestrator:
             if reply.cut_pose is not None and reply.offset_pose is not None:
                 # the arm searched the approach directions and chose this one
                 t.plan = replace(t.plan, cut_pose=reply.cut_pose, offset_pose=reply.offset_pose)
+            if reply.offset_joints_rad is not None:
+                t.offset_joints_rad = tuple(reply.offset_joints_rad)
         t.reason = reply.reason
 
     def do_select(self) -> None:
@@ -381,6 +421,7 @@ class Orchestrator:
             run.attempt_actuation_s = 0.0
             run.target_cut = False
             run.gates_closed_on_target = False
+            run.reached_offset = False
             c = run.target.candidate
             self.send("selected", f"leaf {c.candidate_id} (score {c.score:.2f})")
 
@@ -397,11 +438,15 @@ class Orchestrator:
 
     def do_offset(self) -> None:
         t = self._target()
-        ok, why, dur = self.move("move_pose", pose=t.plan.offset_pose)
+        if t.offset_joints_rad is not None:  # the very move the check validated
+            ok, why, dur = self.move("move_joints", joints_rad=list(t.offset_joints_rad))
+        else:
+            ok, why, dur = self.move("move_pose", pose=t.plan.offset_pose)
         self.run.attempt_actuation_s += dur  # type: ignore[union-attr]
         if not ok:
             self.send("failed", f"offset: {why}")
             return
+        self.run.reached_offset = True  # type: ignore[union-attr]
         self.send("at_offset", "at the offset pose")
 
     def do_approach(self) -> None:
@@ -443,7 +488,13 @@ class Orchestrator:
         t = self._target()
         self._disarm()
         arm_state = self.arm_state.get()
-        if arm_state is not None and not _near(arm_state.tool_pose, t.plan.offset_pose, 0.01):
+        # back along the approach line only from on it (past the offset pose); an arm that
+        # never got to the offset pose goes home the way it came
+        if (
+            self.run.reached_offset  # type: ignore[union-attr]
+            and arm_state is not None
+            and not _near(arm_state.tool_pose, t.plan.offset_pose, 0.01)
+        ):
             ok, why, dur = self.move("move_linear", pose=t.plan.offset_pose)
             self.run.attempt_actuation_s += dur  # type: ignore[union-attr]
             if not ok:
@@ -459,9 +510,12 @@ class Orchestrator:
         assert run is not None and run.target is not None
         cut_reported = run.gates_closed_on_target  # (disarming opened them again since)
         before = run.target.candidate  # the refresh below re-points the target
-        msg = self.perceive_fresh()
-        run.queue.refresh(msg.candidates)
-        gone = not run.queue.still_there(before)
+        if self.cfg.verify:
+            msg = self.perceive_fresh()
+            run.queue.refresh(msg.candidates)
+            gone = not run.queue.still_there(before)
+        else:  # orchestrator.verify = false: the cutter's report alone
+            gone = cut_reported
         run.target_cut = gone and cut_reported
         self.cutter("open")  # drop the leaf into the collection bin
         self._record_attempt(viable=True, reason="", believed_cut=run.target_cut)
@@ -535,7 +589,11 @@ class Orchestrator:
     def loop(self) -> None:
         while not self.ctx.stop.is_set():
             if not self._start.wait(0.1):
-                continue
+                if not self._auto_resume_due():
+                    continue
+                self._interrupt.clear()
+                self._interrupt_kind = ""
+                self._resume_reason = "resumed: every required service is back"
             self._start.clear()
             try:
                 self._begin()
@@ -552,7 +610,11 @@ class Orchestrator:
             )
             self.send("start", f"trial {self._requested_trial}")
         elif state in ("paused", "fault"):
-            self.send("resume", "resume command")
+            self._resumable_fault = False
+            if self.run is not None:
+                self.run.ended_because = ""
+            self.send("resume", self._resume_reason or "resume command")
+            self._resume_reason = ""
         else:
             return
         self._run_until_rest()
@@ -574,29 +636,63 @@ class Orchestrator:
                 if kind == "pause":
                     self.send("pause", "pause command")
                 else:
-                    self._fault(kind)
+                    self._interrupted(state, kind)
+                    if kind.startswith(LOST):  # name every one gone by now, not the first
+                        gone = self.missing() or [kind.removeprefix(LOST)]
+                        self._fault(LOST + ", ".join(gone), resumable=True)
+                    else:
+                        self._fault(kind)
                 self._interrupt.clear()
                 return
             except StepFailed as why:
                 self._safe_stop()
-                self._fault(str(why))
+                self._interrupted(state, str(why))
+                self._fault_maybe_lost(str(why))
                 return
             except Exception as exc:  # a bug must still leave the robot safe
                 log.exception("step %s failed", state)
                 self._safe_stop()
+                self._interrupted(state, repr(exc))
                 self._fault(f"internal error in {state}: {exc!r}")
                 return
 
-    def _fault(self, why: str) -> None:
+    def _interrupted(self, state: str, why: str) -> None:
+        """An attempt under way when a fault stopped it is kept in the statistics."""
         run = self.run
+        if run is not None and run.target is not None and state in UNDER_WAY:
+            self._record_attempt(viable=True, reason=f"interrupted in {state}: {why}")
+            run.target.tried = False  # not its own failure: after a resume it may be retried
+            run.target = None
+
+    def _fault_maybe_lost(self, why: str) -> None:
+        """A step failed (a request timed out, say). If a required service is gone by now
+        (the safe stop's requests give liveliness time to notice), the cause was a lost
+        service, and the fault is resumable like one."""
+        missing = self.missing()
+        if missing:
+            self._fault(f"{why}; {LOST}{', '.join(missing)}", resumable=True)
+        else:
+            self._fault(why)
+
+    def _fault(self, why: str, resumable: bool = False) -> None:
+        """To FAULT. A resumable fault (a lost service, with `resume_after_fault`) keeps
+        the trial open: it goes on once every required service is back; otherwise the
+        trial ends here and its summary goes out."""
+        run = self.run
+        resumable = resumable and self.cfg.resume_after_fault and run is not None
         if run is not None:
-            run.ended_because = f"fault: {why}"
+            run.ended_because = f"fault: {why}"  # cleared if it resumes
         with self._lock:
             if self.machine.state_id in RetrievalMachineActive or self.machine.state_id == "paused":
-                self.send("fail", why)
-        if run is not None:
+                self.send("fail", why + ("; resumes when all are back" if resumable else ""))
+            self._resumable_fault = resumable
+        if run is not None and not resumable:
             self.trial_pub.put(self.summary())
 
+
+LOST = "lost "  # the interrupt kind of a lost service: "lost arm"
+# states in which an attempt is under way (a target chosen and being acted on)
+UNDER_WAY = ("offset", "approach", "cut", "retreat", "verify")
 
 RetrievalMachineActive = (
     "home",

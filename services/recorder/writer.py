@@ -2,7 +2,7 @@
 
 `SessionWriter` is the recorder's core: it takes (key, payload, receive time) and needs no
 Zenoh. The publish time of each message is its header stamp; the log time is when the
-recorder received it. Chunks are compressed (zstd by default) and flushed to disk as they
+recorder received it. Chunks are compressed (lz4 by default, or zstd) and flushed to disk as they
 fill, so a recorder killed with SIGKILL leaves a file readable up to its last chunk.
 
 With `split_size_bytes` or `split_duration_s` set, the session is written as a series of
@@ -70,7 +70,7 @@ class SessionWriter:
         path: str | Path,
         *,
         robot: str = keys.DEFAULT_ROBOT,
-        compression: str = "zstd",
+        compression: str = "lz4",
         chunk_size_bytes: int = 4 * 1024 * 1024,
         config: dict | None = None,
         split_size_bytes: int = 0,

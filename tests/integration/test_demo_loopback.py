@@ -18,7 +18,13 @@ from PIL import Image
 from leafbot import config as config_mod
 from leafbot.demo import START_ORDER, Cluster, Conductor, free_port
 from leafbot.router import open_router
-from leafbot.schemas import OrchestratorCommand, OrchestratorReply, keys
+from leafbot.schemas import (
+    CutterStatus,
+    OrchestratorCommand,
+    OrchestratorReply,
+    TrialEvent,
+    keys,
+)
 from leafbot.services.bus import Bus, ZenohSettings
 
 pytestmark = pytest.mark.integration
@@ -93,19 +99,27 @@ def _wait(predicate, timeout_s: float, what: str):
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
-def test_killing_the_arm_faults_the_orchestrator_safely(tmp_path: Path) -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_router(endpoint)
-    overrides = [
-        f'zenoh.connect=["{endpoint}"]',
-        "sim.time_scale=2",
-        "world.seed=5",
-        f'recorder.out="{tmp_path / "s.mcap"}"',
-    ]
-    cluster = Cluster(overrides, tmp_path)
-    bus = Bus.open(ZenohSettings(mode="client", connect=(endpoint,)), "r1", "test")
-    try:
-        conductor = Conductor(bus)
+class _ArmKilled:
+    """A cluster whose arm was killed with SIGKILL in the middle of trial 1."""
+
+    def __init__(self, tmp_path: Path, *extra: str) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.router = open_router(self.endpoint)
+        overrides = [
+            f'zenoh.connect=["{self.endpoint}"]',
+            "sim.time_scale=2",
+            "world.seed=5",
+            f'recorder.out="{tmp_path / "s.mcap"}"',
+            *extra,
+        ]
+        self.cluster = Cluster(overrides, tmp_path)
+        self.bus = Bus.open(ZenohSettings(mode="client", connect=(self.endpoint,)), "r1", "test")
+        self.events: list[TrialEvent] = []
+        self.bus.subscribe(keys.ORCHESTRATOR_EVENTS, TrialEvent, self.events.append)
+        self.conductor = Conductor(self.bus)
+
+    def start_and_kill_the_arm(self) -> TrialEvent:
+        cluster, bus, conductor = self.cluster, self.bus, self.conductor
         for name in START_ORDER:
             if name != "recorder":
                 cluster.start(name)
@@ -119,46 +133,85 @@ def test_killing_the_arm_faults_the_orchestrator_safely(tmp_path: Path) -> None:
         )
         assert reply.accepted, reply.reason
         _wait(
-            lambda: (
-                (s := conductor.state.get())
-                and s.state in ("PERCEIVE", "SELECT", "CHECK", "OFFSET", "APPROACH")
-            ),
-            60,
-            "the trial to get going",
+            lambda: (s := conductor.state.get()) and s.state in ("OFFSET", "APPROACH"),
+            90,
+            "the trial to reach a motion",
         )
         t_kill = time.monotonic()
         os.kill(cluster.procs["arm"].popen.pid, signal.SIGKILL)
-        state = _wait(
-            lambda: (s := conductor.state.get()) and s.state == "FAULT" and s,
+        fault = _wait(
+            lambda: next((e for e in self.events if e.to_state == "FAULT"), None),
             10,
             "FAULT after the arm was killed",
         )
-        detected_s = time.monotonic() - t_kill
-        assert "arm" in state.reason
-        assert detected_s < 5.0
-        summary = conductor.summaries.wait_for(lambda s: s.trial == 1, 5.0)
-        assert summary is not None and summary.ended_because.startswith("fault")
-        # the cutter was disarmed and the orchestrator still answers
-        from leafbot.schemas import CutterStatus
+        assert "lost arm" in fault.reason
+        assert time.monotonic() - t_kill < 5.0
+        return fault
 
-        status = None
-        sub_got: list[CutterStatus] = []
-        bus.subscribe(keys.CUTTER_STATUS, CutterStatus, sub_got.append)
-        status = _wait(lambda: sub_got and sub_got[-1], 5, "cutter status")
-        assert not status.armed
-        reply = bus.request(
+    def cutter_armed(self) -> bool:
+        got: list[CutterStatus] = []
+        self.bus.subscribe(keys.CUTTER_STATUS, CutterStatus, got.append)
+        return _wait(lambda: got and got[-1], 5, "cutter status").armed
+
+    def close(self) -> None:
+        self.cluster.stop_all()
+        self.bus.close()
+        self.router.close()
+        for p in self.cluster.procs.values():
+            assert p.popen.poll() is not None, f"{p.name} outlived the test"
+
+
+def test_killing_the_arm_faults_safely_and_without_resume_the_trial_ends(tmp_path: Path) -> None:
+    run = _ArmKilled(tmp_path, "orchestrator.resume_after_fault=false")
+    try:
+        run.start_and_kill_the_arm()
+        summary = run.conductor.summaries.wait_for(lambda s: s.trial == 1, 5.0)
+        assert summary is not None and summary.ended_because == "fault: lost arm"
+        # the motion that was under way is in the statistics, marked as interrupted
+        assert any(a.reason.startswith("interrupted in ") for a in summary.attempts)
+        assert not run.cutter_armed()
+        # the arm back does not restart anything: FAULT holds until a command
+        run.cluster.start("arm")
+        run.conductor.wait_alive(("arm",), run.cluster, 60)
+        time.sleep(3.0)
+        assert run.conductor.state.get().state == "FAULT"
+        reply = run.bus.request(
             keys.ORCHESTRATOR_CMD,
-            OrchestratorCommand(header=bus.header(), command_id="t2", kind="start", trial=2),
+            OrchestratorCommand(header=run.bus.header(), command_id="t2", kind="start", trial=2),
             OrchestratorReply,
             timeout_s=5,
         )
         assert not reply.accepted
     finally:
-        cluster.stop_all()
-        bus.close()
-        router.close()
-    for p in cluster.procs.values():
-        assert p.popen.poll() is not None, f"{p.name} outlived the test"
+        run.close()
+
+
+def test_killing_the_arm_faults_safely_and_the_trial_resumes_when_it_is_back(
+    tmp_path: Path,
+) -> None:
+    run = _ArmKilled(tmp_path)
+    try:
+        fault = run.start_and_kill_the_arm()
+        assert "resumes when all are back" in fault.reason
+        assert not run.cutter_armed()
+        # no summary while the trial waits for the arm
+        assert run.conductor.summaries.wait_for(lambda s: s.trial == 1, 2.0) is None
+        run.cluster.start("arm")
+        resumed = _wait(
+            lambda: next((e for e in run.events if e.from_state == "FAULT"), None),
+            60,
+            "the trial to resume",
+        )
+        assert resumed.to_state == "HOME" and "resumed" in resumed.reason
+        summary = run.conductor.summaries.wait_for(lambda s: s.trial == 1, 240.0)
+        assert summary is not None, "the resumed trial did not end"
+        assert not summary.ended_because.startswith("fault"), summary.ended_because
+        reasons = [a.reason for a in summary.attempts]
+        assert any(r.startswith("interrupted in ") for r in reasons), reasons
+        # the attempts after the resume are in the same trial's statistics
+        assert len(summary.attempts) >= 2
+    finally:
+        run.close()
 
 
 def test_config_rejects_unknown_service_values() -> None:

@@ -347,7 +347,8 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     robot_side = hosts.observer(hosts.robot)
     laptop_side = hosts.observer(hosts.laptop)
     assert robot_side.wait(60.0, kind="armed"), "no cutter status on the robot's side"
-    trial = threading.Thread(target=lambda: _try_conduct(hosts), daemon=True)
+    result: list[dict | Exception] = []
+    trial = threading.Thread(target=lambda: result.append(_try_conduct(hosts)), daemon=True)
     trial.start()
     # wait for the orchestrator to be under way, then cut the link
     moving = laptop_side.wait(120.0, kind="orch", value="APPROACH") or laptop_side.wait(
@@ -375,10 +376,18 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
         assert p.poll() is None, f"{name} exited during the outage\n{hosts.logs()}"
     recording = hosts.tmp / "laptop.mcap"
     assert recording.exists() and recording.stat().st_size > 0
-    # the orchestrator stayed in FAULT (safe) until told otherwise; after a reset a new
-    # trial completes over the restored link
-    assert laptop_side.wait(1.0, after=down, kind="orch", value="FAULT")
-    summary = hosts.conduct(trial=2, seed=8, reset=True)
+    # the orchestrator faulted (safe) and, with every service back, resumed the same trial
+    # by itself (orchestrator.resume_after_fault), which then ended normally
+    fault = laptop_side.wait(1.0, after=down, kind="orch", value="FAULT")
+    assert fault, "the orchestrator did not fault when the robot went away"
+    resumed = laptop_side.wait(30.0, after=fault["t"], kind="orch", value="HOME")
+    assert resumed, "the trial did not resume after the link returned"
+    report(record_property, "link_up_trial_resumed_after_s", round(resumed["t"] - up, 2))
+    trial.join(200.0)
+    assert result and isinstance(result[0], dict), f"the trial did not end: {result}"
+    assert not result[0]["ended_because"].startswith("fault"), result[0]
+    # and a next trial runs over the restored link
+    summary = hosts.conduct(trial=2, seed=8)
     assert summary["trial"] == 2
     assert not robot_side.garbled and not laptop_side.garbled
 
@@ -440,8 +449,9 @@ def test_garbage_on_every_key_is_counted_and_every_service_keeps_serving(
     assert summary["trial"] == 1
 
 
-def _try_conduct(hosts: TwoHosts) -> None:
+def _try_conduct(hosts: TwoHosts) -> dict | Exception:
     try:
-        hosts.conduct(trial=1, seed=7, timeout_s=120.0)
-    except Exception as exc:  # the outage may end this trial; the test checks what follows
+        return hosts.conduct(trial=1, seed=7, timeout_s=180.0)
+    except Exception as exc:  # the test says what it expected
         print(f"trial during the outage: {exc!r}"[:300])
+        return exc

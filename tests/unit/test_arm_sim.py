@@ -55,6 +55,10 @@ def test_check_reports_candidate_and_viable_for_a_reachable_retrieval(model) -> 
     res = planner.check(model.home_q, cut, offset)
     assert res.viable and res.candidate and res.offset_pose is not None
     assert res.detail()["approach_s"] > 0
+    # the joints it validated put the cutter at the offset pose it chose
+    assert res.offset_joints_rad is not None
+    at = model.fk(res.offset_joints_rad, "cutter")
+    np.testing.assert_allclose(at.position, res.offset_pose.position_array(), atol=1e-3)
 
 
 def test_check_says_why_an_unreachable_leaf_is_not_viable(model) -> None:

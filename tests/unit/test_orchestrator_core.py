@@ -138,6 +138,28 @@ def test_queue_keeps_labels_across_refreshes_and_drops_vanished_leaves() -> None
     assert q.counts() == {"potential": 2, "candidate": 1, "viable": 1}
 
 
+def test_a_refresh_keeps_the_checked_approach_only_while_the_leaf_looks_the_same() -> None:
+    from dataclasses import replace
+
+    q = CandidateQueue(match_tolerance_m=0.02)
+    q.refresh([leaf(1, (0.5, 0, 0.3)), leaf(2, (0.7, 0, 0.3))])
+    for t in q.targets:  # the arm's check searched another approach and validated it
+        t.planned_from = t.plan
+        t.plan = replace(t.plan, cut_pose=Pose(position=(9.0, 9.0, 9.0)))
+        t.label, t.checked, t.offset_joints_rad = "viable", True, (0.1,) * 6
+    # leaf 1 seen 3 mm away: the same retrieval, the checked plan and its joints stay;
+    # leaf 2's midrib now points 90 deg away: the stem moved, so it must be checked again
+    turned = Rotation.from_euler("z", 90, degrees=True).as_quat()
+    q.refresh([leaf(5, (0.503, 0, 0.3)), leaf(6, (0.7, 0, 0.3), quat=turned)])
+    same, moved = q.targets
+    assert same.checked and same.label == "viable" and same.offset_joints_rad == (0.1,) * 6
+    assert same.plan.cut_pose.position == (9.0, 9.0, 9.0)
+    assert not moved.checked and moved.label == "potential" and moved.offset_joints_rad is None
+    assert moved.plan == plan_retrieval(moved.candidate, q.petiole_margin_m)
+    # an unchecked leaf can still be chosen (it is checked when it comes up)
+    assert q.next(np.zeros(3)) is not None
+
+
 def test_size_filter() -> None:
     assert size_ok(leaf(1, (0, 0, 0), length=0.09), 0.04, 0.175)[0]
     ok, why = size_ok(leaf(1, (0, 0, 0), length=0.2), 0.04, 0.175)

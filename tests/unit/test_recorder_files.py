@@ -58,7 +58,9 @@ def test_writer_records_one_channel_per_key_with_msgpack_and_json_schema(tmp_pat
             assert schema.encoding == "jsonschema"
             json.loads(schema.data)
         assert summary.schemas[topics[DEPTH].schema_id].name == "DepthFrame"
-        assert summary.chunk_indexes and summary.chunk_indexes[0].compression == "zstd"
+        assert (
+            summary.chunk_indexes and summary.chunk_indexes[0].compression == "lz4"
+        )  # the default
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         assert meta["leafbot"]["robot"] == "r1" and "git_commit" in meta["leafbot"]
         assert json.loads(meta["leafbot"]["config"]) == {"robot": "r1"}
@@ -68,6 +70,22 @@ def test_writer_records_one_channel_per_key_with_msgpack_and_json_schema(tmp_pat
     assert first.publish_time == T0  # the header stamp
     assert first.log_time == T0 + 5_000_000  # the receive time
     assert msgpack.unpackb(first.data)["type"] == "DepthFrame"
+
+
+@pytest.mark.parametrize("compression", ["lz4", "zstd", "none"])
+def test_every_compression_reads_back_the_same_messages(tmp_path: Path, compression: str) -> None:
+    path = write_session(tmp_path / f"{compression}.mcap", compression=compression)
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        assert {c.compression for c in summary.chunk_indexes} == {
+            "" if compression == "none" else compression
+        }
+        theirs = [(ch.topic, m.log_time, m.data) for _, ch, m in reader.iter_messages()]
+    with Recording(path) as rec:
+        ours = [(r.key, r.log_time_ns, r.data) for r in rec.messages()]
+    assert sorted(ours) == sorted(theirs) and len(ours) == 6 + 12 + 1
 
 
 def test_writer_never_overwrites(tmp_path: Path) -> None:
