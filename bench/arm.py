@@ -111,7 +111,8 @@ def run(args: argparse.Namespace) -> int:
         if not res.viable:
             continue
         for name, p in speeds.items():
-            to_offset = p.pose_move(model.home_q, res.offset_pose, "cutter")
+            # the orchestrator moves to the joints the check validated
+            to_offset = p.joint_move(model.home_q, res.offset_joints_rad)
             approach = p.linear_move(to_offset.goal, res.cut_pose, "cutter")
             back = p.linear_move(approach.goal, res.offset_pose, "cutter")
             home_move = p.joint_move(back.goal, model.home_q)

@@ -162,8 +162,16 @@ class Planner:
             if ik_off.joints is None:
                 first_reason = first_reason or f"offset pose unreachable ({ik_off.reason})"
                 continue
+            # the same pose with the continuous joints turned by whole turns to within half
+            # a turn of where the arm is: the move there is the short way round
+            off_q = self.model.wrap_to_seed(ik_off.joints, q)
+            off_q, flipped = self._quicker_flip(q, off_q)
+            if flipped:  # the same approach, the cutter turned half a turn about its axis
+                quat = (r * Rotation.from_euler("z", np.pi)).as_quat()
+                cut_v = Pose.from_arrays(origin, quat)
+                off_v = Pose.from_arrays(off_v.position_array(), quat)
             try:
-                line = self.linear_move(ik_off.joints, cut_v, "cutter")
+                line = self.linear_move(off_q, cut_v, "cutter")
             except PlanningError as exc:
                 first_reason = first_reason or f"approach line infeasible: {exc}"
                 continue
@@ -171,7 +179,7 @@ class Planner:
             if any(self.model.self_collision(w) for w in line.waypoints[::stride]):
                 first_reason = first_reason or "approach line in self-collision"
                 continue
-            to_offset = self.joint_move(q, ik_off.joints)
+            to_offset = self.joint_move(q, off_q)
             if obstacles_m is not None and len(obstacles_m):
                 worst = self._joint_move_hits(to_offset, obstacles_m)
                 if worst > self.max_hits:
@@ -180,9 +188,7 @@ class Planner:
                     )
                     continue
             approach_s = float(to_offset.duration_s + line.duration_s)
-            return CheckResult(
-                True, "", True, cut_v, off_v, approach_s, variant, hits, ik_off.joints
-            )
+            return CheckResult(True, "", True, cut_v, off_v, approach_s, variant, hits, off_q)
         if not candidate:
             # label the leaf a candidate if the cutter can be placed at all, even colliding
             for _, _, _, r, _ in variants[: self.max_candidate_probes]:
@@ -196,6 +202,20 @@ class Planner:
                 f"on every one of {len(variants)} approaches"
             )
         return CheckResult(False, first_reason, candidate, None, None, 0.0, None, -1)
+
+    def _quicker_flip(self, q: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, bool]:
+        """`goal`, or `goal` with the last joint half a turn round if the move there from `q`
+        is quicker. The chamber is symmetric about its axis, which is the last joint's (its
+        clearance is the same either way); the approach line, planned after, checks the
+        flipped arm for self-collision."""
+        other = goal.copy()
+        other[5] += np.pi
+        other = self.model.wrap_to_seed(other, q)
+        if not self.model.within_limits(other) or self.model.self_collision(other):
+            return goal, False
+        if self.joint_move(q, other).duration_s < self.joint_move(q, goal).duration_s - 1e-3:
+            return other, True
+        return goal, False
 
     def _swept_reach_m(self, travel_m: float) -> float:
         """The radius about the cut pose's origin that holds the whole swept chamber."""

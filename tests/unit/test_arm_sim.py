@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from leafbot import config
 from leafbot.schemas import Pose
@@ -59,6 +60,30 @@ def test_check_reports_candidate_and_viable_for_a_reachable_retrieval(model) -> 
     assert res.offset_joints_rad is not None
     at = model.fk(res.offset_joints_rad, "cutter")
     np.testing.assert_allclose(at.position, res.offset_pose.position_array(), atol=1e-3)
+
+
+def test_check_turns_the_symmetric_chamber_the_short_way_round(model) -> None:
+    planner = Planner(model, MAXIMUM, 0.2)
+    # a retrieval that, as asked, needs the last joint 170 deg from home; the chamber turned
+    # half a turn about its axis is the same retrieval 10 deg from home
+    q = model.home_q.copy()
+    q[5] += np.radians(170.0)
+    at = model.fk(q, "cutter")
+    z = at.rotation_matrix()[:, 2]
+    cut = Pose.from_arrays(at.position + 0.05 * z, at.quat_xyzw)
+    offset = Pose.from_arrays(at.position - 0.05 * z, at.quat_xyzw)
+    res = planner.check(model.home_q, cut, offset)
+    assert res.viable and res.offset_joints_rad is not None
+    turn = np.degrees(abs(res.offset_joints_rad[5] - model.home_q[5]))
+    assert turn < 90.0, turn
+    # the pose it returns is the asked one turned half a turn about the approach axis
+    asked = Rotation.from_quat(cut.quat_array())
+    got = Rotation.from_quat(res.cut_pose.quat_array())
+    rel = (asked.inv() * got).as_rotvec()
+    np.testing.assert_allclose(np.abs(rel), [0.0, 0.0, np.pi], atol=0.05)
+    np.testing.assert_allclose(res.cut_pose.position_array(), cut.position_array(), atol=1e-9)
+    at_offset = model.fk(res.offset_joints_rad, "cutter")
+    np.testing.assert_allclose(at_offset.position, res.offset_pose.position_array(), atol=1e-3)
 
 
 def test_check_says_why_an_unreachable_leaf_is_not_viable(model) -> None:
