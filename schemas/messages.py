@@ -66,6 +66,11 @@ class LeafCandidates(Message, frozen=True, kw_only=True):
     timing_ms: dict[str, float]
     dropped_frames: int = 0
     error: str = ""
+    # The depth frame's pixels that some candidate's blade is made of, as
+    # `np.packbits(mask, axis=1)` of the frame's height x width mask (None when the detector
+    # does not trace pixels). The arm's clearance check leaves out exactly these points
+    # (leaves are soft) and keeps the branches a blade's bounding box would have hidden.
+    blade_mask_bits: NDArray | None = None
 
 
 # --- arm --------------------------------------------------------------------------------

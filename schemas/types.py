@@ -51,6 +51,22 @@ class NDArray(msgspec.Struct, frozen=True):
             )
         return np.frombuffer(self.data, dtype=dt).reshape(self.shape)
 
+    @classmethod
+    def from_mask(cls, mask: np.ndarray) -> NDArray:
+        """A 2-D boolean mask, eight pixels a byte along its rows (`np.packbits`)."""
+        if mask.ndim != 2:
+            raise EncodeError(f"a mask is 2-D, got shape {mask.shape}")
+        return cls.from_numpy(np.packbits(mask.astype(bool), axis=1))
+
+    def to_mask(self, shape: tuple[int, int]) -> np.ndarray:
+        """The `shape` (rows, columns) boolean mask `from_mask` packed. Raises ValueError
+        if it was packed from another shape."""
+        packed = self.to_numpy()
+        rows, cols = shape
+        if self.dtype != "uint8" or packed.ndim != 2 or packed.shape != (rows, (cols + 7) // 8):
+            raise ValueError(f"a packed mask of shape {packed.shape} is not a {shape} mask")
+        return np.unpackbits(packed, axis=1, count=cols).astype(bool)
+
 
 class Pose(msgspec.Struct, frozen=True):
     """Position [x, y, z] in metres and orientation as a unit quaternion [x, y, z, w]."""

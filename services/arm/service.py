@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from leafbot.runtime import RateLoop, ServiceContext
@@ -277,22 +279,45 @@ def approach_variants(
 
 class CloudCache:
     """The latest depth frame as a voxel-downsampled cloud in the base frame, made on demand
-    (only a viability check needs it) and once per frame."""
+    (only a viability check needs it) and once per frame. The last `keep_frames` frames are
+    kept, so perception's blade pixels can be taken out of the very frame they came from."""
 
-    def __init__(self, voxel_m: float = 0.005, stride: int = 2, twig_prior_m: float = 0.0) -> None:
+    def __init__(
+        self,
+        voxel_m: float = 0.005,
+        stride: int = 2,
+        twig_prior_m: float = 0.0,
+        keep_frames: int = 32,
+    ) -> None:
         self.voxel_m = voxel_m
         self.stride = stride
         self.twig_prior_m = twig_prior_m
         self._frame: DepthFrame | None = None
+        self._recent: deque[DepthFrame] = deque(maxlen=keep_frames)
         self._leaves: LeafCandidates | None = None
         self._obstacles: tuple[tuple[int, int], np.ndarray] | None = None
         self.leaf_margin_m = 0.004
+        # Blade pixels grown by this many pixels (about 1 mm each at 0.4 m) before they are
+        # left out: a blade's rim and flying pixels belong to no segment. On the first views
+        # of 4 demo scenes (seed 11 on): 0 px left 1 viable leaf of 319, 3 px 14 (the blade
+        # boxes 14) while keeping 36 of the 104 cloud points that lay on branches the chamber
+        # later hit (the boxes kept 24); 4 px 17 and 30.
+        self.blade_margin_px = 3
+        self.use_blade_pixels = True  # False: always the blade boxes
         self._cached: tuple[int, np.ndarray] | None = None
         self._lock = threading.Lock()
+        #: how the last obstacles were made: "blade pixels" or "blade boxes" (no mask, or
+        #: its frame is gone)
+        self.exclusion = ""
 
     def set_frame(self, frame: DepthFrame) -> None:
         with self._lock:
             self._frame = frame
+            self._recent.append(frame)
+
+    def _frame_of(self, seq: int) -> DepthFrame | None:
+        with self._lock:
+            return next((f for f in reversed(self._recent) if f.header.seq == seq), None)
 
     def set_leaves(self, candidates: LeafCandidates) -> None:
         with self._lock:
@@ -301,15 +326,36 @@ class CloudCache:
     def obstacles(self) -> np.ndarray | None:
         """The cloud less every blade perception found: leaves are soft (the chamber pushes
         them aside); what is left (branches, petioles, what perception could not explain)
-        is what the chamber must not touch."""
-        points = self.points()
+        is what the chamber must not touch. With perception's blade pixels (and their frame
+        still here), exactly those pixels are left out; else each blade's box is, which
+        also hides the branches that pass through it."""
         with self._lock:
             leaves = self._leaves
+        if self.use_blade_pixels and leaves is not None and leaves.blade_mask_bits is not None:
+            frame = self._frame_of(leaves.frame_seq)
+            if frame is not None:
+                key = (-1 - frame.header.seq, leaves.header.seq)
+                if self._obstacles is not None and self._obstacles[0] == key:
+                    return self._obstacles[1]
+                depth = frame.depth.to_numpy()
+                try:
+                    blade = leaves.blade_mask_bits.to_mask(depth.shape)
+                except ValueError as exc:
+                    log.warning("blade mask of frame %d ignored: %s", frame.header.seq, exc)
+                else:
+                    if self.blade_margin_px > 0:
+                        blade = ndimage.binary_dilation(blade, iterations=self.blade_margin_px)
+                    points = self._cloud(frame, keep=~blade)
+                    self._obstacles = (key, points)
+                    self.exclusion = "blade pixels"
+                    return points
+        points = self.points()
         if points is None or leaves is None:
             return points
         key = (self._cached[0] if self._cached else -1, leaves.header.seq)
         if self._obstacles is not None and self._obstacles[0] == key:
             return self._obstacles[1]
+        self.exclusion = "blade boxes"
         for c in leaves.candidates:
             points = exclude_leaf(
                 points,
@@ -352,19 +398,27 @@ class CloudCache:
             return None
         if self._cached is not None and self._cached[0] == frame.header.seq:
             return self._cached[1]
+        points = self._cloud(frame)
+        self._cached = (frame.header.seq, points)
+        return points
+
+    def _cloud(self, frame: DepthFrame, keep: np.ndarray | None = None) -> np.ndarray:
+        """The frame's valid pixels (where `keep`, if given) every `stride`, in the base
+        frame, one point per voxel."""
         s = self.stride
         depth = frame.depth.to_numpy()[::s, ::s].astype(np.float32) * frame.depth_scale_m
         k = frame.intrinsics
-        v, u = np.nonzero(depth > 0)
+        valid = depth > 0
+        if keep is not None:
+            valid &= keep[::s, ::s]
+        v, u = np.nonzero(valid)
         z = depth[v, u]
         x = (u * s - k.cx) * z / k.fx
         y = (v * s - k.cy) * z / k.fy
         cam = np.column_stack([x, y, z]).astype(np.float64)
         pose = frame.camera_pose
         base = Rotation.from_quat(pose.quat_array()).apply(cam) + pose.position_array()
-        points = voxel_downsample(base, self.voxel_m)
-        self._cached = (frame.header.seq, points)
-        return points
+        return voxel_downsample(base, self.voxel_m)
 
 
 def run(ctx: ServiceContext) -> None:
@@ -386,6 +440,8 @@ def run(ctx: ServiceContext) -> None:
         )
 
     cloud = CloudCache(voxel_m=0.005, twig_prior_m=cfg.twig_prior_m)
+    cloud.use_blade_pixels = cfg.clearance_blades == "pixels"
+    cloud.blade_margin_px = cfg.blade_margin_px
 
     def handle(cmd: ArmCommand) -> ArmReply:
         if cmd.kind == "check":

@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from leafbot.runtime import ServiceContext
-from leafbot.schemas import DepthFrame, LeafCandidate, LeafCandidates, Pose, keys
+from leafbot.schemas import DepthFrame, LeafCandidate, LeafCandidates, NDArray, Pose, keys
 from leafbot.services.bus import TypedPublisher
 
 from .errors import PerceptionError
@@ -75,6 +75,7 @@ def process(
     t0 = time.perf_counter()
     error = ""
     candidates: list[LeafCandidate] = []
+    mask_bits: NDArray | None = None
     timing: dict[str, float] = {}
     try:
         intr = frame.intrinsics
@@ -82,6 +83,7 @@ def process(
         candidates = [
             to_candidate(i, d, frame.camera_pose) for i, d in enumerate(result.detections)
         ]
+        mask_bits = blade_mask_bits(result.detections, (intr.height, intr.width))
         timing = dict(result.timing_ms)
     except (PerceptionError, ValueError) as exc:  # a bad frame: an empty result, keep serving
         error = str(exc)
@@ -97,7 +99,19 @@ def process(
         timing_ms=timing,
         dropped_frames=dropped,
         error=error,
+        blade_mask_bits=mask_bits,
     )
+
+
+def blade_mask_bits(detections: list[Detection], shape: tuple[int, int]) -> NDArray | None:
+    """The pixels of every detection's blade, packed (see `LeafCandidates`); None if any
+    detection lacks its pixels (a detector that does not trace them)."""
+    if any(d.pixel_indices is None for d in detections):
+        return None
+    mask = np.zeros(shape[0] * shape[1], bool)
+    for d in detections:
+        mask[d.pixel_indices] = True
+    return NDArray.from_mask(mask.reshape(shape))
 
 
 def run(ctx: ServiceContext) -> None:

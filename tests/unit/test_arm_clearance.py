@@ -90,3 +90,55 @@ def test_the_twig_prior_puts_wood_beyond_every_stem_but_the_targets() -> None:
     assert np.isclose(pts[:, 0].min(), 0.5 - 0.03)
     assert len(cache.twig_points(None, weight=1)) == 14  # no target: both leaves' twigs
     assert len(CloudCache(twig_prior_m=0.0).twig_points(None, 1)) == 0  # off
+
+
+def test_blade_pixels_leave_out_the_blade_and_keep_the_branch_across_it() -> None:
+    """A flat blade at 0.4 m with a branch (a column of pixels 10 mm nearer) across
+    it: the blade's box hides the branch; perception's blade pixels do not."""
+    from leafbot.schemas import (
+        DepthFrame,
+        Header,
+        Intrinsics,
+        LeafCandidate,
+        LeafCandidates,
+        NDArray,
+        Pose,
+    )
+    from leafbot.services.arm.service import CloudCache
+
+    h, w = 120, 160
+    depth = np.zeros((h, w), np.uint16)
+    depth[30:90, 40:120] = 400  # the blade, mm
+    depth[30:90, 74:86] = 390  # a branch in front of it, 12 px wide
+    blade = depth == 400
+    k = Intrinsics(fx=200.0, fy=200.0, cx=80.0, cy=60.0, width=w, height=h)
+    header = Header(stamp_ns=0, seq=7, frame_id="camera", source="t")
+    frame = DepthFrame(header=header, depth=NDArray.from_numpy(depth), intrinsics=k,
+                       camera_pose=Pose(position=(0.0, 0.0, 0.0)))  # fmt: skip
+    # the blade as perception would give it: its centre, normal along the camera's z
+    leaf = LeafCandidate(candidate_id=0, pose_camera=Pose(position=(0.0, 0.0, 0.4)),
+                         pose_base=Pose(position=(0.0, 0.0, 0.4)), size_m=(0.16, 0.12, 0.003),
+                         points=100, score=1.0)  # fmt: skip
+
+    def candidates(mask: NDArray | None, seq: int) -> LeafCandidates:
+        return LeafCandidates(header=Header(stamp_ns=0, seq=seq, frame_id="base", source="t"),
+                              frame_seq=7, frame_stamp_ns=0, camera_pose=frame.camera_pose,
+                              method="t", candidates=[leaf], timing_ms={},
+                              blade_mask_bits=mask)  # fmt: skip
+
+    def branch_points(cloud: np.ndarray) -> int:
+        return int(np.count_nonzero(np.isclose(cloud[:, 2], 0.39, atol=0.002)))
+
+    cache = CloudCache(voxel_m=0.002, stride=1)
+    cache.set_frame(frame)
+    cache.set_leaves(candidates(None, 1))
+    boxed = cache.obstacles()
+    assert cache.exclusion == "blade boxes" and branch_points(boxed) == 0
+    cache.set_leaves(candidates(NDArray.from_mask(blade), 2))
+    masked = cache.obstacles()
+    assert cache.exclusion == "blade pixels"
+    assert branch_points(masked) > 10 and len(masked) == branch_points(masked)
+    # a mask of another frame's size is not applied: back to the boxes
+    cache.set_leaves(candidates(NDArray.from_mask(np.zeros((h, w + 8), bool)), 3))
+    assert branch_points(cache.obstacles()) == 0
+    assert cache.exclusion == "blade boxes"

@@ -175,6 +175,17 @@ def test_ndarray_rejects_inconsistent_bytes() -> None:
         NDArray.from_numpy(np.zeros(2, dtype=np.complex64))
 
 
+def test_a_mask_packs_eight_pixels_a_byte_and_unpacks_only_to_its_shape() -> None:
+    mask = np.random.default_rng(0).random((5, 13)) < 0.5
+    packed = NDArray.from_mask(mask)
+    assert packed.dtype == "uint8" and packed.shape == [5, 2]
+    np.testing.assert_array_equal(packed.to_mask((5, 13)), mask)
+    with pytest.raises(ValueError, match="not a"):
+        packed.to_mask((5, 17))
+    with pytest.raises(schemas.EncodeError):
+        NDArray.from_mask(np.zeros(4, bool))
+
+
 def test_garbage_is_a_decode_error_naming_the_type() -> None:
     with pytest.raises(DecodeError, match="CutterCommand") as info:
         decode(b"\xc1\xff garbage", m.CutterCommand, key="leafbot/r1/cutter/cmd")
