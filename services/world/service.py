@@ -60,6 +60,7 @@ class World:
         self.sweep: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=2000)
         self.last_pose: Pose | None = None
         self.intended_stem_m: tuple[float, float, float] | None = None
+        self.visibility_stale = False
         self._update_visibility()
 
     def reset(self, seed: int) -> None:
@@ -68,6 +69,7 @@ class World:
             self.seed, self.canopy = seed, canopy
             self.removed.clear()
             self.sweep.clear()
+            self.visibility_stale = False
             self._update_visibility()
         log.info("scene %d: %d leaves, %d branches", seed, len(canopy.leaves), len(canopy.branches))
 
@@ -140,6 +142,15 @@ class World:
                 best, best_d = i, d
         return best
 
+    def refresh_visibility(self) -> bool:
+        """Bring the leaves' visible fractions up to date after a cut; True if they changed."""
+        with self.lock:
+            if not self.visibility_stale:
+                return False
+            self.visibility_stale = False
+            self._update_visibility()
+            return True
+
     def on_cutter(self, status: CutterStatus, pub: TypedPublisher) -> bool:
         """Judge a cut when the cutter reports one; True if it did."""
         with self.lock:
@@ -162,8 +173,10 @@ class World:
             )
             self.cut_index += 1
             self.removed.update(j.severed_ids)
-            if j.severed_ids:
-                self._update_visibility()
+            # the visibility (a render, about 1 s) is brought up to date after the outcome
+            # and the removal have gone out: until then the camera still drew the cut leaves,
+            # which at a time scale of 10 outlasted the retreat and fooled verification
+            self.visibility_stale = self.visibility_stale or bool(j.severed_ids)
             outcome = CutOutcome(
                 header=pub.header("base"),
                 scene_seed=self.seed,
@@ -217,6 +230,8 @@ def run(ctx: ServiceContext) -> None:
     def on_cutter(status: CutterStatus) -> None:
         if world.on_cutter(status, outcome_pub):
             publish_truth()  # the camera drops the severed leaves from its next frame
+            if world.refresh_visibility():
+                publish_truth()
 
     ctx.bus.subscribe(keys.CUTTER_STATUS, CutterStatus, on_cutter)
     ctx.bus.serve(keys.WORLD_CMD, WorldCommand, handle)

@@ -121,3 +121,62 @@ def test_bad_inputs_raise_world_errors():
         judge_cut(canopy, [0], p, q, target_id=3)
     with pytest.raises(WorldError):
         ideal_cut_pose(canopy.leaves[0], petiole_margin_m=-0.01)
+
+
+def test_a_cut_goes_out_before_the_visibility_render_and_then_updates_it():
+    """The world service's cut: the outcome and the removal are published at once (the
+    camera stops drawing the cut leaf), the slow visibility render comes after."""
+    import threading
+    from types import SimpleNamespace
+
+    from leafbot import config
+    from leafbot.schemas import ArmState, CutterStatus, Header, Pose
+    from leafbot.services.world.service import World
+
+    cfg = config.load()
+    world = World(SimpleNamespace(config=cfg, stop=threading.Event()))
+
+    def clean(lf) -> bool:  # a visible leaf whose ideal cut is clean (no branch in the way)
+        return (
+            world.visible.get(lf.leaf_id, 0.0) > 0.5
+            and judge_cut(world.canopy, world.canopy.leaf_ids, *ideal_cut_pose(lf)).category
+            == "clean"
+        )
+
+    leaf = next(lf for lf in world.canopy.leaves if clean(lf))
+    p, q = ideal_cut_pose(leaf)
+    header = Header(stamp_ns=0, seq=1, frame_id="base", source="t")
+    world.on_arm(ArmState(header=header, joints_rad=[0.0] * 6, tool_pose=Pose.from_arrays(p, q),
+                          moving=False, phase="idle"))  # fmt: skip
+
+    def status(count: int) -> CutterStatus:
+        return CutterStatus(
+            header=header,
+            state="ARMED",
+            armed=True,
+            switch_armed=True,
+            gate_pulse_us=1500,
+            gates_closed=count > 0,
+            cut_count=count,
+        )
+
+    class Pub:
+        def __init__(self) -> None:
+            self.sent: list = []
+
+        def header(self, frame_id: str = "") -> Header:
+            return header
+
+        def put(self, msg) -> None:
+            self.sent.append(msg)
+
+    pub = Pub()
+    assert not world.on_cutter(status(0), pub)  # the first status only sets the count
+    assert world.on_cutter(status(1), pub)
+    (outcome,) = pub.sent
+    assert leaf.leaf_id in outcome.severed_ids and leaf.leaf_id in world.removed
+    # the removal is known at once; the visible fractions are still those before the cut
+    assert world.visibility_stale and world.visible[leaf.leaf_id] > 0.5
+    assert world.refresh_visibility()
+    assert world.visible.get(leaf.leaf_id, 0.0) == 0.0
+    assert not world.refresh_visibility()  # nothing left to do
