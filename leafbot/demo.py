@@ -201,9 +201,16 @@ def build_summary(trials: list[dict], config: Config) -> dict:
         "cut": sum(t["believed"]["cut"] for t in trials),
         "attempts": sum(t["believed"]["attempts"] for t in trials),
     }
+    rates = stats.rates(counts)
+    # The paper's viable leaves were all attempted (about one a trial); here a scene holds
+    # several and a trial ends at the first leaf the robot believes cut, so captured of
+    # attempted is the rate that does not depend on how many viable leaves were left over.
+    rates["captured_of_attempted"] = (
+        counts.get("captured", 0) / believed["attempts"] if believed["attempts"] else None
+    )
     return {
         "counts": counts,
-        "rates": stats.rates(counts),
+        "rates": rates,
         "times_s": times,
         "believed": believed,
         "trials": trials,
@@ -451,6 +458,12 @@ def run_demo(args: argparse.Namespace) -> int:
     summary = _write(run_dir, trials, cfg, interrupted)
     print()
     print(stats.format_tables(summary["counts"], summary["times_s"], len(trials)))
+    b, r = summary["believed"], summary["rates"]["captured_of_attempted"]
+    print(
+        f"\nattempted {b['attempts']} viable leaves: captured {summary['counts']['captured']}"
+        + ("" if r is None else f" ({100 * r:.1f} % of attempted)")
+        + f"; the robot believed {b['cut']} cut"
+    )
     print()
     print(f"wrote {run_dir / 'summary.json'}")
     if not args.no_record:

@@ -63,6 +63,10 @@ def test_demo_runs_a_trial_and_records_every_key(
     assert counts["viable"] <= counts["candidate"] <= counts["potential"]
     assert counts["captured"] <= sum(len(t["outcomes"]) for t in summary["trials"])
     assert set(summary["times_s"]) == {"perception", "actuation", "overall"}
+    attempted = summary["believed"]["attempts"]
+    assert counts["captured"] <= attempted and f"attempted {attempted} viable leaves" in proc.stdout
+    rate = summary["rates"]["captured_of_attempted"]
+    assert rate is None if attempted == 0 else rate == counts["captured"] / attempted
     # a picture per trial: the first frame of the trial with what was found and what came of it
     for t in summary["trials"]:
         assert t["picture"] == f"trial-{t['trial']:02d}.png"
