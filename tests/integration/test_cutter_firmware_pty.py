@@ -180,6 +180,19 @@ def _flip_bits(payload: bytes, bits: list[int]) -> bytes:
     return bytes(out)
 
 
+def _corrupt_last_byte(wire: bytes) -> bytes:
+    """The frame with its last byte before the delimiter changed (never to 0x00)."""
+    last = wire[-2]
+    return wire[:-2] + bytes([last ^ 0x55 or 0x01]) + wire[-1:]
+
+
+def test_the_wire_corruption_always_changes_the_frame() -> None:
+    for last in range(1, 256):
+        wire = bytes([0x03, 0x11, last, 0x00])
+        bad = _corrupt_last_byte(wire)
+        assert bad != wire and bad[-1] == 0 and 0 not in bad[:-1]
+
+
 def test_garbage_corrupted_replayed_and_reordered_frames_never_cut(
     fw: FirmwareHost, link: CutterLink
 ) -> None:
@@ -194,11 +207,14 @@ def test_garbage_corrupted_replayed_and_reordered_frames_never_cut(
     kinds = [p.MsgType.CUT, p.MsgType.ARM, p.MsgType.HELLO, p.MsgType.OPEN, p.MsgType.HEARTBEAT]
 
     garbage = st.binary(min_size=1, max_size=120)
+    # (The wire corruption changes the frame's last byte, which is a CRC byte: it used to be
+    # set to 0x55, which left the frame intact, and a valid CUT, whenever it already was one,
+    # about 1 run in 5.)
     corrupted = st.builds(
         lambda t, bits, wire_flip: (
             p.frame(_flip_bits(p.build_payload(t, link.reserve_seq()), bits))
             if not wire_flip
-            else p.frame(p.build_payload(t, link.reserve_seq()))[:-2] + b"\x55\x00"
+            else _corrupt_last_byte(p.frame(p.build_payload(t, link.reserve_seq())))
         ),
         st.sampled_from([p.MsgType.CUT, p.MsgType.ARM]),
         st.lists(st.integers(0, 8 * 6 - 1), min_size=1, max_size=3, unique=True),
