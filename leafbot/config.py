@@ -112,6 +112,7 @@ class OrchestratorSection(_Section, frozen=True):
     verify: bool = True
     resume_after_fault: bool = True
     resume_settle_s: NonNegative = 1.0
+    lost_grace_s: NonNegative = 6.0
 
 
 class RecorderSection(_Section, frozen=True):

@@ -176,7 +176,7 @@ class CandidateQueue:
                 plan = plan_retrieval(c, self.petiole_margin_m)
                 if not prior.checked:
                     prior.plan = plan
-                elif not same_plan(prior.planned_from or prior.plan, plan):
+                elif not prior.tried and not same_plan(prior.planned_from or prior.plan, plan):
                     # seen otherwise now (another stem point or midrib): what the arm checked
                     # is not this leaf's retrieval any more; check it again when it comes up
                     prior.plan, prior.checked, prior.label, prior.reason = (
@@ -186,7 +186,8 @@ class CandidateQueue:
                         "",
                     )
                     prior.offset_joints_rad = prior.planned_from = None
-                # else: keep the approach the arm searched for and validated
+                # else: keep the approach the arm searched for and validated (a leaf already
+                # tried keeps its plan and label: it is not chosen again, and counts as it was)
                 fresh.append(prior)
             else:
                 t = Target(candidate=c, plan=plan_retrieval(c, self.petiole_margin_m))

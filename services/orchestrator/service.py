@@ -48,7 +48,12 @@ STATE_PERIOD_S = 0.2
 
 
 class StepFailed(Exception):
-    """A step that cannot go on; the reason says why (the machine goes to FAULT)."""
+    """A step that cannot go on; the reason says why (the machine goes to FAULT).
+    `request_failed`: a request went unanswered (the service, or the link, may be gone)."""
+
+    def __init__(self, reason: str, request_failed: bool = False) -> None:
+        super().__init__(reason)
+        self.request_failed = request_failed
 
 
 class Stopped(Exception):
@@ -98,6 +103,12 @@ class Orchestrator:
         self._resumable_fault = False
         self._all_back_since: float | None = None
         self._resume_reason = ""
+        # set by an e-stop, cleared only by `reset`: nothing moves, nothing resumes meanwhile
+        self._estopped = False
+        # a fault after an unanswered request: resumable only if a service is seen gone
+        # before this deadline (monotonic s)
+        self._loss_deadline: float | None = None
+        self._loss_seen = False
         self.home_position = np.zeros(3)
         self.machine = RetrievalMachine(model=self)
         self.machine.add_listener(self)
@@ -177,8 +188,8 @@ class Orchestrator:
             self._start.set()
             return reply(True)
         if cmd.kind == "estop":
-            self.emergency_stop("e-stop command")
-            self._end_resumable_fault()
+            self.emergency_stop("e-stop command")  # latches: no resume until a reset
+            self._end_resumable_fault("e-stop")
             return reply(True)
         if cmd.kind == "pause":
             if state not in RetrievalMachineActive:
@@ -187,6 +198,8 @@ class Orchestrator:
             self._interrupt.set()
             return reply(True)
         if cmd.kind == "resume":
+            if self._estopped:
+                return reply(False, "e-stopped: reset first")
             if state not in ("paused", "fault"):
                 return reply(False, f"nothing to resume in {self.machine.state_name}")
             self._interrupt.clear()
@@ -196,12 +209,16 @@ class Orchestrator:
             if state not in ("estop", "fault", "paused"):
                 return reply(False, f"reset only from E-STOP, FAULT or PAUSED, not {state}")
             self._end_resumable_fault()
-            self.send("reset", "reset command")
+            with self._lock:
+                self._estopped = False
+                self.send("reset", "reset command")
             return reply(True)
         return reply(False, f"unknown command {cmd.kind}")
 
     def emergency_stop(self, why: str) -> None:
         """Stop the arm and disarm the cutter now, from whichever thread."""
+        with self._lock:
+            self._estopped = True
         self._interrupt_kind = "estop"
         self._interrupt.set()
         self._safe_stop()
@@ -234,6 +251,7 @@ class Orchestrator:
         if was and not alive and service in REQUIRED:
             log.warning("lost %s (liveliness)", service)
             self._all_back_since = None
+            self._loss_seen = True
             if self.machine.state_id in RetrievalMachineActive:
                 self._interrupt_kind = f"{LOST}{service}"
                 self._interrupt.set()
@@ -253,21 +271,28 @@ class Orchestrator:
         since = self._all_back_since
         return (
             self._resumable_fault
+            and not self._estopped
+            and (self._loss_deadline is None or self._loss_seen)
             and self.machine.state_id == "fault"
             and since is not None
             and not self.missing()
             and time.monotonic() - since >= self.cfg.resume_settle_s
         )
 
-    def _end_resumable_fault(self) -> None:
+    def _end_resumable_fault(self, why: str = "") -> None:
         """A resumable fault ended by a reset or an e-stop: the trial ends here."""
         with self._lock:
             pending, self._resumable_fault = self._resumable_fault, False
+            self._loss_deadline = None
         if pending and self.run is not None:
+            if why:
+                self.run.ended_because = f"{self.run.ended_because}; then {why}"
             self.trial_pub.put(self.summary())
 
     # --- helpers over the bus ---------------------------------------------------------
     def check_interrupt(self) -> None:
+        if self._estopped:
+            raise Stopped("estop")
         if self._interrupt.is_set() or self.ctx.stop.is_set():
             raise Stopped(self._interrupt_kind or "service stopping")
 
@@ -279,7 +304,7 @@ class Orchestrator:
         try:
             reply = self.ctx.bus.request(keys.ARM_CMD, cmd, ArmReply, timeout_s=timeout_s)
         except RequestError as exc:
-            raise StepFailed(f"arm {kind}: {exc}") from exc
+            raise StepFailed(f"arm {kind}: {exc}", request_failed=True) from exc
         return reply
 
     def move(self, kind: str, **fields) -> tuple[bool, str, float]:
@@ -313,7 +338,7 @@ class Orchestrator:
         try:
             return self.ctx.bus.request(keys.CUTTER_CMD, cmd, CutterReply, timeout_s=timeout_s)
         except RequestError as exc:
-            raise StepFailed(f"cutter {kind}: {exc}") from exc
+            raise StepFailed(f"cutter {kind}: {exc}", request_failed=True) from exc
 
     def perceive_fresh(self) -> LeafCandidates:
         """Candidates from a frame taken after now (the arm is still)."""
@@ -377,10 +402,9 @@ class Orchestrator:
         return n
 
     def assess(self, t: Target) -> None:
-        t.checked = True
         ok, why = size_ok(t.candidate, self.cfg.min_leaf_length_m, self.cfg.max_leaf_length_m)
         if not ok:
-            t.reason = why
+            t.checked, t.reason = True, why
             return
         c = t.candidate
         reply = self.arm(
@@ -390,7 +414,8 @@ class Orchestrator:
             leaf_pose=c.pose_base,
             leaf_size_m=c.size_m,
             stem_m=t.plan.stem_m,
-        )
+        )  # (a request that fails raises: the leaf stays unchecked)
+        t.checked = True
         t.detail = dict(reply.detail)
         t.planned_from = t.plan
         if reply.detail.get("candidate"):
@@ -588,20 +613,29 @@ class Orchestrator:
 
     def loop(self) -> None:
         while not self.ctx.stop.is_set():
+            auto = False
             if not self._start.wait(0.1):
-                if not self._auto_resume_due():
-                    continue
-                self._interrupt.clear()
-                self._interrupt_kind = ""
-                self._resume_reason = "resumed: every required service is back"
+                self._expire_provisional()
+                with self._lock:
+                    if not self._auto_resume_due():
+                        continue
+                    self._resumable_fault = False  # consumed: one resume per fault
+                    self._loss_deadline = None
+                    self._interrupt.clear()
+                    self._interrupt_kind = ""
+                    self._resume_reason = "resumed: every required service is back"
+                    auto = True
             self._start.clear()
             try:
-                self._begin()
+                self._begin(resume_only=auto)
             except Exception:
                 log.exception("could not start")
 
-    def _begin(self) -> None:
-        state = self.machine.state_id
+    def _begin(self, resume_only: bool = False) -> None:
+        with self._lock:
+            state = self.machine.state_id
+            if self._estopped or (resume_only and state != "fault"):
+                return  # an e-stop or a reset came in between
         if state in ("idle", "done"):
             self.attempt = 0
             self.run = TrialRun(
@@ -647,7 +681,7 @@ class Orchestrator:
             except StepFailed as why:
                 self._safe_stop()
                 self._interrupted(state, str(why))
-                self._fault_maybe_lost(str(why))
+                self._fault_maybe_lost(str(why), why.request_failed)
                 return
             except Exception as exc:  # a bug must still leave the robot safe
                 log.exception("step %s failed", state)
@@ -659,20 +693,51 @@ class Orchestrator:
     def _interrupted(self, state: str, why: str) -> None:
         """An attempt under way when a fault stopped it is kept in the statistics."""
         run = self.run
-        if run is not None and run.target is not None and state in UNDER_WAY:
+        if run is None or run.target is None:
+            return
+        if state in UNDER_WAY:
             self._record_attempt(viable=True, reason=f"interrupted in {state}: {why}")
-            run.target.tried = False  # not its own failure: after a resume it may be retried
-            run.target = None
+        elif state == "check":  # its check was cut short: not checked, not tried
+            run.target.checked = False
+        else:
+            return
+        run.target.tried = False  # not its own failure: after a resume it may be retried
+        run.target = None
 
-    def _fault_maybe_lost(self, why: str) -> None:
-        """A step failed (a request timed out, say). If a required service is gone by now
-        (the safe stop's requests give liveliness time to notice), the cause was a lost
-        service, and the fault is resumable like one."""
+    def _fault_maybe_lost(self, why: str, request_failed: bool) -> None:
+        """A step failed. With a required service already gone, that was the cause: the
+        fault is resumable like a lost one. A request that went unanswered may be the first
+        sign of a lost link, before liveliness says so: FAULT now, and the fault stays
+        resumable for `lost_grace_s` in case a service is then seen gone (else the trial
+        ends then, see `_expire_provisional`)."""
         missing = self.missing()
         if missing:
             self._fault(f"{why}; {LOST}{', '.join(missing)}", resumable=True)
+        elif request_failed and self.cfg.resume_after_fault and self.cfg.lost_grace_s > 0:
+            with self._lock:
+                self._loss_deadline = time.monotonic() + self.cfg.lost_grace_s
+                self._loss_seen = False
+            self._fault(f"{why} (a lost link?)", resumable=True)
         else:
             self._fault(why)
+
+    def _expire_provisional(self) -> None:
+        """A fault kept resumable after an unanswered request, with no service seen gone
+        within `lost_grace_s`: a real failure, and the trial ends here."""
+        with self._lock:
+            due = (
+                self._resumable_fault
+                and self._loss_deadline is not None
+                and not self._loss_seen
+                and time.monotonic() > self._loss_deadline
+            )
+            if not due:
+                return
+            self._resumable_fault = False
+            self._loss_deadline = None
+        log.info("no service went away within %.0f s: the trial ends", self.cfg.lost_grace_s)
+        if self.run is not None:
+            self.trial_pub.put(self.summary())
 
     def _fault(self, why: str, resumable: bool = False) -> None:
         """To FAULT. A resumable fault (a lost service, with `resume_after_fault`) keeps
@@ -685,7 +750,9 @@ class Orchestrator:
         with self._lock:
             if self.machine.state_id in RetrievalMachineActive or self.machine.state_id == "paused":
                 self.send("fail", why + ("; resumes when all are back" if resumable else ""))
-            self._resumable_fault = resumable
+                self._resumable_fault = resumable and not self._estopped
+            else:  # an e-stop got there first
+                resumable = False
         if run is not None and not resumable:
             self.trial_pub.put(self.summary())
 

@@ -19,6 +19,7 @@ from leafbot import config as config_mod
 from leafbot.demo import START_ORDER, Cluster, Conductor, free_port
 from leafbot.router import open_router
 from leafbot.schemas import (
+    ArmState,
     CutterStatus,
     OrchestratorCommand,
     OrchestratorReply,
@@ -214,6 +215,49 @@ def test_killing_the_arm_faults_safely_and_the_trial_resumes_when_it_is_back(
         assert any(r.startswith("interrupted in ") for r in reasons), reasons
         # the attempts after the resume are in the same trial's statistics
         assert len(summary.attempts) >= 2
+    finally:
+        run.close()
+
+
+def test_estop_mid_motion_stops_disarms_and_latches_until_reset(tmp_path: Path) -> None:
+    run = _ArmKilled(tmp_path)
+    try:
+        cluster, bus, conductor = run.cluster, run.bus, run.conductor
+        for name in START_ORDER:
+            if name != "recorder":
+                cluster.start(name)
+        conductor.wait_alive(tuple(n for n in START_ORDER if n != "recorder"), cluster, 120)
+        conductor.reset_world(5, cluster)
+        arm_states: list[ArmState] = []
+        bus.subscribe(keys.ARM_STATE, ArmState, arm_states.append)
+
+        def command(kind: str, cid: str) -> OrchestratorReply:
+            cmd = OrchestratorCommand(header=bus.header(), command_id=cid, kind=kind, trial=1)
+            return bus.request(keys.ORCHESTRATOR_CMD, cmd, OrchestratorReply, timeout_s=5)
+
+        assert command("start", "s1").accepted
+        _wait(
+            lambda: (s := conductor.state.get()) and s.state in ("OFFSET", "APPROACH"),
+            90,
+            "the trial to reach a motion",
+        )
+        t0 = time.monotonic()
+        assert command("estop", "e1").accepted
+        _wait(lambda: (s := conductor.state.get()) and s.state == "E-STOP", 2, "E-STOP")
+        _wait(lambda: arm_states and not arm_states[-1].moving, 2, "the arm stopped")
+        stopped_s = time.monotonic() - t0
+        assert not run.cutter_armed()
+        print(f"e-stop to E-STOP with the arm still: {stopped_s:.3f} s")
+        # latched: the arm gone and back does not resume it, nor does `resume`; `reset` does
+        os.kill(cluster.procs["arm"].popen.pid, signal.SIGKILL)
+        cluster.procs["arm"].popen.wait(5)
+        cluster.start("arm")
+        conductor.wait_alive(("arm",), cluster, 60)
+        time.sleep(3.0)
+        assert conductor.state.get().state == "E-STOP"
+        assert not command("resume", "r1").accepted
+        assert command("reset", "x1").accepted
+        _wait(lambda: (s := conductor.state.get()) and s.state == "IDLE", 5, "IDLE after reset")
     finally:
         run.close()
 

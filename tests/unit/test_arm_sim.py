@@ -84,6 +84,9 @@ def test_check_turns_the_symmetric_chamber_the_short_way_round(model) -> None:
     np.testing.assert_allclose(res.cut_pose.position_array(), cut.position_array(), atol=1e-9)
     at_offset = model.fk(res.offset_joints_rad, "cutter")
     np.testing.assert_allclose(at_offset.position, res.offset_pose.position_array(), atol=1e-3)
+    # and its orientation: the returned poses are the ones the returned joints reach
+    dot = abs(float(np.dot(at_offset.quat_xyzw, res.offset_pose.quat_array())))
+    assert dot == pytest.approx(1.0, abs=1e-4)
 
 
 def test_check_says_why_an_unreachable_leaf_is_not_viable(model) -> None:
