@@ -169,6 +169,7 @@ class Planner:
             off_q = self.model.wrap_to_seed(ik_off.joints, q)
             off_q, flipped = self._quicker_flip(q, off_q)
             if flipped:  # the same approach, the cutter turned half a turn about its axis
+                variant = (variant[0], variant[1], float((variant[2] + np.pi) % (2 * np.pi)))
                 quat = (r * Rotation.from_euler("z", np.pi)).as_quat()
                 cut_v = Pose.from_arrays(origin, quat)
                 off_v = Pose.from_arrays(off_v.position_array(), quat)
@@ -355,6 +356,16 @@ class CloudCache:
         key = (self._cached[0] if self._cached else -1, leaves.header.seq)
         if self._obstacles is not None and self._obstacles[0] == key:
             return self._obstacles[1]
+        if (
+            self.use_blade_pixels
+            and self.exclusion != "blade boxes"
+            and leaves.blade_mask_bits is not None
+        ):
+            log.info(
+                "clearance: blade pixels of frame %d not usable (frame gone or pixels off): "
+                "leaving out blade boxes",
+                leaves.frame_seq,
+            )
         self.exclusion = "blade boxes"
         for c in leaves.candidates:
             points = exclude_leaf(
