@@ -39,7 +39,14 @@ from .clearance import (
 )
 from .errors import ArmError, PlanningError
 from .kinematics import ArmModel
-from .motion import DRIVER_DEFAULT, MAXIMUM, SpeedLimits, plan_joint_move, plan_linear_move
+from .motion import (
+    DRIVER_DEFAULT,
+    MAXIMUM,
+    JointTrajectory,
+    SpeedLimits,
+    plan_joint_move,
+    plan_linear_move,
+)
 from .sim import SimArm
 
 log = logging.getLogger("leafbot.arm")
@@ -167,7 +174,7 @@ class Planner:
             # the same pose with the continuous joints turned by whole turns to within half
             # a turn of where the arm is: the move there is the short way round
             off_q = self.model.wrap_to_seed(ik_off.joints, q)
-            off_q, flipped = self._quicker_flip(q, off_q)
+            off_q, flipped, to_offset = self._quicker_flip(q, off_q)
             if flipped:  # the same approach, the cutter turned half a turn about its axis
                 variant = (variant[0], variant[1], float((variant[2] + np.pi) % (2 * np.pi)))
                 quat = (r * Rotation.from_euler("z", np.pi)).as_quat()
@@ -182,7 +189,6 @@ class Planner:
             if any(self.model.self_collision(w) for w in line.waypoints[::stride]):
                 first_reason = first_reason or "approach line in self-collision"
                 continue
-            to_offset = self.joint_move(q, off_q)
             if obstacles_m is not None and len(obstacles_m):
                 worst = self._joint_move_hits(to_offset, obstacles_m)
                 if worst > self.max_hits:
@@ -206,19 +212,23 @@ class Planner:
             )
         return CheckResult(False, first_reason, candidate, None, None, 0.0, None, -1)
 
-    def _quicker_flip(self, q: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, bool]:
-        """`goal`, or `goal` with the last joint half a turn round if the move there from `q`
-        is quicker. The chamber is symmetric about its axis, which is the last joint's (its
-        clearance is the same either way); the approach line, planned after, checks the
-        flipped arm for self-collision."""
+    def _quicker_flip(
+        self, q: np.ndarray, goal: np.ndarray
+    ) -> tuple[np.ndarray, bool, JointTrajectory]:
+        """(joints, flipped, the joint move from `q` there): `goal`, or `goal` with the last
+        joint half a turn round if the move there is quicker. The chamber is symmetric about
+        its axis, which is the last joint's (its clearance is the same either way); the
+        approach line, planned after, checks the flipped arm for self-collision."""
+        move = self.joint_move(q, goal)
         other = goal.copy()
         other[5] += np.pi
         other = self.model.wrap_to_seed(other, q)
         if not self.model.within_limits(other) or self.model.self_collision(other):
-            return goal, False
-        if self.joint_move(q, other).duration_s < self.joint_move(q, goal).duration_s - 1e-3:
-            return other, True
-        return goal, False
+            return goal, False, move
+        move_other = self.joint_move(q, other)
+        if move_other.duration_s < move.duration_s - 1e-3:
+            return other, True, move_other
+        return goal, False, move
 
     def _swept_reach_m(self, travel_m: float) -> float:
         """The radius about the cut pose's origin that holds the whole swept chamber."""
@@ -293,7 +303,6 @@ class CloudCache:
         self.voxel_m = voxel_m
         self.stride = stride
         self.twig_prior_m = twig_prior_m
-        self._frame: DepthFrame | None = None
         self._recent: deque[DepthFrame] = deque(maxlen=keep_frames)
         self._leaves: LeafCandidates | None = None
         self._obstacles: tuple[tuple[int, int], np.ndarray] | None = None
@@ -313,7 +322,6 @@ class CloudCache:
 
     def set_frame(self, frame: DepthFrame) -> None:
         with self._lock:
-            self._frame = frame
             self._recent.append(frame)
 
     def _frame_of(self, seq: int) -> DepthFrame | None:
@@ -404,7 +412,7 @@ class CloudCache:
 
     def points(self) -> np.ndarray | None:
         with self._lock:
-            frame = self._frame
+            frame = self._recent[-1] if self._recent else None
         if frame is None:
             return None
         if self._cached is not None and self._cached[0] == frame.header.seq:

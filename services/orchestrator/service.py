@@ -102,7 +102,6 @@ class Orchestrator:
         # (orchestrator.resume_after_fault); the trial's summary waits for the trial's end
         self._resumable_fault = False
         self._all_back_since: float | None = None
-        self._resume_reason = ""
         # set by an e-stop, cleared only by `reset`: nothing moves, nothing resumes meanwhile
         self._estopped = False
         # a fault after an unanswered request: resumable only if a service is seen gone
@@ -623,7 +622,6 @@ class Orchestrator:
                     self._loss_deadline = None
                     self._interrupt.clear()
                     self._interrupt_kind = ""
-                    self._resume_reason = "resumed: every required service is back"
                     auto = True
             self._start.clear()
             try:
@@ -647,8 +645,10 @@ class Orchestrator:
             self._resumable_fault = False
             if self.run is not None:
                 self.run.ended_because = ""
-            self.send("resume", self._resume_reason or "resume command")
-            self._resume_reason = ""
+            self.send(
+                "resume",
+                "resumed: every required service is back" if resume_only else "resume command",
+            )
         else:
             return
         self._run_until_rest()

@@ -104,8 +104,8 @@ def _wait(predicate, timeout_s: float, what: str):
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
-class _ArmKilled:
-    """A cluster whose arm was killed with SIGKILL in the middle of trial 1."""
+class _Cluster:
+    """Every service but the recorder on a loopback router, and a test client of it."""
 
     def __init__(self, tmp_path: Path, *extra: str) -> None:
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -123,27 +123,30 @@ class _ArmKilled:
         self.bus.subscribe(keys.ORCHESTRATOR_EVENTS, TrialEvent, self.events.append)
         self.conductor = Conductor(self.bus)
 
-    def start_and_kill_the_arm(self) -> TrialEvent:
-        cluster, bus, conductor = self.cluster, self.bus, self.conductor
-        for name in START_ORDER:
-            if name != "recorder":
-                cluster.start(name)
-        conductor.wait_alive(tuple(n for n in START_ORDER if n != "recorder"), cluster, 120)
-        conductor.reset_world(5, cluster)
-        reply = bus.request(
-            keys.ORCHESTRATOR_CMD,
-            OrchestratorCommand(header=bus.header(), command_id="t1", kind="start", trial=1),
-            OrchestratorReply,
-            timeout_s=5,
-        )
+    def command(self, kind: str, cid: str, trial: int = 1) -> OrchestratorReply:
+        cmd = OrchestratorCommand(header=self.bus.header(), command_id=cid, kind=kind, trial=trial)
+        return self.bus.request(keys.ORCHESTRATOR_CMD, cmd, OrchestratorReply, timeout_s=5)
+
+    def start_a_trial_into_a_motion(self) -> None:
+        """Start the services, scene 5 and trial 1; return once the arm is moving to a leaf."""
+        services = tuple(n for n in START_ORDER if n != "recorder")
+        for name in services:
+            self.cluster.start(name)
+        self.conductor.wait_alive(services, self.cluster, 120)
+        self.conductor.reset_world(5, self.cluster)
+        reply = self.command("start", "t1")
         assert reply.accepted, reply.reason
         _wait(
-            lambda: (s := conductor.state.get()) and s.state in ("OFFSET", "APPROACH"),
+            lambda: (s := self.conductor.state.get()) and s.state in ("OFFSET", "APPROACH"),
             90,
             "the trial to reach a motion",
         )
+
+    def start_and_kill_the_arm(self) -> TrialEvent:
+        """Trial 1 under way, then the arm killed with SIGKILL; the FAULT it caused."""
+        self.start_a_trial_into_a_motion()
         t_kill = time.monotonic()
-        os.kill(cluster.procs["arm"].popen.pid, signal.SIGKILL)
+        os.kill(self.cluster.procs["arm"].popen.pid, signal.SIGKILL)
         fault = _wait(
             lambda: next((e for e in self.events if e.to_state == "FAULT"), None),
             10,
@@ -167,7 +170,7 @@ class _ArmKilled:
 
 
 def test_killing_the_arm_faults_safely_and_without_resume_the_trial_ends(tmp_path: Path) -> None:
-    run = _ArmKilled(tmp_path, "orchestrator.resume_after_fault=false")
+    run = _Cluster(tmp_path, "orchestrator.resume_after_fault=false")
     try:
         run.start_and_kill_the_arm()
         summary = run.conductor.summaries.wait_for(lambda s: s.trial == 1, 5.0)
@@ -180,13 +183,7 @@ def test_killing_the_arm_faults_safely_and_without_resume_the_trial_ends(tmp_pat
         run.conductor.wait_alive(("arm",), run.cluster, 60)
         time.sleep(3.0)
         assert run.conductor.state.get().state == "FAULT"
-        reply = run.bus.request(
-            keys.ORCHESTRATOR_CMD,
-            OrchestratorCommand(header=run.bus.header(), command_id="t2", kind="start", trial=2),
-            OrchestratorReply,
-            timeout_s=5,
-        )
-        assert not reply.accepted
+        assert not run.command("start", "t2", trial=2).accepted
     finally:
         run.close()
 
@@ -194,7 +191,7 @@ def test_killing_the_arm_faults_safely_and_without_resume_the_trial_ends(tmp_pat
 def test_killing_the_arm_faults_safely_and_the_trial_resumes_when_it_is_back(
     tmp_path: Path,
 ) -> None:
-    run = _ArmKilled(tmp_path)
+    run = _Cluster(tmp_path)
     try:
         fault = run.start_and_kill_the_arm()
         assert "resumes when all are back" in fault.reason
@@ -220,27 +217,12 @@ def test_killing_the_arm_faults_safely_and_the_trial_resumes_when_it_is_back(
 
 
 def test_estop_mid_motion_stops_disarms_and_latches_until_reset(tmp_path: Path) -> None:
-    run = _ArmKilled(tmp_path)
+    run = _Cluster(tmp_path)
     try:
-        cluster, bus, conductor = run.cluster, run.bus, run.conductor
-        for name in START_ORDER:
-            if name != "recorder":
-                cluster.start(name)
-        conductor.wait_alive(tuple(n for n in START_ORDER if n != "recorder"), cluster, 120)
-        conductor.reset_world(5, cluster)
+        cluster, conductor, command = run.cluster, run.conductor, run.command
         arm_states: list[ArmState] = []
-        bus.subscribe(keys.ARM_STATE, ArmState, arm_states.append)
-
-        def command(kind: str, cid: str) -> OrchestratorReply:
-            cmd = OrchestratorCommand(header=bus.header(), command_id=cid, kind=kind, trial=1)
-            return bus.request(keys.ORCHESTRATOR_CMD, cmd, OrchestratorReply, timeout_s=5)
-
-        assert command("start", "s1").accepted
-        _wait(
-            lambda: (s := conductor.state.get()) and s.state in ("OFFSET", "APPROACH"),
-            90,
-            "the trial to reach a motion",
-        )
+        run.bus.subscribe(keys.ARM_STATE, ArmState, arm_states.append)
+        run.start_a_trial_into_a_motion()
         t0 = time.monotonic()
         assert command("estop", "e1").accepted
         _wait(lambda: (s := conductor.state.get()) and s.state == "E-STOP", 2, "E-STOP")
