@@ -19,7 +19,6 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 import open3d as o3d
-from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from .canopy import Canopy, cylinder_mesh
@@ -134,19 +133,60 @@ def _camera_pose(position: Sequence[float], quat: Sequence[float]) -> tuple[np.n
 
 
 class _Rays:
-    """Camera-frame ray directions with z = 1 (so that t_hit is the z-depth)."""
+    """The normalised image coordinates of each column (`u`) and row (`v`): the ray of
+    pixel (row, col) is (u[col], v[row], 1) in the camera frame, so t_hit is the z-depth."""
 
     def __init__(self, k: Intrinsics) -> None:
-        u = (np.arange(k.width, dtype=np.float32) - k.cx) / k.fx
-        v = (np.arange(k.height, dtype=np.float32) - k.cy) / k.fy
-        d = np.empty((k.height, k.width, 3), np.float32)
-        d[..., 0] = u[None, :]
-        d[..., 1] = v[:, None]
-        d[..., 2] = 1.0
-        self.full = d
-        self.coarse = np.ascontiguousarray(d[::2, ::2]).reshape(-1, 3)
-        self.coarse_shape = d[::2, ::2].shape[:2]
+        self.u = (np.arange(k.width, dtype=np.float32) - k.cx) / k.fx
+        self.v = (np.arange(k.height, dtype=np.float32) - k.cy) / k.fy
         self.columns = np.arange(k.width, dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class _Static:
+    """What the sensor model takes from the geometry alone (kept with it, so a camera at
+    rest pays only for the random part): labels, the true depth and its noise, the
+    pixels at depth edges with the 3x3 minimum and range of the depth there, the pixels
+    on thin geometry (petioles), and the pixels invalid whatever the noise (no hit,
+    under the minimum range, in the left band)."""
+
+    labels: np.ndarray
+    true_depth: np.ndarray
+    sigma: np.ndarray | None
+    edge_rows: np.ndarray
+    edge_cols: np.ndarray
+    edge_low: np.ndarray
+    edge_spread: np.ndarray
+    thin_rows: np.ndarray
+    thin_cols: np.ndarray
+    invalid: np.ndarray
+
+
+def _ray_array(origin: np.ndarray, rot: np.ndarray, uu: np.ndarray, vv: np.ndarray) -> np.ndarray:
+    """Open3D rays (origin, direction) in `base` through the normalised image points
+    (uu, vv), broadcast together: direction R (u, v, 1), written out per component (a BLAS
+    product of an (N, 3) array with a 3 x 3 costs more than these sums when threads are
+    scarce)."""
+    shape = np.broadcast_shapes(np.shape(uu), np.shape(vv))
+    rays = np.empty((*shape, 6), np.float32)
+    rays[..., :3] = origin
+    r = rot.astype(np.float32)
+    for j in range(3):
+        rays[..., 3 + j] = uu * r[j, 0] + vv * r[j, 1] + r[j, 2]
+    return rays
+
+
+def _filter3(a: np.ndarray, op: np.ufunc) -> np.ndarray:
+    """3x3 minimum or maximum (`op` = np.minimum / np.maximum), the border clamped (the
+    same as scipy.ndimage's default 'reflect' for a 3-wide window), as shifted ufuncs:
+    several times faster than `ndimage.minimum_filter` on a depth image."""
+    rows = a.copy()
+    op(rows[:, 1:], a[:, :-1], out=rows[:, 1:])
+    op(rows[:, :-1], a[:, 1:], out=rows[:, :-1])
+    out = rows.copy()
+    op(out[1:], rows[:-1], out=out[1:])
+    op(out[:-1], rows[1:], out=out[:-1])
+    return out
 
 
 def _quad(
@@ -161,7 +201,8 @@ class DepthRenderer:
     the ray-casting scene; `geometry_label[gid]` maps a geometry id to a leaf id,
     `LABEL_BRANCH` or `LABEL_BACKGROUND` (and `geometry_branch[gid]` to a branch id).
     Removing leaves rebuilds the scene (Open3D scenes cannot drop geometry). The geometry
-    of the last pose is kept, so a camera at rest only pays for the sensor model.
+    of the last pose, and what the sensor model takes from it alone (`_Static`), are kept,
+    so a camera at rest only pays for the noise and the random artefacts.
 
     With `adaptive=True` (default) rays are cast on every other row and column; a pixel
     between samples takes the mean of its 2 or 4 neighbouring samples when they all hit
@@ -252,8 +293,8 @@ class DepthRenderer:
             thin.append(is_thin)
         self._scene = scene
         self._version = getattr(self, "_version", 0) + 1
-        self._cached: tuple[tuple, tuple[np.ndarray, np.ndarray]] | None = None
-        # Extra last entry for INVALID_ID (ray hit nothing), see _label_of.
+        self._cached: tuple[tuple, _Static] | None = None
+        # Extra last entry for INVALID_ID (ray hit nothing), see _cast.
         self.geometry_label = np.array([*labels, LABEL_BACKGROUND], np.int32)
         self.geometry_branch = np.array([*branches, -1], np.int32)
         self._geometry_thin = np.array([*thin, False])
@@ -277,15 +318,16 @@ class DepthRenderer:
         return self._rays[k]
 
     def _cast(
-        self, origin: np.ndarray, rot: np.ndarray, dirs_cam: np.ndarray
+        self, origin: np.ndarray, rot: np.ndarray, uu: np.ndarray, vv: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        rays = np.empty((dirs_cam.shape[0], 6), np.float32)
-        rays[:, :3] = origin
-        np.matmul(dirs_cam, rot.T.astype(np.float32), out=rays[:, 3:])
-        hit = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
-        gid = hit["geometry_ids"].numpy().astype(np.int64)
-        np.minimum(gid, len(self.geometry_label) - 1, out=gid)
-        return hit["t_hit"].numpy(), gid
+        """Cast the rays through the normalised image points (uu, vv), broadcast together;
+        z-depth (inf: no hit) and geometry index (the last index: no hit), in that shape.
+        """
+        rays = _ray_array(origin, rot, uu, vv)
+        shape = rays.shape[:-1]
+        hit = self._scene.cast_rays(o3d.core.Tensor.from_numpy(rays.reshape(-1, 6)))
+        gid = np.minimum(hit["geometry_ids"].numpy(), len(self.geometry_label) - 1)
+        return hit["t_hit"].numpy().reshape(shape), gid.astype(np.int32).reshape(shape)
 
     def _geometry(
         self, p: np.ndarray, rot: np.ndarray, k: Intrinsics
@@ -294,14 +336,10 @@ class DepthRenderer:
         rays = self._rays_for(k)
         h, w = k.height, k.width
         if not self.adaptive:
-            t, g = self._cast(p, rot, rays.full.reshape(-1, 3))
-            return t.reshape(h, w), g.reshape(h, w)
-        tc, gc = self._cast(p, rot, rays.coarse)
-        hc, wc = rays.coarse_shape
-        tc = tc.reshape(hc, wc)
-        gc = gc.reshape(hc, wc)
+            return self._cast(p, rot, rays.u[None, :], rays.v[:, None])
+        tc, gc = self._cast(p, rot, rays.u[None, ::2], rays.v[::2, None])
         depth = np.full((h, w), np.inf, np.float32)
-        gid = np.zeros((h, w), np.int64)
+        gid = np.zeros((h, w), np.int32)
         depth[::2, ::2] = tc
         gid[::2, ::2] = gc
         tol = self.adaptive_tolerance_m
@@ -315,18 +353,22 @@ class DepthRenderer:
             # Samples around pixel (2i + dr, 2j + dc): coarse[i + a, j + b], a <= dr, b <= dc.
             nbr_t = [tc[a : a + nr, b : b + nc] for a in range(dr + 1) for b in range(dc + 1)]
             nbr_g = [gc[a : a + nr, b : b + nc] for a in range(dr + 1) for b in range(dc + 1)]
-            same = np.ones((nr, nc), bool)
-            for g in nbr_g[1:]:
+            same = nbr_g[0] == nbr_g[1]
+            lo, hi, total = nbr_t[0], nbr_t[0], nbr_t[0] + nbr_t[1]
+            for g in nbr_g[2:]:
                 same &= g == nbr_g[0]
-            t_stack = np.stack(nbr_t)
-            finite = np.isfinite(t_stack).all(axis=0)
+            for t in nbr_t[1:]:
+                lo = np.minimum(lo, t)
+                hi = np.maximum(hi, t)
+            for t in nbr_t[2:]:
+                total += t
+            # Samples on the same geometry are all hits or all misses (inf - inf: nan,
+            # which passes: the pixel between misses too).
             with np.errstate(invalid="ignore"):
-                spread = np.where(finite, t_stack.max(axis=0) - t_stack.min(axis=0), 0.0)
-            ok = same & (spread <= tol)
-            mean = np.where(finite, t_stack.mean(axis=0), np.inf)
+                ok = same & ~(hi - lo > tol)
             sub_d = depth[dr::2, dc::2]
             sub_g = gid[dr::2, dc::2]
-            sub_d[:nr, :nc] = np.where(ok, mean, np.inf)
+            sub_d[:nr, :nc] = np.where(ok, total * np.float32(1.0 / len(nbr_t)), np.inf)
             sub_g[:nr, :nc] = nbr_g[0]
             bad = np.ones(sub_d.shape, bool)
             bad[:nr, :nc] = ~ok
@@ -336,7 +378,7 @@ class DepthRenderer:
         r_idx = np.concatenate(todo_r)
         c_idx = np.concatenate(todo_c)
         if r_idx.size:
-            t, g = self._cast(p, rot, rays.full[r_idx, c_idx])
+            t, g = self._cast(p, rot, rays.u[c_idx], rays.v[r_idx])
             depth[r_idx, c_idx] = t
             gid[r_idx, c_idx] = g
         return depth, gid
@@ -355,41 +397,68 @@ class DepthRenderer:
         m = self.model
         key = (p.tobytes(), rot.tobytes(), k, self._version)
         if self._cached is not None and self._cached[0] == key:
-            true_d, gid = self._cached[1]
+            st = self._cached[1]
         else:
-            true_d, gid = self._geometry(p, rot, k)
-            self._cached = (key, (true_d, gid))
-        labels = self.geometry_label[gid]
-        hit = np.isfinite(true_d)
-        true_depth = np.where(hit, true_d, 0.0).astype(np.float32)
-        depth = true_depth.copy()
-        if rng is not None:
-            sigma = m.noise_sigma_m(true_depth, k.fx)
-            depth += sigma * rng.standard_normal(depth.shape, dtype=np.float32)
-            far = np.where(hit, true_d, m.max_range_m).astype(np.float32)
-            lo_3x3 = ndimage.minimum_filter(far, 3)
-            spread = ndimage.maximum_filter(far, 3) - lo_3x3
-            er, ec = np.nonzero(spread > m.edge_threshold_m)
-            if er.size:
+            st = self._static(*self._geometry(p, rot, k), k)
+            self._cached = (key, st)
+        if rng is None:
+            depth = st.true_depth.copy()
+        else:
+            depth = rng.standard_normal(st.true_depth.shape, dtype=np.float32)
+            depth *= st.sigma
+            depth += st.true_depth
+            if st.edge_rows.size:
+                er, ec = st.edge_rows, st.edge_cols
                 u = rng.random(er.size)
                 holes = u < m.edge_invalid_prob
                 flying = (u >= m.edge_invalid_prob) & (u < m.edge_invalid_prob + m.edge_flying_prob)
                 depth[er[holes], ec[holes]] = 0.0
-                fr, fc = er[flying], ec[flying]
-                depth[fr, fc] = (
-                    lo_3x3[fr, fc] + rng.random(fr.size, dtype=np.float32) * spread[fr, fc]
+                n_fly = int(np.count_nonzero(flying))
+                depth[er[flying], ec[flying]] = (
+                    st.edge_low[flying]
+                    + rng.random(n_fly, dtype=np.float32) * st.edge_spread[flying]
                 )
-            tr, tc = np.nonzero(self._geometry_thin[gid])
-            drop = rng.random(tr.size) < m.petiole_dropout_prob
-            depth[tr[drop], tc[drop]] = 0.0
-        invalid = ~hit | (true_depth < m.min_range_for(k)) | (depth > m.max_range_m) | (depth <= 0)
-        if m.left_band:
-            band_px = k.fx * m.baseline_m * m.left_band_scale / np.maximum(true_depth, 1e-6)
-            invalid |= self._rays_for(k).columns[None, :] < band_px
+            drop = rng.random(st.thin_rows.size) < m.petiole_dropout_prob
+            depth[st.thin_rows[drop], st.thin_cols[drop]] = 0.0
+        invalid = st.invalid | (depth > m.max_range_m) | (depth <= 0)
         depth[invalid] = 0.0
         if m.depth_unit_m > 0:
-            depth = (np.round(depth / m.depth_unit_m) * m.depth_unit_m).astype(np.float32)
-        return RenderResult(depth_m=depth, leaf_id=labels.astype(np.int32), true_depth_m=true_depth)
+            depth *= np.float32(1.0 / m.depth_unit_m)
+            np.rint(depth, out=depth)
+            depth *= np.float32(m.depth_unit_m)
+        return RenderResult(depth_m=depth, leaf_id=st.labels, true_depth_m=st.true_depth)
+
+    def _static(self, true_d: np.ndarray, gid: np.ndarray, k: Intrinsics) -> _Static:
+        m = self.model
+        hit = np.isfinite(true_d)
+        true_depth = np.where(hit, true_d, np.float32(0.0)).astype(np.float32)
+        far = np.where(hit, true_d, np.float32(m.max_range_m)).astype(np.float32)
+        lo_3x3 = _filter3(far, np.minimum)
+        spread = _filter3(far, np.maximum)
+        spread -= lo_3x3
+        er, ec = np.nonzero(spread > m.edge_threshold_m)
+        tr, tc = np.nonzero(self._geometry_thin[gid])
+        invalid = ~hit | (true_depth < m.min_range_for(k))
+        if m.left_band:
+            # Column u is in the band where u < fx * baseline * scale / z.
+            cols = self._rays_for(k).columns[None, :]
+            invalid |= cols * true_depth < np.float32(k.fx * m.baseline_m * m.left_band_scale)
+        labels = self.geometry_label[gid]
+        # Kept for the frames to come and handed to every caller: read-only.
+        labels.flags.writeable = False
+        true_depth.flags.writeable = False
+        return _Static(
+            labels=labels,
+            true_depth=true_depth,
+            sigma=m.noise_sigma_m(true_depth, k.fx).astype(np.float32),
+            edge_rows=er,
+            edge_cols=ec,
+            edge_low=lo_3x3[er, ec],
+            edge_spread=spread[er, ec],
+            thin_rows=tr,
+            thin_cols=tc,
+            invalid=invalid,
+        )
 
 
 def visible_fraction(
@@ -422,10 +491,8 @@ def visible_fraction(
         gid_leaf.append(leaf_id)
     if not gid_leaf:
         return {}
-    dirs = _Rays(k).full.reshape(-1, 3)
-    rays = np.empty((dirs.shape[0], 6), np.float32)
-    rays[:, :3] = p
-    rays[:, 3:] = dirs @ rot.T.astype(np.float32)
+    grid = _Rays(k)
+    rays = _ray_array(p, rot, grid.u[None, :], grid.v[:, None]).reshape(-1, 6)
     hits = scene.list_intersections(o3d.core.Tensor.from_numpy(rays))
     splits = hits["ray_splits"].numpy()
     ray_of = np.repeat(np.arange(len(splits) - 1), np.diff(splits))
