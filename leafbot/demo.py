@@ -171,6 +171,7 @@ def score_trial(summary: TrialSummary, outcomes: list[CutOutcome]) -> dict:
                 "perception_s": a.perception_s,
                 "actuation_s": a.actuation_s,
                 "overall_s": a.overall_s,
+                "phases_s": dict(a.phases_s),
             }
             for a in summary.attempts
         ],
@@ -189,6 +190,13 @@ def score_trial(summary: TrialSummary, outcomes: list[CutOutcome]) -> dict:
     }
 
 
+PHASES = ("offset", "approach", "cut", "retreat")
+
+
+def _phase_order(phase: str) -> tuple[int, str]:
+    return (PHASES.index(phase) if phase in PHASES else len(PHASES), phase)
+
+
 def build_summary(trials: list[dict], config: Config) -> dict:
     counts = stats.sum_counts([t["counts"] for t in trials])
     attempts = [a for t in trials for a in t["attempts"] if a["viable"]]
@@ -196,6 +204,12 @@ def build_summary(trials: list[dict], config: Config) -> dict:
         "perception": stats.describe(a["perception_s"] for a in attempts),
         "actuation": stats.describe(a["actuation_s"] for a in attempts),
         "overall": stats.describe(a["overall_s"] for a in attempts),
+    }
+    # an attempt that never reached a phase spent 0 s in it: the phases' means add up to
+    # the actuation's mean
+    phases = sorted({p for a in attempts for p in a.get("phases_s", {})}, key=_phase_order)
+    actuation_phases = {
+        p: stats.describe(a.get("phases_s", {}).get(p, 0.0) for a in attempts) for p in phases
     }
     believed = {
         "cut": sum(t["believed"]["cut"] for t in trials),
@@ -212,6 +226,7 @@ def build_summary(trials: list[dict], config: Config) -> dict:
         "counts": counts,
         "rates": rates,
         "times_s": times,
+        "actuation_phases_s": actuation_phases,
         "believed": believed,
         "trials": trials,
         "config": {
@@ -458,6 +473,12 @@ def run_demo(args: argparse.Namespace) -> int:
     summary = _write(run_dir, trials, cfg, interrupted)
     print()
     print(stats.format_tables(summary["counts"], summary["times_s"], len(trials)))
+    phases = summary["actuation_phases_s"]
+    if phases:
+        print(
+            "actuation by phase (robot s, mean): "
+            + ", ".join(f"{p} {d['mean']:.2f}" for p, d in phases.items() if d["mean"] is not None)
+        )
     b, r = summary["believed"], summary["rates"]["captured_of_attempted"]
     print(
         f"\nattempted {b['attempts']} viable leaves: captured {summary['counts']['captured']}"

@@ -194,6 +194,9 @@ class AttemptRecord(msgspec.Struct, frozen=True, kw_only=True):
     overall_s: float = 0.0
     start_ns: int = 0
     end_ns: int = 0
+    # the actuation by phase (robot s): offset (to the offset pose), approach (on to the
+    # leaf), cut (the gates closing), retreat (back along the approach, then home)
+    phases_s: dict[str, float] = {}
 
 
 class TrialSummary(Message, frozen=True, kw_only=True):

@@ -72,6 +72,8 @@ class TrialRun:
     reached_offset: bool = False  # this attempt's arm got to the offset pose
     attempt_perception_s: float = 0.0
     attempt_actuation_s: float = 0.0
+    # where this attempt's actuation went (robot s): offset, approach, cut, retreat
+    attempt_phases_s: dict[str, float] = field(default_factory=dict)
     attempt_start_ns: int = 0
     ended_because: str = ""
 
@@ -443,6 +445,7 @@ class Orchestrator:
             self.attempt += 1
             run.attempt_start_ns = time.time_ns()
             run.attempt_actuation_s = 0.0
+            run.attempt_phases_s = {}
             run.target_cut = False
             run.gates_closed_on_target = False
             run.reached_offset = False
@@ -466,7 +469,7 @@ class Orchestrator:
             ok, why, dur = self.move("move_joints", joints_rad=list(t.offset_joints_rad))
         else:
             ok, why, dur = self.move("move_pose", pose=t.plan.offset_pose)
-        self.run.attempt_actuation_s += dur  # type: ignore[union-attr]
+        self._spent("offset", dur)
         if not ok:
             self.send("failed", f"offset: {why}")
             return
@@ -480,7 +483,7 @@ class Orchestrator:
             self.send("failed", f"cutter would not arm: {r.reason}")
             return
         ok, why, dur = self.move("move_linear", pose=t.plan.cut_pose)
-        self.run.attempt_actuation_s += dur  # type: ignore[union-attr]
+        self._spent("approach", dur)
         if not ok:
             self.send("failed", f"approach: {why}")
             return
@@ -501,7 +504,7 @@ class Orchestrator:
             s = self.cutter_status.wait_for(
                 lambda s: s.cut_count > count0 and s.gates_closed, timeout_s=0.1
             )
-        self.run.attempt_actuation_s += self.ctx.clock.robot_s() - t0  # type: ignore[union-attr]
+        self._spent("cut", self.ctx.clock.robot_s() - t0)
         if s is None:
             self.send("failed", "the gates did not report closed within 5 s")
             return
@@ -520,11 +523,11 @@ class Orchestrator:
             and not _near(arm_state.tool_pose, t.plan.offset_pose, 0.01)
         ):
             ok, why, dur = self.move("move_linear", pose=t.plan.offset_pose)
-            self.run.attempt_actuation_s += dur  # type: ignore[union-attr]
+            self._spent("retreat", dur)
             if not ok:
                 log.warning("retreat along the approach failed (%s); going home directly", why)
         ok, why, dur = self.move("home")
-        self.run.attempt_actuation_s += dur  # type: ignore[union-attr]
+        self._spent("retreat", dur)
         if not ok:
             raise StepFailed(f"cannot return home: {why}")
         self.send("retreated", "home")
@@ -561,6 +564,13 @@ class Orchestrator:
         assert self.run is not None and self.run.target is not None
         return self.run.target
 
+    def _spent(self, phase: str, dur_s: float) -> None:
+        """Add a step's robot time to the attempt's actuation and to its phase."""
+        run = self.run
+        assert run is not None
+        run.attempt_actuation_s += dur_s
+        run.attempt_phases_s[phase] = run.attempt_phases_s.get(phase, 0.0) + dur_s
+
     def _record_attempt(self, viable: bool, reason: str, believed_cut: bool = False) -> None:
         run = self.run
         assert run is not None and run.target is not None
@@ -575,6 +585,7 @@ class Orchestrator:
                 perception_s=run.attempt_perception_s,
                 actuation_s=act,
                 overall_s=run.attempt_perception_s + act,
+                phases_s=dict(run.attempt_phases_s) if viable else {},
                 start_ns=run.attempt_start_ns,
                 end_ns=time.time_ns(),
             )

@@ -64,6 +64,17 @@ def test_demo_runs_a_trial_and_records_every_key(
     assert counts["viable"] <= counts["candidate"] <= counts["potential"]
     assert counts["captured"] <= sum(len(t["outcomes"]) for t in summary["trials"])
     assert set(summary["times_s"]) == {"perception", "actuation", "overall"}
+    # the actuation by phase: each attempt's phases add up to its actuation, and their means
+    # to the actuation's mean
+    attempts = [a for t in summary["trials"] for a in t["attempts"] if a["viable"]]
+    for a in attempts:
+        assert set(a["phases_s"]) <= {"offset", "approach", "cut", "retreat"}
+        assert sum(a["phases_s"].values()) == pytest.approx(a["actuation_s"], abs=1e-6)
+    if attempts:
+        phases = summary["actuation_phases_s"]
+        assert "offset" in phases and "actuation by phase" in proc.stdout
+        total = sum(d["mean"] for d in phases.values())
+        assert total == pytest.approx(summary["times_s"]["actuation"]["mean"], abs=1e-6)
     attempted = summary["believed"]["attempts"]
     assert counts["captured"] <= attempted and f"attempted {attempted} viable leaves" in proc.stdout
     rate = summary["rates"]["captured_of_attempted"]
