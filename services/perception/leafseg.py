@@ -42,15 +42,23 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
      front of its plane: a patch of background seen through a gap is behind all its
      neighbours); regions under `min_score` are dropped.
 7. Stem end: the sign of x is a vote of antisymmetric cues, weights fitted by logistic
-   regression on the tuning scenes (about 88 % right there):
+   regression on the tuning scenes (seeds 0-99: about 92 % right indoors, 91 % outdoors):
    - `towards_weight`: tips are held out of the canopy towards the viewer, so the tip
      end is the nearer one (tanh of -x_z / 0.15);
    - `logit_weight`: the obovate outline's mass lies towards the tip: the mean logit of
      the position along x between the outline's 1st and 99th percentiles;
    - `widen_weight`: the outline widens towards the tip;
-   - `behind_weight`: beyond the tip the depth image shows something behind the blade's
-     plane more often than beyond the stem end, where the petiole runs on at the blade's
-     depth (samples 2-20 mm beyond each end in the full-resolution depth);
+   - `support_weight`: a leaf grows out of the canopy. Beyond its stem end the blade's
+     plane, carried on, runs into the petiole, the branch and the canopy around them,
+     which the depth image shows at or in front of that plane; beyond a tip held out
+     into the open it shows only what lies behind, or nothing in range. Per end, the
+     fraction of samples on the midline 10-100 mm beyond the outline (full-resolution
+     depth) that lie no more than 4 sigma + 3 mm behind the plane; invalid samples are
+     left out (petioles drop out), but an end with too few valid ones counts the
+     missing ones as open. This cue compares each end with the leaf's surroundings
+     rather than with the camera's axis, so it also holds when the view is oblique; it
+     replaced a 2-20 mm "something behind the plane" cue (flips on seeds 0-99: indoor
+     9.9 -> 7.7 %, outdoor 14.5 -> 9.0 %, with the weights refitted);
    - `skew_weight`, `thin_vote_weight` (off by default): the outline's third moment, and
      thin unsmooth structures at the leaf's depth leaving one end.
    The stem point is the outline's midline at the stem end (the 1st percentile along x).
@@ -90,7 +98,8 @@ _MAY_BE_ZERO = (
     "thin_vote_weight",
     "towards_weight",
     "logit_weight",
-    "behind_weight",
+    "support_weight",
+    "support_min_valid",
 )
 _EMPTY_STAGES = ("prepare", "smooth", "normals", "edges", "label", "fit")
 
@@ -139,14 +148,22 @@ class LeafSegParams:
     min_area_fraction: float = 0.15
     split_core_m: float = 0.008
     grow_sigmas: float = 4.0
-    # Stem-end vote (see the module docs): weights of its cues.
-    # Fitted by logistic regression on the tuning scenes (seeds 0-9, both ranges).
-    towards_weight: float = 2.0
-    logit_weight: float = 1.9
-    widen_weight: float = 1.0
-    behind_weight: float = 1.25
+    # Stem-end vote (see the module docs): weights of its cues. Fitted by logistic
+    # regression on the tuning scenes (seeds 0-99, both ranges pooled; 2-fold by seed).
+    towards_weight: float = 1.1
+    logit_weight: float = 1.75
+    widen_weight: float = 0.65
+    support_weight: float = 2.45
     skew_weight: float = 0.0
     thin_vote_weight: float = 0.0
+    # Support samples: on the midline from support_near_m to support_far_m beyond each
+    # end of the outline, every support_step_m (past the petiole, 10-30 mm, into the
+    # branch and the canopy around it); an end with fewer valid samples than
+    # support_min_valid x their number counts the missing ones as open (no support).
+    support_near_m: float = 0.010
+    support_far_m: float = 0.100
+    support_step_m: float = 0.004
+    support_min_valid: float = 0.25
     # The narrow base of an obovate blade is thin in the image and loses pixels at depth
     # edges, so the points' stem end lies inside the blade: the stem point (and the length)
     # is extended beyond it by this fraction of the measured length. Measured on the tuning
@@ -176,6 +193,7 @@ class LeafSegParams:
             ("min_range_m", "max_range_m"),
             ("min_length_m", "max_length_m"),
             ("min_width_m", "max_width_m"),
+            ("support_near_m", "support_far_m"),
         ):
             if getattr(self, low) >= getattr(self, high):
                 raise ParamsError(f"need {low} < {high}")
@@ -699,15 +717,15 @@ class LeafSegDetector:
         hi[has] = sx_sorted[(starts + np.ceil(0.99 * span).astype(np.int64))[has]]
         u = np.clip((sx - lo[lp]) / np.maximum(hi - lo, 1e-9)[lp], 0.02, 0.98)
         logit = np.bincount(lp, wn * np.log(u / (1.0 - u)), m)
-        behind_p = self._beyond(f, centre, xax, zax, hi, good, +1.0)
-        behind_m = self._beyond(f, centre, xax, zax, lo, good, -1.0)
+        support_p = self._support(f, centre, xax, zax, hi, good, +1.0)
+        support_m = self._support(f, centre, xax, zax, lo, good, -1.0)
         towards = -xax[:, 2]
         # Leaves on a canopy's face hold their tips out towards the viewer.
         vote = (
             p.towards_weight * np.tanh(towards / 0.15)
             + p.logit_weight * logit
             + p.widen_weight * widen
-            + p.behind_weight * (behind_p - behind_m)
+            + p.support_weight * (support_m - support_p)
             + p.skew_weight * -skew
             + p.thin_vote_weight * thin_vote
         )
@@ -742,7 +760,7 @@ class LeafSegDetector:
             )
         return detections, rejected
 
-    def _beyond(
+    def _support(
         self,
         f: _Frame,
         centre: np.ndarray,
@@ -752,27 +770,26 @@ class LeafSegDetector:
         good: np.ndarray,
         sign: float,
     ) -> np.ndarray:
-        """Per region, beyond its end at `end` along `sign` * x (samples 2-20 mm out on
-        the midline and 1.5 mm either side of it, in the full-resolution depth): the
-        fraction of the valid samples that lie behind the blade's plane (by more than
-        4 sigma + 3 mm). A free tip sticks out over what is behind it; the stem end
-        runs on into the petiole at the blade's own depth."""
+        """Per region, beyond its end at `end` along `sign` * x (samples on the midline
+        from `support_near_m` to `support_far_m` out, in the full-resolution depth): the
+        fraction of the samples that show a surface at or in front of the blade's plane
+        (nearer than 4 sigma + 3 mm behind it). The stem end runs on into the petiole,
+        the branch and the canopy the leaf grows out of, so the plane carried on beyond
+        it meets surfaces; a tip held out of the canopy has only what lies behind it
+        beyond it, or nothing in range. Invalid samples (the range gate's background,
+        dropouts) count for neither side, but an end with fewer valid samples than
+        `support_min_valid` x their number is scored over that many (missing = open)."""
         p = self.params
         m = len(centre)
-        behind = np.zeros(m)
+        support = np.zeros(m)
         ids = np.flatnonzero(good)
         if len(ids) == 0:
-            return behind
-        yax = np.cross(zax[ids], xax[ids])
-        along = np.linspace(0.002, 0.020, 7)
-        side = np.array([-0.0015, 0.0, 0.0015])
-        a, b = np.meshgrid(along, side, indexing="ij")
-        a, b = a.reshape(-1), b.reshape(-1)
+            return support
+        along = np.arange(p.support_near_m, p.support_far_m + 1e-9, p.support_step_m)
         x = xax[ids] * sign
         pts = (
             centre[ids, None, :]
-            + (end[ids, None] * sign + a[None, :])[:, :, None] * x[:, None, :]
-            + b[None, :, None] * yax[:, None, :]
+            + (end[ids, None] * sign + along[None, :])[:, :, None] * x[:, None, :]
         )
         kf = f.full_k
         zs = np.maximum(pts[:, :, 2], 1e-3)
@@ -792,9 +809,9 @@ class LeafSegDetector:
             np.abs(denom) > 1e-6, denom, 1e-6
         )
         tol = 4.0 * p.sigma_m(zpix, kf.fx_px) + 0.003
-        n_ok = np.maximum(ok.sum(axis=1), 1)
-        behind[ids] = (ok & (zpix > plane + tol)).sum(axis=1) / n_ok
-        return behind
+        n_ok = np.maximum(ok.sum(axis=1), p.support_min_valid * len(along))
+        support[ids] = (ok & (zpix <= plane + tol)).sum(axis=1) / np.maximum(n_ok, 1.0)
+        return support
 
     def _split(self, f: _Frame, mask: np.ndarray, vs: slice, us: slice) -> list[np.ndarray]:
         """Split a region too big or too long for one leaf (a watershed on its distance

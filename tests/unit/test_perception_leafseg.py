@@ -195,6 +195,28 @@ def test_stem_end_of_a_lone_obovate_blade(towards: bool) -> None:
         assert abs(d.midrib @ tip_dir) > np.cos(np.radians(10.0))
 
 
+def test_stem_end_that_runs_into_its_branch() -> None:
+    """The tip is held away from the camera, so the tilt says the wrong end; a petiole
+    (3 mm wide, with dropouts) and a branch (10 mm wide) in the blade's plane beyond the
+    true stem end give that end support, which outvotes the tilt."""
+    depth, tip_dir, stem = _obovate_leaf_depth(False)
+    side = np.array([1.0, 0.0, 0.0])
+    normal = np.cross(side, tip_dir)
+    rr, cc = np.mgrid[0:480, 0:848]
+    rays = np.stack([(cc - K[2]) / K[0], (rr - K[3]) / K[1], np.ones_like(rr, float)], -1)
+    p = rays * ((stem @ normal) / (rays @ normal))[..., None]
+    along = (p - stem) @ tip_dir
+    across = (p - stem) @ side
+    petiole = (along > -0.025) & (along < 0.0) & (np.abs(across) < 0.0015)
+    petiole &= np.random.default_rng(0).random(petiole.shape) < 0.5  # dropouts
+    branch = (along > -0.035) & (along <= -0.025) & (np.abs(across) < 0.06)
+    depth = np.where((depth == 0) & (petiole | branch), np.round(p[..., 2], 3), depth)
+    result = LeafSegDetector().detect(depth.astype(np.float32), K)
+    blade = min(result.detections, key=lambda d: np.linalg.norm(d.position_m[:2]))
+    assert np.degrees(np.arccos(np.clip(blade.midrib @ tip_dir, -1, 1))) < 10.0
+    assert np.linalg.norm(blade.stem_m - stem) < 0.015
+
+
 def test_range_gate_drops_a_far_wall_behind_a_leaf() -> None:
     depth, _, _ = _obovate_leaf_depth(True)
     wall = np.full_like(depth, 1.2)
