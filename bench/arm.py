@@ -23,6 +23,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=7, help="scene seed (default 7)")
     p.add_argument("--poses", type=int, default=200, help="IK poses (default 200)")
     p.add_argument("--leaves", type=int, default=40, help="leaves to check (default 40)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a configuration value, e.g. arm.check_approaches=24 (repeatable)",
+    )
 
 
 def _ms(values: list[float]) -> str:
@@ -38,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     from leafbot.services.world.layout import arm_model, make_canopy
     from leafbot.services.world.render import DepthRenderer, intrinsics_d435
 
-    cfg = config.load()
+    cfg = config.load(overrides=args.set)
     model = arm_model(cfg)
     rng = np.random.default_rng(args.seed)
     lo, hi = model.joint_limits
@@ -77,6 +84,9 @@ def run(args: argparse.Namespace) -> int:
         name: Planner(model, limits, cfg.arm.linear_speed_m_s) for name, limits in SPEEDS.items()
     }
     planner = speeds[cfg.arm.speed]
+    for p in speeds.values():
+        p.max_ik_variants = cfg.arm.check_approaches
+        p.prefer = cfg.arm.prefer_approach
     with_cloud, without, motion = [], [], {name: [] for name in speeds}
     viable = viable_kinematic = 0
     print(f"checks: {len(leaves)} leaves, cloud {len(cloud)} points", file=sys.stderr, flush=True)

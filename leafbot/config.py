@@ -88,6 +88,11 @@ class ArmSection(_Section, frozen=True):
     # pixels, grown by blade_margin_px ("pixels"), or as each blade's bounding box ("boxes")
     clearance_blades: Literal["pixels", "boxes"] = "pixels"
     blade_margin_px: Annotated[int, msgspec.Meta(ge=0, le=20)] = 3
+    # The viability check solves IK for at most this many clear approaches (of the 50 about
+    # the nominal one) and validates the quickest retrieval first ("quickest") or the one
+    # nearest the nominal approach first ("nearest")
+    check_approaches: Annotated[int, msgspec.Meta(ge=1, le=50)] = 24
+    prefer_approach: Literal["quickest", "nearest"] = "quickest"
 
 
 class CutterSection(_Section, frozen=True):

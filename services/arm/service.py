@@ -83,6 +83,10 @@ class Planner:
         # this many random restarts (after the current joints and home)
         self.max_ik_variants = 8
         self.ik_restarts = 2
+        # "quickest": of the clear approaches that reach IK, validate the quickest
+        # retrieval first (the joint move to the offset pose and back home, then the
+        # line); "nearest": the one nearest the nominal approach first
+        self.prefer = "quickest"
 
     def joint_move(self, q: np.ndarray, goal: np.ndarray):
         return plan_joint_move(
@@ -123,8 +127,12 @@ class Planner:
         line nor the joint move to the offset pose puts cloud points inside the chamber.
         The search turns the approach about the cut pose's y axis (the leaf normal: the
         blade stays in the chamber's wide plane), tilts it about its x axis, and flips it
-        about its own axis (the chamber is symmetric). Approaches are tried clearest first,
-        then in order of increasing deviation; the first viable one is returned.
+        about its own axis (the chamber is symmetric). The clear approaches (no more than
+        `max_hits` cloud points in the swept chamber) get IK in order of increasing
+        deviation, `max_ik_variants` of them at most; those that reach are validated
+        quickest retrieval first (`prefer = "quickest"`: the joint move to the offset pose
+        and back home) or nearest the nominal approach first (`"nearest"`), and the first
+        valid one is returned.
         """
         travel_m = (
             0.0
@@ -150,7 +158,10 @@ class Planner:
         first_reason = ""
         candidate = False
         tried = 0
-        for colliding, _, hits, r, variant in variants:
+        # 1. IK for the clear approaches (nearest the nominal first): the joints at the
+        #    offset pose and the joint move there
+        solved = []
+        for colliding, order, hits, r, variant in variants:
             if colliding or tried >= self.max_ik_variants:
                 break
             tried += 1
@@ -180,6 +191,13 @@ class Planner:
                 quat = (r * Rotation.from_euler("z", np.pi)).as_quat()
                 cut_v = Pose.from_arrays(origin, quat)
                 off_v = Pose.from_arrays(off_v.position_array(), quat)
+            # the retrieval's joint moves: there and (the same move reversed) back home
+            key = 2.0 * to_offset.duration_s if self.prefer == "quickest" else float(order)
+            solved.append((key, order, off_q, to_offset, cut_v, off_v, variant, hits))
+        # 2. validate them in that order (quickest or nearest first): the straight line on
+        #    to the cut pose, self-collision along it, the cloud along the joint move
+        solved.sort(key=lambda v: (v[0], v[1]))
+        for _, _, off_q, to_offset, cut_v, off_v, variant, hits in solved:
             try:
                 line = self.linear_move(off_q, cut_v, "cutter")
             except PlanningError as exc:
@@ -446,6 +464,8 @@ def run(ctx: ServiceContext) -> None:
     cfg = ctx.config.arm
     model = arm_model(ctx.config)
     planner = Planner(model, SPEEDS[cfg.speed], cfg.linear_speed_m_s)
+    planner.max_ik_variants = cfg.check_approaches
+    planner.prefer = cfg.prefer_approach
     sim: ArmBackend = SimArm(model.home_q)
     lock = threading.Lock()
     pub = ctx.bus.publisher(keys.ARM_STATE)

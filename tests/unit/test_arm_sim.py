@@ -89,6 +89,29 @@ def test_check_turns_the_symmetric_chamber_the_short_way_round(model) -> None:
     assert dot == pytest.approx(1.0, abs=1e-4)
 
 
+def test_check_validates_the_quickest_of_the_approaches_it_solved_first(model) -> None:
+    # the asked approach is the home cutter's turned 25 deg about its y axis (the leaf's
+    # normal); the variant turned back by 25 deg is the home orientation: no wrist motion
+    home = model.fk(model.home_q, "cutter")
+    r = Rotation.from_quat(home.quat_xyzw) * Rotation.from_euler("y", np.radians(25.0))
+    z = r.as_matrix()[:, 2]
+    centre = home.position + 0.08 * home.rotation_matrix()[:, 2]
+    cut = Pose.from_arrays(centre + 0.05 * z, r.as_quat())
+    offset = Pose.from_arrays(centre - 0.05 * z, r.as_quat())
+    results = {}
+    for prefer in ("nearest", "quickest"):
+        planner = Planner(model, MAXIMUM, 0.2)
+        planner.prefer = prefer
+        planner.max_ik_variants = 50
+        res = planner.check(model.home_q, cut, offset)
+        assert res.viable and res.offset_joints_rad is not None
+        move = planner.joint_move(model.home_q, res.offset_joints_rad)
+        results[prefer] = (res.detail()["yaw_rad"], move.duration_s)
+    assert results["nearest"][0] == 0.0  # the asked approach, reachable as it is
+    assert results["quickest"][0] == pytest.approx(np.radians(-25.0))
+    assert results["quickest"][1] < results["nearest"][1] - 0.2, results
+
+
 def test_check_says_why_an_unreachable_leaf_is_not_viable(model) -> None:
     planner = Planner(model, MAXIMUM, 0.2)
     far = Pose(position=(3.0, 0.0, 0.5))
