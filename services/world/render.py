@@ -343,13 +343,11 @@ class DepthRenderer:
         depth[::2, ::2] = tc
         gid[::2, ::2] = gc
         tol = self.adaptive_tolerance_m
-        todo_r, todo_c = [], []
+        todo = np.zeros((h, w), bool)  # the pixels to cast one by one
         # Pixels between two samples on a row, between two on a column, and between four.
         for dr, dc in ((0, 1), (1, 0), (1, 1)):
-            rows = np.arange(dr, h, 2)
-            cols = np.arange(dc, w, 2)
-            nr = (h - dr) // 2 if dr else len(rows)
-            nc = (w - dc) // 2 if dc else len(cols)
+            nr = (h - dr) // 2 if dr else (h + 1) // 2
+            nc = (w - dc) // 2 if dc else (w + 1) // 2
             # Samples around pixel (2i + dr, 2j + dc): coarse[i + a, j + b], a <= dr, b <= dc.
             nbr_t = [tc[a : a + nr, b : b + nc] for a in range(dr + 1) for b in range(dc + 1)]
             nbr_g = [gc[a : a + nr, b : b + nc] for a in range(dr + 1) for b in range(dc + 1)]
@@ -370,13 +368,11 @@ class DepthRenderer:
             sub_g = gid[dr::2, dc::2]
             sub_d[:nr, :nc] = np.where(ok, total * np.float32(1.0 / len(nbr_t)), np.inf)
             sub_g[:nr, :nc] = nbr_g[0]
-            bad = np.ones(sub_d.shape, bool)
+            bad = todo[dr::2, dc::2]
+            bad[...] = True
             bad[:nr, :nc] = ~ok
-            br, bc = np.nonzero(bad)
-            todo_r.append(br * 2 + dr)
-            todo_c.append(bc * 2 + dc)
-        r_idx = np.concatenate(todo_r)
-        c_idx = np.concatenate(todo_c)
+        # in image order: neighbouring rays one after the other (kinder to the caches)
+        r_idx, c_idx = np.nonzero(todo)
         if r_idx.size:
             t, g = self._cast(p, rot, rays.u[c_idx], rays.v[r_idx])
             depth[r_idx, c_idx] = t
