@@ -258,3 +258,79 @@ def test_estop_mid_motion_stops_disarms_and_latches_until_reset(tmp_path: Path) 
 def test_config_rejects_unknown_service_values() -> None:
     with pytest.raises(config_mod.ConfigError):
         config_mod.load(overrides=["camera.width=1000"], environ={})
+
+
+def test_ctrl_c_of_the_demo_stops_the_arm_and_disarms_then_stops_every_service(
+    tmp_path: Path, leafbot_cmd: list[str], child_env: dict[str, str]
+) -> None:
+    """Ctrl-C in the demo's terminal (SIGINT to its process group; the services run in
+    their own sessions) mid-motion: e-stop first, then every service stopped in order, a
+    finished recording and exit code 130."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [
+            *leafbot_cmd,
+            "demo",
+            "--trials",
+            "3",
+            "--seed",
+            "5",
+            "--time-scale",
+            "2",
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=child_env,
+        start_new_session=True,
+    )
+    lines: list[str] = []
+    bus = None
+    try:
+        assert proc.stdout is not None
+        endpoint = None
+        while endpoint is None:
+            line = proc.stdout.readline()
+            assert line, "the demo ended before naming its router:\n" + "".join(lines)
+            lines.append(line)
+            if "router tcp/" in line:
+                endpoint = line.split("router ", 1)[1].split(";", 1)[0].strip()
+        bus = Bus.open(ZenohSettings(mode="client", connect=(endpoint,)), "r1", "test")
+        arm: list[ArmState] = []
+        cutter: list[CutterStatus] = []
+        bus.subscribe(keys.ARM_STATE, ArmState, arm.append)
+        bus.subscribe(keys.CUTTER_STATUS, CutterStatus, cutter.append)
+        # an approach: the arm moving and the cutter armed
+        _wait(lambda: arm and cutter and arm[-1].moving and cutter[-1].armed, 240, "an approach")
+        t0 = time.monotonic()
+        os.killpg(proc.pid, signal.SIGINT)
+        _wait(lambda: not arm[-1].moving and not cutter[-1].armed, 2, "the arm still, disarmed")
+        stopped_s = time.monotonic() - t0
+        print(f"Ctrl-C to the arm still and the cutter disarmed: {stopped_s:.3f} s")
+        rest, _ = proc.communicate(timeout=120)
+        lines.append(rest)
+        assert proc.returncode == 130, "".join(lines)[-3000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        if bus is not None:
+            bus.close()
+    assert "interrupted: e-stop" in "".join(lines)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] is True
+    with (out / "session.mcap").open("rb") as f:  # finished: the reader gets to its end
+        topics = {channel.topic for _, channel, _ in make_reader(f).iter_messages()}
+    assert keys.key("r1", keys.ARM_STATE) in topics
+    # no service outlives the demo (each child's command line names the run folder)
+    left = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            if str(out).encode() in cmdline.read_bytes():
+                left.append(cmdline.parent.name)
+        except OSError:
+            pass  # gone meanwhile
+    assert not left, f"processes of the demo still running: {left}"
