@@ -152,14 +152,13 @@ class _Static:
 
     labels: np.ndarray
     true_depth: np.ndarray
-    sigma: np.ndarray | None
-    edge_rows: np.ndarray
-    edge_cols: np.ndarray
+    sigma: np.ndarray
+    edge_pixels: np.ndarray  # flat indices
     edge_low: np.ndarray
     edge_spread: np.ndarray
-    thin_rows: np.ndarray
-    thin_cols: np.ndarray
+    thin_pixels: np.ndarray  # flat indices
     invalid: np.ndarray
+    may_pass_max_range: bool
 
 
 def _ray_array(origin: np.ndarray, rot: np.ndarray, uu: np.ndarray, vv: np.ndarray) -> np.ndarray:
@@ -403,21 +402,24 @@ class DepthRenderer:
             depth = rng.standard_normal(st.true_depth.shape, dtype=np.float32)
             depth *= st.sigma
             depth += st.true_depth
-            if st.edge_rows.size:
-                er, ec = st.edge_rows, st.edge_cols
-                u = rng.random(er.size)
+            flat = depth.reshape(-1)
+            if st.edge_pixels.size:
+                u = rng.random(st.edge_pixels.size)
                 holes = u < m.edge_invalid_prob
                 flying = (u >= m.edge_invalid_prob) & (u < m.edge_invalid_prob + m.edge_flying_prob)
-                depth[er[holes], ec[holes]] = 0.0
+                flat[st.edge_pixels[holes]] = 0.0
                 n_fly = int(np.count_nonzero(flying))
-                depth[er[flying], ec[flying]] = (
+                flat[st.edge_pixels[flying]] = (
                     st.edge_low[flying]
                     + rng.random(n_fly, dtype=np.float32) * st.edge_spread[flying]
                 )
-            drop = rng.random(st.thin_rows.size) < m.petiole_dropout_prob
-            depth[st.thin_rows[drop], st.thin_cols[drop]] = 0.0
-        invalid = st.invalid | (depth > m.max_range_m) | (depth <= 0)
-        depth[invalid] = 0.0
+            drop = rng.random(st.thin_pixels.size) < m.petiole_dropout_prob
+            flat[st.thin_pixels[drop]] = 0.0
+        invalid = depth <= 0
+        invalid |= st.invalid
+        if st.may_pass_max_range:
+            invalid |= depth > m.max_range_m
+        np.copyto(depth, np.float32(0.0), where=invalid)
         if m.depth_unit_m > 0:
             depth *= np.float32(1.0 / m.depth_unit_m)
             np.rint(depth, out=depth)
@@ -432,13 +434,14 @@ class DepthRenderer:
         lo_3x3 = _filter3(far, np.minimum)
         spread = _filter3(far, np.maximum)
         spread -= lo_3x3
-        er, ec = np.nonzero(spread > m.edge_threshold_m)
-        tr, tc = np.nonzero(self._geometry_thin[gid])
+        edges = np.flatnonzero(spread > m.edge_threshold_m)
+        thin = np.flatnonzero(self._geometry_thin[gid])
         invalid = ~hit | (true_depth < m.min_range_for(k))
         if m.left_band:
             # Column u is in the band where u < fx * baseline * scale / z.
             cols = self._rays_for(k).columns[None, :]
             invalid |= cols * true_depth < np.float32(k.fx * m.baseline_m * m.left_band_scale)
+        sigma = m.noise_sigma_m(true_depth, k.fx).astype(np.float32)
         labels = self.geometry_label[gid]
         # Kept for the frames to come and handed to every caller: read-only.
         labels.flags.writeable = False
@@ -446,14 +449,14 @@ class DepthRenderer:
         return _Static(
             labels=labels,
             true_depth=true_depth,
-            sigma=m.noise_sigma_m(true_depth, k.fx).astype(np.float32),
-            edge_rows=er,
-            edge_cols=ec,
-            edge_low=lo_3x3[er, ec],
-            edge_spread=spread[er, ec],
-            thin_rows=tr,
-            thin_cols=tc,
+            sigma=sigma,
+            edge_pixels=edges,
+            edge_low=lo_3x3.reshape(-1)[edges],
+            edge_spread=spread.reshape(-1)[edges],
+            thin_pixels=thin,
             invalid=invalid,
+            # the noise can carry a depth past the maximum range only this near it
+            may_pass_max_range=bool(np.any(true_depth + 10.0 * sigma > m.max_range_m)),
         )
 
 
