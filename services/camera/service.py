@@ -83,7 +83,10 @@ class SyntheticCamera:
             return None
         cam = self.model.fk(joints, "camera")
         result = self.renderer.render(cam.position, cam.quat_xyzw, self._intr_tuple, self.rng)
-        depth_mm = np.round(result.depth_m * 1000.0).clip(0, 65535).astype(np.uint16)
+        # float32 throughout (the frame is already quantised to the depth unit)
+        depth_mm = np.rint(result.depth_m * np.float32(1000.0))
+        np.clip(depth_mm, 0, 65535, out=depth_mm)
+        depth_mm = depth_mm.astype(np.uint16)
         return (
             depth_mm,
             self.intrinsics,
