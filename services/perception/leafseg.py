@@ -33,14 +33,25 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
    - split: a region bigger or longer than the largest leaf is split by a
      distance-transform watershed (one marker per core wider than `split_core_m`);
    - plane: unweighted PCA, then the points within 3 sigma(z) + 2 mm of that plane are
-     refitted with weights z^2 (the area a pixel covers): the blade centroid, the normal
+     refitted with weights z^2 (the area a pixel covers);
+   - merge: fragments of one blade (cut in two by an occluding petiole or twig, or by a
+     crease) join: regions within `merge_gap_m` of each other in the image whose planes
+     agree (normals within `merge_angle_deg`, centroids within `merge_offset_m` + sigma
+     of each other's plane), where, where they meet, the pixels on one region's plane
+     also lie on the other's (`merge_agree`; an overlap puts the front blade's margin in
+     front of the rear one's plane), and whose union is still one leaf (length, width,
+     aspect, thickness); best pairs first, the moments of a union from its parts'. This
+     gives the blade centroid, the normal
      (z, towards the camera), the long in-plane axis (x); length and width from the
      outline's second moments (an obovate blade is 4.16 sigma long and 4.08 sigma
      wide), thickness from the residuals less the depth noise along the normal;
    - score: soft shape priors (length, width, aspect ratio, thickness / width) times an
      occlusion term (the fraction of the 2-pixel ring around the region that lies in
      front of its plane: a patch of background seen through a gap is behind all its
-     neighbours); regions under `min_score` are dropped.
+     neighbours) and a cylinder term (the curvature across, of h = a x^2 + b y^2 fitted
+     to the offsets from the plane, less one standard error: branches and twigs, 4-12 mm
+     in radius, bend across far more than a blade; over `max_cross_curvature` scores 0);
+     regions under `min_score` are dropped.
 7. Stem end: the sign of x is a vote of antisymmetric cues, weights fitted by logistic
    regression on the tuning scenes (seeds 0-99: about 92 % right indoors, 91 % outdoors):
    - `towards_weight`: tips are held out of the canopy towards the viewer, so the tip
@@ -169,6 +180,19 @@ class LeafSegParams:
     # is extended beyond it by this fraction of the measured length. Measured on the tuning
     # scenes (seeds 12-23 indoor): the stem end sat a median 0.138 x length inside the blade.
     stem_extension: float = 0.13
+    # Branches and twigs (radius 4-12 mm) are cylinders: a region that bends across its
+    # width with a radius under 1 / max_cross_curvature is not a blade (avocado blades,
+    # 24-86 mm wide, are nearly flat across); the score falls to zero from 0.7 x it.
+    max_cross_curvature: float = 60.0
+    # Fragments of one blade (see `_merge`): regions this close in the image (at z_ref),
+    # with normals within merge_angle_deg and centroids within merge_offset_m (plus the
+    # depth noise) of each other's plane, join while their union is one leaf.
+    merge_gap_m: float = 0.004
+    merge_angle_deg: float = 16.0
+    merge_offset_m: float = 0.003
+    # Where two regions meet, at least this fraction of the pixels on one's plane must
+    # lie on the other's plane too (3 sigma + merge_offset_m).
+    merge_agree: float = 0.6
     min_score: float = 0.3
     # Refuse inputs with more valid points than this (CloudTooLargeError).
     max_points: int = 2_000_000
@@ -635,8 +659,24 @@ class LeafSegDetector:
         # Pass 2: each pixel covers an area ~ z^2 on the blade: weight by it.
         wts = zp**2
         wsum, centre, cov = _moments(lp, pts, wts, m)
-        npts = np.bincount(lp, minlength=m)
         vals, vecs = _eigh(cov)
+        # Fragments of one blade (cut by an occluding petiole, twig or crease) join.
+        root = self._merge(f, lab, wsum, centre, cov, vecs[:, :, 0])
+        if root is not None:
+            lp, lab = root[lp], root[lab]
+            # The union's moments from its parts' (they add as raw sums).
+            raw1 = np.zeros((m, 3))
+            raw2 = np.zeros((m, 3, 3))
+            np.add.at(raw1, root, wsum[:, None] * centre)
+            np.add.at(
+                raw2, root, wsum[:, None, None] * (cov + centre[:, :, None] * centre[:, None, :])
+            )
+            wsum = np.bincount(root, wsum, m)
+            inv = 1.0 / np.maximum(wsum, 1e-300)
+            centre = raw1 * inv[:, None]
+            cov = raw2 * inv[:, None, None] - centre[:, :, None] * centre[:, None, :]
+            vals, vecs = _eigh(cov)
+        npts = np.bincount(lp, minlength=m)
         vals = np.maximum(vals, 0.0)
         xax, yax, zax = vecs[:, :, 2], vecs[:, :, 1], vecs[:, :, 0]
         away = np.einsum("ij,ij->i", zax, -centre) < 0
@@ -683,14 +723,22 @@ class LeafSegDetector:
         ring_n = np.bincount(ring_l, minlength=m)
         occ = np.bincount(ring_l, zq < plane_z - margin, m) / np.maximum(ring_n, 1)
         score *= np.where(ring_n > 0, _ramps(-occ, -0.95, -0.8), 1.0)
-        rejected["shape"] = int(np.count_nonzero(~ok[1:]))
-        good = ok & (score >= p.min_score)
-        rejected["score"] = int(np.count_nonzero(ok & ~good))
-        # Stem end (see the module docs): a vote of antisymmetric cues along +x.
         local = pts - centre[lp]
         sx = np.einsum("ij,ij->i", local, xax[lp])
         sy = np.einsum("ij,ij->i", local, yax[lp])
         wn = wts / wsum[lp]
+        # Cylinders: a blade is nearly flat across; a branch or twig bends across it
+        # with its own radius (a few mm) and runs straight along it.
+        # Only a curvature well above its noise counts (far frames are noisy).
+        k_across, k_var = _cross_curvature(
+            lp, sx, sy, np.einsum("ij,ij->i", local, zax[lp]), wn, vals[:, 2], vals[:, 1]
+        )
+        k_sure = np.abs(k_across) - 1.0 * np.sqrt(k_var * noise_var / np.maximum(npts, 1))
+        score *= _ramps(-k_sure, -p.max_cross_curvature, -0.7 * p.max_cross_curvature)
+        rejected["shape"] = int(np.count_nonzero(~ok[1:]))
+        good = ok & (score >= p.min_score)
+        rejected["score"] = int(np.count_nonzero(ok & ~good))
+        # Stem end (see the module docs): a vote of antisymmetric cues along +x.
         var_x, var_y = np.maximum(vals[:, 2], 1e-12), np.maximum(vals[:, 1], 1e-12)
         sd_x = np.sqrt(var_x)
         skew = np.bincount(lp, wn * sx**3, m) / sd_x**3
@@ -813,6 +861,119 @@ class LeafSegDetector:
         support[ids] = (ok & (zpix <= plane + tol)).sum(axis=1) / np.maximum(n_ok, 1.0)
         return support
 
+    def _merge(
+        self,
+        f: _Frame,
+        lab: np.ndarray,
+        wsum: np.ndarray,
+        centre: np.ndarray,
+        cov: np.ndarray,
+        normal: np.ndarray,
+    ) -> np.ndarray | None:
+        """Join fragments of one blade: regions within `merge_gap_m` of each other in the
+        image whose planes agree (normals within `merge_angle_deg`, each centroid within
+        `merge_offset_m` + sigma of the other's plane) and whose union is still one leaf
+        (length, width, aspect and thickness within the priors). Pairs are taken best
+        (smallest angle) first; a group grows only while its union stays one leaf.
+        Returns each label's new label (its group's first), or None if nothing joins."""
+        p = self.params
+        m = len(wsum)
+        g = round(p.merge_gap_m * f.k.fx_px / f.z_ref)
+        if g < 1 or m < 3:
+            return None
+        size = 2 * g + 1
+        big = np.int32(np.iinfo(np.int32).max)
+        hi = ndimage.maximum_filter(lab, size=size)
+        lo = ndimage.minimum_filter(np.where(lab > 0, lab, big), size=size)
+        sel = (lo < hi) & (hi > 0)
+        pair = lo[sel].astype(np.int64) * m + hi[sel]
+        key = np.unique(pair)
+        a, b = key // m, key % m
+        # Planes that agree: normals and each centroid against the other's plane.
+        cos_ab = np.abs(np.einsum("ij,ij->i", normal[a], normal[b]))
+        d = centre[b] - centre[a]
+        off = np.maximum(
+            np.abs(np.einsum("ij,ij->i", d, normal[a])), np.abs(np.einsum("ij,ij->i", d, normal[b]))
+        )
+        zab = 0.5 * (centre[a, 2] + centre[b, 2])
+        tol = p.merge_offset_m + p.sigma_m(zab, f.full_k.fx_px)
+        cand = (cos_ab >= math.cos(math.radians(p.merge_angle_deg))) & (off <= tol)
+        if not cand.any():
+            return None
+        key, a, b, cos_ab = key[cand], a[cand], b[cand], cos_ab[cand]
+        # Where the two meet, each one's pixels lie on the other's plane carried on: one
+        # surface (a crease, or a thin occluder in front). An overlap puts the front
+        # blade's margin in front of the rear one's plane by their separation.
+        rr, cc = np.nonzero(sel)
+        at = np.searchsorted(key, pair)
+        hit = key[np.minimum(at, len(key) - 1)] == pair
+        rr, cc, at = rr[hit], cc[hit], at[hit]
+        own = lab[rr, cc]
+        other = np.where(own == a[at], b[at], np.where(own == b[at], a[at], 0))
+        zq = f.z[rr, cc].astype(np.float64)
+        k = f.k
+        q = np.stack([(cc - k.cx_px) * zq / k.fx_px, (rr - k.cy_px) * zq / k.fy_px, zq], 1)
+        tol_q = 3.0 * f.sigma(p, zq) + p.merge_offset_m
+        # Only pixels on their own region's plane count (a region's label also covers
+        # what the watershed grew over: occluders, flying pixels).
+        res_own = np.abs(np.einsum("ij,ij->i", q - centre[own], normal[own]))
+        on = (other > 0) & (zq > 0) & (res_own <= tol_q)
+        res = np.abs(np.einsum("ij,ij->i", q - centre[other], normal[other]))
+        fit = res <= tol_q
+        n_on = np.bincount(at, on, len(key))
+        agree = np.bincount(at, on & fit, len(key)) / np.maximum(n_on, 1)
+        cand = (n_on > 0) & (agree >= p.merge_agree)
+        if not cand.any():
+            return None
+        a, b, cos_ab = a[cand], b[cand], cos_ab[cand]
+        order = np.argsort(-cos_ab, kind="stable")
+        root = np.arange(m)
+        sums = {}  # group -> (weight, weighted sum, weighted second moments)
+
+        def raw(i: int) -> tuple[float, np.ndarray, np.ndarray]:
+            if i not in sums:
+                c = centre[i]
+                sums[i] = (wsum[i], wsum[i] * c, wsum[i] * (cov[i] + np.outer(c, c)))
+            return sums[i]
+
+        def find(i: int) -> int:
+            while root[i] != i:
+                root[i] = root[root[i]]
+                i = root[i]
+            return i
+
+        merged = False
+        for t in order:
+            i, j = find(int(a[t])), find(int(b[t]))
+            if i == j:
+                continue
+            wi, si, qi = raw(i)
+            wj, sj, qj = raw(j)
+            w = wi + wj
+            c = (si + sj) / w
+            vals = np.maximum(np.linalg.eigvalsh((qi + qj) / w - np.outer(c, c)), 0.0)
+            length = LENGTH_PER_SIGMA * math.sqrt(vals[2])
+            width = WIDTH_PER_SIGMA * math.sqrt(vals[1])
+            thick = 4.0 * math.sqrt(vals[0])
+            if (
+                length > p.max_length_m
+                or width > p.max_width_m
+                or length > p.max_aspect * width
+                or thick > p.max_thickness_ratio * width
+            ):
+                continue
+            lo_id, hi_id = min(i, j), max(i, j)
+            root[hi_id] = lo_id
+            sums[lo_id] = (w, si + sj, qi + qj)
+            merged = True
+        if not merged:
+            return None
+        while True:
+            nxt = root[root]
+            if np.array_equal(nxt, root):
+                return root
+            root = nxt
+
     def _split(self, f: _Frame, mask: np.ndarray, vs: slice, us: slice) -> list[np.ndarray]:
         """Split a region too big or too long for one leaf (a watershed on its distance
         transform, one marker per wide core)."""
@@ -841,6 +1002,8 @@ class LeafSegDetector:
         d = f.d
         sel = good[lp]
         lp, idx = lp[sel], idx[sel]
+        order = np.argsort(lp, kind="stable")  # before the expansion: d^2 times fewer
+        lp, idx = lp[order], idx[order]
         rr, cc = np.divmod(idx, f.k.width_px)
         if d > 1:
             oi, oj = np.divmod(np.arange(d * d), d)
@@ -852,8 +1015,6 @@ class LeafSegDetector:
             ok = f.full_valid[rr, cc]
             rr, cc, lp = rr[ok], cc[ok], lp[ok]
         flat = (rr + f.v0) * f.image_width + (cc + f.u0)
-        order = np.argsort(lp, kind="stable")
-        lp, flat = lp[order], flat[order]
         bounds = np.searchsorted(lp, np.arange(m + 1))
         return {int(i): flat[bounds[i] : bounds[i + 1]] for i in np.flatnonzero(good)}
 
@@ -900,6 +1061,35 @@ def _ring(lab: np.ndarray, valid: np.ndarray, radius: int) -> tuple[np.ndarray, 
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     uniq = np.unique(np.concatenate(keys))
     return uniq // (h * w), uniq % (h * w)
+
+
+def _cross_curvature(
+    labels: np.ndarray,
+    sx: np.ndarray,
+    sy: np.ndarray,
+    sh: np.ndarray,
+    wn: np.ndarray,
+    mx: np.ndarray,
+    my: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per label, the curvature across (1/m) of h = a x^2 + b y^2 + c fitted by weighted
+    least squares to the points' offsets `sh` from their plane (x, y in the plane, about
+    the weighted centroid; `wn` sums to 1 per label; `mx`, `my` the weighted means of
+    x^2 and y^2): 2 b; and its variance per unit noise variance and point (times
+    sigma^2 / n is the estimate's variance)."""
+    m = len(mx)
+    x2, y2 = sx * sx, sy * sy
+    qx, qy = x2 - mx[labels], y2 - my[labels]
+    cxx = np.bincount(labels, wn * qx * qx, m)
+    cyy = np.bincount(labels, wn * qy * qy, m)
+    cxy = np.bincount(labels, wn * qx * qy, m)
+    bx = np.bincount(labels, wn * qx * sh, m)
+    by = np.bincount(labels, wn * qy * sh, m)
+    det = cxx * cyy - cxy * cxy
+    ok = det > 1e-12 * np.maximum(cxx * cyy, 1e-300)
+    safe = np.where(ok, det, 1.0)
+    b = np.where(ok, (cxx * by - cxy * bx) / safe, 0.0)
+    return 2.0 * b, np.where(ok, 4.0 * cxx / safe, 0.0)
 
 
 def _ramps(x: np.ndarray, zero_at: float, one_at: float) -> np.ndarray:

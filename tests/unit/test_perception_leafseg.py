@@ -251,3 +251,45 @@ def test_midrib_directions_of_an_indoor_canopy(indoor, indoor_result) -> None:
     errors = np.array(frame.midrib_err_deg)
     assert np.median(errors) < 15.0
     assert np.mean(errors > 90.0) < 0.2  # reversed midribs (stem and tip swapped)
+
+
+def test_fragments_of_a_blade_cut_by_a_twig_are_one_leaf() -> None:
+    """A twig (4 mm wide, 50 mm in front; seen only where it crosses the blade) cuts the
+    blade in two across its middle; the two coplanar fragments join into one leaf of the
+    whole blade's length (each fragment alone would be about half as long)."""
+    depth, _, stem = _obovate_leaf_depth(True)
+    twig = (np.abs(np.arange(480) - 240) <= 4)[:, None] & (depth > 0)
+    depth = np.where(twig, np.float32(0.2), depth).astype(np.float32)
+    result = LeafSegDetector().detect(depth, K)
+    assert len(result.detections) == 1
+    blade = result.detections[0]
+    assert blade.size_m[0] == pytest.approx(0.09, rel=0.2)
+    assert np.linalg.norm(blade.stem_m - stem) < 0.015
+
+
+def test_two_overlapping_blades_a_little_apart_stay_two() -> None:
+    """Two parallel blades, the rear one 8 mm behind and shifted sideways so that the
+    front one hides part of it: nearly coplanar, but the front blade's margin lies in
+    front of the rear one's plane, so they are not joined."""
+    front, _, _ = _obovate_leaf_depth(True)
+    rear = np.roll(np.where(front > 0, front + np.float32(0.008), 0.0), 70, axis=1)
+    depth = np.where(front > 0, front, rear).astype(np.float32)
+    result = LeafSegDetector().detect(depth, K)
+    assert len(result.detections) == 2
+
+
+def test_a_branch_is_not_a_leaf() -> None:
+    """A straight branch (radius 8 mm, 120 mm of it in view) 0.3 m away: a cylinder,
+    flat along and bent across, is no blade."""
+    rr, cc = np.mgrid[0:480, 0:848]
+    x = (cc - K[2]) / K[0]
+    y = (rr - K[3]) / K[1]
+    radius, axis_z = 0.008, 0.3
+    # Rays hitting the cylinder y^2 + (z - axis_z)^2 = r^2 (axis along x), front side.
+    a = y**2 + 1.0
+    disc = axis_z**2 - a * (axis_z**2 - radius**2)
+    z = np.where(disc > 0, (axis_z - np.sqrt(np.maximum(disc, 0))) / a, 0.0)
+    z = np.where(np.abs(x * z) < 0.06, z, 0.0)
+    depth = (np.round(z * 1000) / 1000).astype(np.float32)
+    result = LeafSegDetector().detect(depth, K)
+    assert result.detections == []
