@@ -93,6 +93,9 @@ class ArmSection(_Section, frozen=True):
     # nearest the nominal approach first ("nearest")
     check_approaches: Annotated[int, msgspec.Meta(ge=1, le=50)] = 24
     prefer_approach: Literal["quickest", "nearest"] = "quickest"
+    # Only approaches that keep the detected blade this far inside the chamber's sides count
+    # (room for perception's error; negative lets it stick out that far, -0.2 turns it off)
+    capture_margin_m: Annotated[float, msgspec.Meta(ge=-0.2, le=0.02)] = 0.01
 
 
 class CutterSection(_Section, frozen=True):

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -87,6 +88,9 @@ class Planner:
         # retrieval first (the joint move to the offset pose and back home, then the
         # line); "nearest": the one nearest the nominal approach first
         self.prefer = "quickest"
+        # an approach must keep the detected blade this far inside the chamber's sides
+        # (the 110 mm width and the 45 mm slot): room for perception's error
+        self.capture_margin_m = 0.010
 
     def joint_move(self, q: np.ndarray, goal: np.ndarray):
         return plan_joint_move(
@@ -117,6 +121,7 @@ class Planner:
         cut: Pose,
         offset: Pose | None,
         obstacles_m: np.ndarray | None = None,
+        blade_m: np.ndarray | None = None,
     ) -> CheckResult:
         """Viability of a retrieval, searching the approach directions around the given one.
 
@@ -132,7 +137,11 @@ class Planner:
         deviation, `max_ik_variants` of them at most; those that reach are validated
         quickest retrieval first (`prefer = "quickest"`: the joint move to the offset pose
         and back home) or nearest the nominal approach first (`"nearest"`), and the first
-        valid one is returned.
+        valid one is returned. Given `blade_m` (points of the detected blade in the base
+        frame, `blade_outline`), only approaches that keep every one of them at least
+        `capture_margin_m` inside the chamber's sides are considered: a leaf turned in the
+        chamber pivots about its stem at the opening, so a long leaf turned 25 deg puts
+        its tip half out of the 110 mm width.
         """
         travel_m = (
             0.0
@@ -148,13 +157,35 @@ class Planner:
             rel = obstacles_m - origin
             near = rel[np.einsum("ij,ij->i", rel, rel) <= self._swept_reach_m(travel_m) ** 2]
         variants = []
+        unfit = 0
         for order, (yaw, tilt, flip) in enumerate(self.approach_variants):
             r = r_cut * Rotation.from_euler("yxz", [yaw, tilt, flip])
+            local = None if blade_m is None else (blade_m - origin) @ r.as_matrix()
+            if (
+                local is not None
+                and len(local)
+                and self.capture_room_m(local) < self.capture_margin_m
+            ):
+                unfit += 1
+                continue
             hits = 0
             if near is not None and len(near):
                 hits = points_in_swept_box(near @ r.as_matrix(), travel_m, self.box, self.margin_m)
             variants.append((hits > self.max_hits, order, hits, r, (yaw, tilt, flip)))
         variants.sort(key=lambda v: (v[0], v[1]))
+        if not variants:  # a candidate still, if the cutter can be placed at all
+            reachable = self.model.ik(origin, r_cut.as_quat(), "cutter", q, n_random_seeds=0).ok
+            return CheckResult(
+                False,
+                f"the leaf does not fit the chamber {self.capture_margin_m * 1000:.0f} mm inside "
+                f"its sides at any of {unfit} approaches",
+                reachable,
+                None,
+                None,
+                0.0,
+                None,
+                -1,
+            )
         first_reason = ""
         candidate = False
         tried = 0
@@ -230,6 +261,18 @@ class Planner:
             )
         return CheckResult(False, first_reason, candidate, None, None, 0.0, None, -1)
 
+    def capture_room_m(self, local_m: np.ndarray) -> float:
+        """How far the points (in a chamber's frame) stay inside its sides and bottom (the
+        least of them; negative: out). The opening's side is left to the cut plan."""
+        b = self.box
+        return float(
+            min(
+                b.width_m / 2 - np.abs(local_m[:, 0]).max(),
+                b.height_m / 2 - np.abs(local_m[:, 1]).max(),
+                b.depth_m + local_m[:, 2].min(),
+            )
+        )
+
     def _quicker_flip(
         self, q: np.ndarray, goal: np.ndarray
     ) -> tuple[np.ndarray, bool, JointTrajectory]:
@@ -282,6 +325,40 @@ class CheckResult:
             d["yaw_rad"], d["tilt_rad"], d["flip_rad"] = self.variant_rad
             d["approach_s"] = self.approach_s
         return d
+
+
+def blade_outline(
+    centre_m: np.ndarray,
+    quat_xyzw: np.ndarray,
+    size_m: Sequence[float],
+    stem_m: np.ndarray | None = None,
+    samples: int = 12,
+) -> np.ndarray:
+    """Points of a detected blade in the base frame: the obovate outline (half-width ~
+    u^0.8 (1 - u)^0.5 along the midrib, u from the stem point to the tip, widest at
+    width / 2) on both faces (+-thickness / 2 along the normal). Without a stem point the
+    blade is centred on `centre_m`."""
+    rot = Rotation.from_quat(quat_xyzw).as_matrix()
+    x, y, z = rot[:, 0], rot[:, 1], rot[:, 2]
+    length, width, thickness = (float(v) for v in size_m)
+    start = (
+        np.asarray(stem_m, dtype=float)
+        if stem_m is not None
+        else np.asarray(centre_m, dtype=float) - x * length / 2
+    )
+    u = np.linspace(0.0, 1.0, samples)
+    shape = u**0.8 * (1.0 - u) ** 0.5
+    half = shape / shape.max() * width / 2
+    pts = []
+    for side in (-1.0, 1.0):
+        for face in (-1.0, 1.0):
+            pts.append(
+                start
+                + np.outer(u * length, x)
+                + np.outer(side * half, y)
+                + face * thickness / 2 * z
+            )
+    return np.concatenate(pts)
 
 
 def approach_variants(
@@ -466,6 +543,7 @@ def run(ctx: ServiceContext) -> None:
     planner = Planner(model, SPEEDS[cfg.speed], cfg.linear_speed_m_s)
     planner.max_ik_variants = cfg.check_approaches
     planner.prefer = cfg.prefer_approach
+    planner.capture_margin_m = cfg.capture_margin_m
     sim: ArmBackend = SimArm(model.home_q)
     lock = threading.Lock()
     pub = ctx.bus.publisher(keys.ARM_STATE)
@@ -532,7 +610,15 @@ def run(ctx: ServiceContext) -> None:
                 stem = None if cmd.stem_m is None else np.asarray(cmd.stem_m, dtype=float)
                 twigs = cloud.twig_points(stem, planner.max_hits + 1)
                 obstacles = np.vstack([obstacles, twigs]) if len(twigs) else obstacles
-            res = planner.check(q, cmd.pose, cmd.offset_pose, obstacles)
+            blade = None
+            if cmd.leaf_pose is not None and cmd.leaf_size_m:
+                blade = blade_outline(
+                    cmd.leaf_pose.position_array(),
+                    cmd.leaf_pose.quat_array(),
+                    cmd.leaf_size_m,
+                    None if cmd.stem_m is None else np.asarray(cmd.stem_m, dtype=float),
+                )
+            res = planner.check(q, cmd.pose, cmd.offset_pose, obstacles, blade)
         except ArmError as exc:
             return reply(cmd, False, str(exc))
         return reply(

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 from leafbot import config
 from leafbot.schemas import Pose
 from leafbot.services.arm.motion import MAXIMUM, plan_joint_move
-from leafbot.services.arm.service import Planner, approach_variants
+from leafbot.services.arm.service import Planner, approach_variants, blade_outline
 from leafbot.services.arm.sim import SimArm
 from leafbot.services.world.layout import arm_model
 
@@ -110,6 +110,43 @@ def test_check_validates_the_quickest_of_the_approaches_it_solved_first(model) -
     assert results["nearest"][0] == 0.0  # the asked approach, reachable as it is
     assert results["quickest"][0] == pytest.approx(np.radians(-25.0))
     assert results["quickest"][1] < results["nearest"][1] - 0.2, results
+
+
+def _leaf_along(cut: Pose, length_m: float, width_m: float):
+    """A blade whose stem sits 8 mm inside the opening of `cut` and whose midrib runs
+    along the chamber's axis (the plan's geometry): outline points in the base frame."""
+    r = Rotation.from_quat(cut.quat_array()).as_matrix()
+    x_leaf, y_leaf, z_leaf = -r[:, 2], r[:, 0], -r[:, 1]
+    stem = cut.position_array() + x_leaf * 0.008
+    quat = Rotation.from_matrix(np.column_stack([x_leaf, y_leaf, z_leaf])).as_quat()
+    centre = stem + x_leaf * length_m / 2
+    return blade_outline(centre, quat, (length_m, width_m, 0.006), stem)
+
+
+def test_check_keeps_only_approaches_that_keep_the_blade_inside_the_chamber(model) -> None:
+    # as above, the quickest approach is turned 25 deg; a 140 x 80 mm leaf turned 25 deg
+    # about its stem puts its tip outside the 110 mm width, a 60 x 30 mm leaf does not
+    home = model.fk(model.home_q, "cutter")
+    r = Rotation.from_quat(home.quat_xyzw) * Rotation.from_euler("y", np.radians(25.0))
+    z = r.as_matrix()[:, 2]
+    centre = home.position + 0.08 * home.rotation_matrix()[:, 2]
+    cut = Pose.from_arrays(centre + 0.05 * z, r.as_quat())
+    offset = Pose.from_arrays(centre - 0.05 * z, r.as_quat())
+    planner = Planner(model, MAXIMUM, 0.2)
+    planner.max_ik_variants = 50
+    for (length, width), may_turn in (((0.140, 0.080), False), ((0.060, 0.030), True)):
+        blade = _leaf_along(cut, length, width)
+        res = planner.check(model.home_q, cut, offset, None, blade)
+        assert res.viable, res.reason
+        yaw = abs(np.degrees(res.detail()["yaw_rad"]))
+        assert (yaw == pytest.approx(25.0)) if may_turn else yaw < 25.0, (length, yaw)
+        local = (blade - res.cut_pose.position_array()) @ Rotation.from_quat(
+            res.cut_pose.quat_array()
+        ).as_matrix()
+        assert planner.capture_room_m(local) >= planner.capture_margin_m
+    # a blade wider than the chamber fits no approach: not viable, and why
+    res = planner.check(model.home_q, cut, offset, None, _leaf_along(cut, 0.12, 0.105))
+    assert not res.viable and "does not fit the chamber" in res.reason and res.candidate
 
 
 def test_check_says_why_an_unreachable_leaf_is_not_viable(model) -> None:
