@@ -53,6 +53,8 @@ class LeafCandidate(msgspec.Struct, frozen=True, kw_only=True):
     stem_base: tuple[float, float, float] | None = None
     points: int
     score: float
+    # the chance that the x axis points the right way (stem to tip): 1.0 where unknown
+    stem_confidence: float = 1.0
 
 
 class LeafCandidates(Message, frozen=True, kw_only=True):

@@ -778,6 +778,9 @@ class LeafSegDetector:
             + p.thin_vote_weight * thin_vote
         )
         flip = vote < 0
+        # the vote is a logit (its weights were fitted by logistic regression): the chance
+        # that the stem end is the right one
+        end_p = 1.0 / (1.0 + np.exp(-np.abs(vote)))
         xax[flip] = -xax[flip]
         sx = np.where(flip[lp], -sx, sx)
         yax = np.cross(zax, xax)
@@ -803,6 +806,7 @@ class LeafSegDetector:
                     stem_m=stem[i],
                     points=int(npts[i]),
                     score=float(score[i]),
+                    stem_confidence=float(end_p[i]),
                     pixel_indices=None if pixels is None else pixels[i],
                 )
             )

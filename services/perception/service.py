@@ -66,6 +66,7 @@ def to_candidate(i: int, d: Detection, camera_pose: Pose) -> LeafCandidate:
         stem_base=stem_b,  # type: ignore[arg-type]
         points=int(d.points),
         score=float(d.score),
+        stem_confidence=float(d.stem_confidence),
     )
 
 

@@ -57,6 +57,10 @@ class Detection:
     points: int
     score: float
     pixel_indices: np.ndarray | None = None
+    # the chance that the midrib points the right way (stem to tip), where the detector
+    # can tell; 1.0 where it does not say. The default detector's is calibrated on the
+    # tuning scenes (seeds 0-29 indoors: under 0.7, 38 % reversed; 0.95-0.99, 4 %)
+    stem_confidence: float = 1.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "position_m", _frozen_vector("position_m", self.position_m, 3))

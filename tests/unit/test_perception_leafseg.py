@@ -188,11 +188,14 @@ def test_stem_end_of_a_lone_obovate_blade(towards: bool) -> None:
     result = LeafSegDetector().detect(depth, K)
     assert len(result.detections) == 1
     d = result.detections[0]
+    assert 0.5 <= d.stem_confidence <= 1.0
     if towards:  # every cue agrees: the narrow end, farther away, with nothing beyond
         assert np.degrees(np.arccos(np.clip(d.midrib @ tip_dir, -1, 1))) < 10.0
         assert np.linalg.norm(d.stem_m - stem) < 0.01
+        assert d.stem_confidence > 0.75
     else:  # the depth cue disagrees with the outline: the axis is right either way
         assert abs(d.midrib @ tip_dir) > np.cos(np.radians(10.0))
+        assert d.stem_confidence < 0.75  # and the detector says it is less sure of the end
 
 
 def test_stem_end_that_runs_into_its_branch() -> None:
