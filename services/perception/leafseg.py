@@ -741,20 +741,27 @@ class LeafSegDetector:
         # Stem end (see the module docs): a vote of antisymmetric cues along +x.
         var_x, var_y = np.maximum(vals[:, 2], 1e-12), np.maximum(vals[:, 1], 1e-12)
         sd_x = np.sqrt(var_x)
-        skew = np.bincount(lp, wn * sx**3, m) / sd_x**3
         widen = np.bincount(lp, wn * sx * (sy**2 - var_y[lp]), m) / (sd_x * var_y)
-        # Thin structures (not smooth) at the leaf's depth beyond either end.
-        thin = ~f.smooth.reshape(-1)[ring_q]
-        s_q = np.einsum("ij,ij->i", qpts - centre[ring_l], xax[ring_l])
-        near_depth = np.abs(zq - centre[ring_l, 2]) < 0.15 * length[ring_l] + 0.01
-        sel = thin & near_depth
-        tip = np.bincount(ring_l, sel & (s_q > 0.35 * length[ring_l]), m)
-        base = np.bincount(ring_l, sel & (s_q < -0.35 * length[ring_l]), m)
-        thin_vote = np.where(tip + base >= 3, (tip - base) / np.maximum(tip + base, 1), 0.0)
+        # The cues that are off by default cost nothing then.
+        skew = thin_vote = np.zeros(m)
+        if p.skew_weight:
+            skew = np.bincount(lp, wn * sx * sx * sx, m) / sd_x**3
+        if p.thin_vote_weight:
+            # Thin structures (not smooth) at the leaf's depth beyond either end.
+            thin = ~f.smooth.reshape(-1)[ring_q]
+            s_q = np.einsum("ij,ij->i", qpts - centre[ring_l], xax[ring_l])
+            near_depth = np.abs(zq - centre[ring_l, 2]) < 0.15 * length[ring_l] + 0.01
+            sel = thin & near_depth
+            tip = np.bincount(ring_l, sel & (s_q > 0.35 * length[ring_l]), m)
+            base = np.bincount(ring_l, sel & (s_q < -0.35 * length[ring_l]), m)
+            thin_vote = np.where(tip + base >= 3, (tip - base) / np.maximum(tip + base, 1), 0.0)
         # The ends of the outline along x (1st and 99th percentiles of sx) and what lies
         # beyond them in the full-resolution depth: the petiole continues the blade's
         # surface beyond the stem end; beyond the tip lies something else.
-        order = np.lexsort((sx, lp))
+        # sorted by label, then by sx within each label: one float key (a quicksort is
+        # ten times quicker than lexsort here; ties do not change the values)
+        span_x = max(float(np.ptp(sx)), 1e-12) * 1.0001 if len(sx) else 1.0
+        order = np.argsort(lp + (sx - (sx.min() if len(sx) else 0.0)) / span_x)
         sx_sorted = sx[order]
         starts = np.r_[0, np.cumsum(npts)[:-1]]
         has = npts > 0
@@ -1006,7 +1013,9 @@ class LeafSegDetector:
         d = f.d
         sel = good[lp]
         lp, idx = lp[sel], idx[sel]
-        order = np.argsort(lp, kind="stable")  # before the expansion: d^2 times fewer
+        # before the expansion: d^2 times fewer; 16-bit labels sort by radix
+        key = lp.astype(np.uint16) if m < 65536 else lp
+        order = np.argsort(key, kind="stable")
         lp, idx = lp[order], idx[order]
         rr, cc = np.divmod(idx, f.k.width_px)
         if d > 1:
@@ -1026,17 +1035,22 @@ class LeafSegDetector:
 def _moments(
     labels: np.ndarray, pts: np.ndarray, wts: np.ndarray, m: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per label: weight sum, weighted centroid (m, 3), weighted covariance (m, 3, 3)."""
+    """Per label: weight sum, weighted centroid (m, 3), weighted covariance (m, 3, 3).
+    From raw sums about one point of the cloud (so no per-point gather of the centroids;
+    about that point the cancellation in E[xx] - E[x]E[x] stays far below a leaf's
+    thickness in float64)."""
     wsum = np.bincount(labels, wts, m)
     inv = 1.0 / np.maximum(wsum, 1e-300)
-    centre = np.stack([np.bincount(labels, wts * pts[:, j], m) for j in range(3)], 1)
-    centre *= inv[:, None]
-    q = pts - centre[labels]
+    origin = pts[0] if len(pts) else np.zeros(3)
+    x = pts - origin
+    wx = [wts * x[:, j] for j in range(3)]
+    mean = np.stack([np.bincount(labels, wx[j], m) for j in range(3)], 1) * inv[:, None]
     cov = np.empty((m, 3, 3))
     for a in range(3):
         for b in range(a, 3):
-            cov[:, a, b] = cov[:, b, a] = np.bincount(labels, wts * q[:, a] * q[:, b], m) * inv
-    return wsum, centre, cov
+            raw = np.bincount(labels, wx[a] * x[:, b], m) * inv
+            cov[:, a, b] = cov[:, b, a] = raw - mean[:, a] * mean[:, b]
+    return wsum, mean + origin, cov
 
 
 def _eigh(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1047,24 +1061,23 @@ def _eigh(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _ring(lab: np.ndarray, valid: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
     """(label, flat pixel) pairs: valid pixels not of the label within `radius` pixels
-    (Chebyshev) of one of its pixels, each pair once."""
-    h, w = lab.shape
-    keys = []
-    for dv in range(-radius, radius + 1):
-        for du in range(-radius, radius + 1):
-            if max(abs(dv), abs(du)) != radius:
-                continue  # the outer square of offsets covers the band in between
-            a = lab[max(0, -dv) : h - max(0, dv), max(0, -du) : w - max(0, du)]
-            b = lab[max(0, dv) : h - max(0, -dv), max(0, du) : w - max(0, -du)]
-            vb = valid[max(0, dv) : h - max(0, -dv), max(0, du) : w - max(0, -du)]
-            hit = (a > 0) & (a != b) & vb
-            r, c = np.nonzero(hit)
-            q = (r + max(0, dv)) * w + (c + max(0, du))
-            keys.append(a[r, c].astype(np.int64) * (h * w) + q)
-    if not keys:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    uniq = np.unique(np.concatenate(keys))
-    return uniq // (h * w), uniq % (h * w)
+    (Chebyshev) of one of its pixels, each pair once. Per pixel, the highest and the lowest
+    label in its window stand for the labels near it: a third one, where three regions
+    meet within the window, is left out (a few pixels of a region's ring), which costs
+    two rank filters instead of a pass per offset and a sort of all the pairs."""
+    size = 2 * radius + 1
+    big = int(lab.max()) + 1  # stands for "no label" in the minimum
+    hi = ndimage.maximum_filter(lab, size=size, mode="constant", cval=0)
+    lo = ndimage.minimum_filter(
+        np.where(lab > 0, lab, big).astype(lab.dtype), size=size, mode="constant", cval=big
+    )
+    own = lab
+    first = valid & (hi > 0) & (hi != own)
+    second = valid & (lo != big) & (lo != own) & (lo != hi)
+    q1 = np.flatnonzero(first)
+    q2 = np.flatnonzero(second)
+    labels = np.concatenate([hi.reshape(-1)[q1], lo.reshape(-1)[q2]]).astype(np.int64)
+    return labels, np.concatenate([q1, q2])
 
 
 def _cross_curvature(
