@@ -432,7 +432,8 @@ class LeafSegDetector:
         if n_valid < 64:
             return self._empty(clock, n_valid)
         # Range gate: keep the canopy's front, drop what lies far behind it.
-        z_near = float(np.percentile(z[valid][::7], 1.0))
+        # every 7th pixel, then the valid ones: the same sample size, 7 times less work
+        z_near = float(np.percentile(z.reshape(-1)[::7][valid.reshape(-1)[::7]], 1.0))
         valid &= z <= z_near + p.max_depth_span_m
         dropped["background"] = n_valid - int(np.count_nonzero(valid))
         z[~valid] = 0.0
@@ -465,7 +466,7 @@ class LeafSegDetector:
         """Foreground depth; decimate by `d` (block means of consistent valid pixels)."""
         p = self.params
         k = f.full_k
-        sample = f.full_z[f.full_valid][::7]
+        sample = f.full_z.reshape(-1)[::7][f.full_valid.reshape(-1)[::7]]
         f.z_ref = float(np.percentile(sample, p.foreground_percentile))
         d = p.decimation if f.image_width >= 400 else 1
         while d > 1 and d * f.z_ref / k.fx_px > p.max_pixel_m:
