@@ -422,9 +422,9 @@ def run_demo(args: argparse.Namespace) -> int:
         f"leafbot demo: {args.trials} trials, seed {args.seed}, time scale "
         f"{cfg.sim.time_scale:g}, perception {cfg.perception.method}, arm speed {cfg.arm.speed}"
     )
-    print(f"  router {endpoint}; run folder {run_dir}", flush=True)
-
     router = open_router(endpoint)
+    # named once it listens: a client may connect to it as soon as it reads this line
+    print(f"  router {endpoint}; run folder {run_dir}", flush=True)
     cluster = Cluster(overrides, run_dir / "logs")
     bus = None
     interrupted = False
