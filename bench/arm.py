@@ -40,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     from leafbot import config
     from leafbot.schemas import DepthFrame, Header, Intrinsics, LeafCandidate, NDArray, Pose
     from leafbot.services.arm.clearance import exclude_leaf
-    from leafbot.services.arm.service import SPEEDS, CloudCache, Planner
+    from leafbot.services.arm.service import SPEEDS, CloudCache, Planner, blade_outline
     from leafbot.services.orchestrator.retrieval import plan_retrieval
     from leafbot.services.world.layout import arm_model, make_canopy
     from leafbot.services.world.render import DepthRenderer, intrinsics_d435
@@ -87,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
     for p in speeds.values():
         p.max_ik_variants = cfg.arm.check_approaches
         p.prefer = cfg.arm.prefer_approach
+        p.capture_margin_m = cfg.arm.capture_margin_m
     with_cloud, without, motion = [], [], {name: [] for name in speeds}
     viable = viable_kinematic = 0
     print(f"checks: {len(leaves)} leaves, cloud {len(cloud)} points", file=sys.stderr, flush=True)
@@ -109,11 +110,13 @@ def run(args: argparse.Namespace) -> int:
             leaf.blade_start_m,
             plan.cut_pose.position_array(),
         )
+        # the blade as the service passes it: only approaches that keep it in the chamber
+        blade = blade_outline(leaf.centre_m, leaf.quat_xyzw, c.size_m, leaf.blade_start_m)
         t0 = time.perf_counter()
-        kinematic = planner.check(model.home_q, plan.cut_pose, plan.offset_pose, None)
+        kinematic = planner.check(model.home_q, plan.cut_pose, plan.offset_pose, None, blade)
         without.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        res = planner.check(model.home_q, plan.cut_pose, plan.offset_pose, obstacles)
+        res = planner.check(model.home_q, plan.cut_pose, plan.offset_pose, obstacles, blade)
         with_cloud.append(time.perf_counter() - t0)
         viable += res.viable
         viable_kinematic += kinematic.viable
