@@ -1019,16 +1019,19 @@ class LeafSegDetector:
         order = np.argsort(key, kind="stable")
         lp, idx = lp[order], idx[order]
         rr, cc = np.divmod(idx, f.k.width_px)
+        iw = f.image_width
         if d > 1:
+            # each decimated pixel's d x d block (always inside the crop: the decimated
+            # image is the crop's size // d), as flat offsets in the crop and the image
+            wc = f.full_valid.shape[1]
             oi, oj = np.divmod(np.arange(d * d), d)
-            rr = (rr[:, None] * d + oi[None, :]).reshape(-1)
-            cc = (cc[:, None] * d + oj[None, :]).reshape(-1)
-            lp = np.repeat(lp, d * d)
-            inside = (rr < f.full_valid.shape[0]) & (cc < f.full_valid.shape[1])
-            rr, cc, lp = rr[inside], cc[inside], lp[inside]
-            ok = f.full_valid[rr, cc]
-            rr, cc, lp = rr[ok], cc[ok], lp[ok]
-        flat = (rr + f.v0) * f.image_width + (cc + f.u0)
+            crop = ((rr * d) * wc + cc * d)[:, None] + (oi * wc + oj)[None, :]
+            flat = ((rr * d + f.v0) * iw + (cc * d + f.u0))[:, None] + (oi * iw + oj)[None, :]
+            ok = f.full_valid.reshape(-1)[crop.reshape(-1)]
+            flat = flat.reshape(-1)[ok]
+            lp = np.repeat(lp, d * d)[ok]
+        else:
+            flat = (rr + f.v0) * iw + (cc + f.u0)
         bounds = np.searchsorted(lp, np.arange(m + 1))
         return {int(i): flat[bounds[i] : bounds[i + 1]] for i in np.flatnonzero(good)}
 
