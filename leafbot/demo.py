@@ -15,6 +15,7 @@ import ctypes
 import json
 import logging
 import os
+import queue
 import signal
 import socket
 import subprocess
@@ -36,6 +37,7 @@ from leafbot.schemas import (
     OrchestratorCommand,
     OrchestratorReply,
     OrchestratorState,
+    TrialEvent,
     TrialSummary,
     WorldCommand,
     WorldReply,
@@ -248,6 +250,8 @@ class Conductor:
         self.summaries: Latest[TrialSummary] = Latest()
         self.frames: Latest[DepthFrame] = Latest()
         self.state: Latest[OrchestratorState] = Latest()
+        # every transition, in order (the state topic is sampled and can skip a short state)
+        self.events: queue.SimpleQueue[TrialEvent] = queue.SimpleQueue()
         self._lock = threading.Lock()
         # for the trial's picture: recent frames by sequence number, the first frame of the
         # trial that perception answered, and the targets the robot went for
@@ -261,6 +265,7 @@ class Conductor:
         bus.subscribe(keys.ORCHESTRATOR_TRIAL, TrialSummary, self.summaries.set)
         bus.subscribe(keys.CAMERA_DEPTH, DepthFrame, self._on_frame)
         bus.subscribe(keys.ORCHESTRATOR_STATE, OrchestratorState, self._on_state)
+        bus.subscribe(keys.ORCHESTRATOR_EVENTS, TrialEvent, self.events.put)
         bus.subscribe(keys.PERCEPTION_CANDIDATES, LeafCandidates, self._on_candidates)
 
     def _on_frame(self, f: DepthFrame) -> None:
@@ -352,18 +357,33 @@ class Conductor:
         if not reply.accepted:
             raise DemoError(f"orchestrator refused trial {trial}: {reply.reason}")
         deadline = time.monotonic() + timeout_s
-        last_state = ""
+        done = False
         while True:
             s = self.summaries.wait_for(lambda s: s.trial == trial, 0.5)
+            done |= self._print_events(trial)
             if s is not None:
+                # the summary and the last transitions travel apart: let them catch up
+                until = time.monotonic() + 1.0
+                while not done and time.monotonic() < until:
+                    time.sleep(0.05)
+                    done |= self._print_events(trial)
                 return s
             cluster.check_running()
-            st = self.state.get()
-            if st is not None and st.state != last_state:
-                last_state = st.state
-                print(f"  trial {trial}: {st.state:<9} {st.reason}", flush=True)
             if time.monotonic() > deadline:
                 raise DemoError(f"trial {trial} did not end within {timeout_s:.0f} s")
+
+    def _print_events(self, trial: int) -> bool:
+        """Each of the trial's transitions so far, in order: the state entered and why.
+        True once the trial's DONE has been printed."""
+        done = False
+        while True:
+            try:
+                e = self.events.get_nowait()
+            except queue.Empty:
+                return done
+            if e.trial == trial and e.to_state != e.from_state:
+                print(f"  trial {trial}: {e.to_state:<9} {e.reason}", flush=True)
+                done |= e.to_state == "DONE"
 
     def reset_orchestrator(self) -> None:
         cmd = OrchestratorCommand(

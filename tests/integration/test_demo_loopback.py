@@ -56,6 +56,11 @@ def test_demo_runs_a_trial_and_records_every_key(
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "Retrieval (2 trials" in proc.stdout
     assert "perception" in proc.stdout and "actuation" in proc.stdout
+    # every transition is printed, in order, to the end of each trial
+    for trial in (1, 2):
+        lines = [ln.split() for ln in proc.stdout.splitlines() if f"trial {trial}: " in ln]
+        states = [w[2] for w in lines if len(w) > 2 and w[0] == "trial"]
+        assert states[:2] == ["HOME", "PERCEIVE"] and "DONE" in states, states
 
     summary = json.loads((out / "summary.json").read_text())
     assert len(summary["trials"]) == 2
