@@ -80,14 +80,8 @@ def run(args: argparse.Namespace) -> int:
     cloud = cache.points()
     visible = set(np.unique(depth.leaf_id[depth.leaf_id >= 0]).tolist())
     leaves = [leaf for leaf in canopy.leaves if leaf.leaf_id in visible][: args.leaves]
-    speeds = {
-        name: Planner(model, limits, cfg.arm.linear_speed_m_s) for name, limits in SPEEDS.items()
-    }
+    speeds = {name: Planner.from_config(model, cfg.arm, name) for name in SPEEDS}
     planner = speeds[cfg.arm.speed]
-    for p in speeds.values():
-        p.max_ik_variants = cfg.arm.check_approaches
-        p.prefer = cfg.arm.prefer_approach
-        p.capture_margin_m = cfg.arm.capture_margin_m
     with_cloud, without, motion = [], [], {name: [] for name in speeds}
     viable = viable_kinematic = 0
     print(f"checks: {len(leaves)} leaves, cloud {len(cloud)} points", file=sys.stderr, flush=True)

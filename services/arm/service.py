@@ -19,6 +19,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
+from leafbot.config import ArmSection
 from leafbot.runtime import RateLoop, ServiceContext
 from leafbot.schemas import (
     ArmCommand,
@@ -92,6 +93,16 @@ class Planner:
         # (the 110 mm width and the 45 mm slot): room for perception's error
         self.capture_margin_m = 0.010
 
+    @classmethod
+    def from_config(cls, model: ArmModel, cfg: ArmSection, speed: str | None = None) -> Planner:
+        """A planner with the `[arm]` section's speeds (or the preset `speed`) and its
+        viability-check settings."""
+        planner = cls(model, SPEEDS[speed or cfg.speed], cfg.linear_speed_m_s)
+        planner.max_ik_variants = cfg.check_approaches
+        planner.prefer = cfg.prefer_approach
+        planner.capture_margin_m = cfg.capture_margin_m
+        return planner
+
     def joint_move(self, q: np.ndarray, goal: np.ndarray):
         return plan_joint_move(
             q, goal, self.limits.joint_v_max_rad_s, self.limits.joint_a_max_rad_s2, model=self.model
@@ -156,21 +167,21 @@ class Planner:
             # origin): points outside it cannot count, so each variant tests only the rest.
             rel = obstacles_m - origin
             near = rel[np.einsum("ij,ij->i", rel, rel) <= self._swept_reach_m(travel_m) ** 2]
+        blade_rel = None if blade_m is None or not len(blade_m) else blade_m - origin
         variants = []
         unfit = 0
         for order, (yaw, tilt, flip) in enumerate(self.approach_variants):
             r = r_cut * Rotation.from_euler("yxz", [yaw, tilt, flip])
-            local = None if blade_m is None else (blade_m - origin) @ r.as_matrix()
+            rm = r.as_matrix()
             if (
-                local is not None
-                and len(local)
-                and self.capture_room_m(local) < self.capture_margin_m
+                blade_rel is not None
+                and self.capture_room_m(blade_rel @ rm) < self.capture_margin_m
             ):
                 unfit += 1
                 continue
             hits = 0
             if near is not None and len(near):
-                hits = points_in_swept_box(near @ r.as_matrix(), travel_m, self.box, self.margin_m)
+                hits = points_in_swept_box(near @ rm, travel_m, self.box, self.margin_m)
             variants.append((hits > self.max_hits, order, hits, r, (yaw, tilt, flip)))
         variants.sort(key=lambda v: (v[0], v[1]))
         if not variants:  # a candidate still, if the cutter can be placed at all
@@ -540,10 +551,7 @@ def run(ctx: ServiceContext) -> None:
 
     cfg = ctx.config.arm
     model = arm_model(ctx.config)
-    planner = Planner(model, SPEEDS[cfg.speed], cfg.linear_speed_m_s)
-    planner.max_ik_variants = cfg.check_approaches
-    planner.prefer = cfg.prefer_approach
-    planner.capture_margin_m = cfg.capture_margin_m
+    planner = Planner.from_config(model, cfg)
     sim: ArmBackend = SimArm(model.home_q)
     lock = threading.Lock()
     pub = ctx.bus.publisher(keys.ARM_STATE)
@@ -596,27 +604,28 @@ def run(ctx: ServiceContext) -> None:
         if cmd.pose is None:
             return reply(cmd, False, "check needs a cut pose")
         try:
+            stem = None if cmd.stem_m is None else np.asarray(cmd.stem_m, dtype=float)
+            leaf = cmd.leaf_pose is not None and bool(cmd.leaf_size_m)
             obstacles = cloud.obstacles()
-            if obstacles is not None and cmd.leaf_pose is not None and cmd.leaf_size_m:
+            if obstacles is not None and leaf:
                 obstacles = exclude_leaf(
                     obstacles,
                     cmd.leaf_pose.position_array(),
                     cmd.leaf_pose.quat_array(),
                     cmd.leaf_size_m,
-                    None if cmd.stem_m is None else np.asarray(cmd.stem_m),
+                    stem,
                     cmd.pose.position_array(),
                 )
             if obstacles is not None:
-                stem = None if cmd.stem_m is None else np.asarray(cmd.stem_m, dtype=float)
                 twigs = cloud.twig_points(stem, planner.max_hits + 1)
                 obstacles = np.vstack([obstacles, twigs]) if len(twigs) else obstacles
             blade = None
-            if cmd.leaf_pose is not None and cmd.leaf_size_m:
+            if leaf:
                 blade = blade_outline(
                     cmd.leaf_pose.position_array(),
                     cmd.leaf_pose.quat_array(),
                     cmd.leaf_size_m,
-                    None if cmd.stem_m is None else np.asarray(cmd.stem_m, dtype=float),
+                    stem,
                 )
             res = planner.check(q, cmd.pose, cmd.offset_pose, obstacles, blade)
         except ArmError as exc:

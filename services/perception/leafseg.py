@@ -713,7 +713,6 @@ class LeafSegDetector:
         zq = f.z.reshape(-1)[ring_q].astype(np.float64)
         rq, cq = np.divmod(ring_q, w)
         rays = np.stack([(cq - k.cx_px) / k.fx_px, (rq - k.cy_px) / k.fy_px, np.ones(len(rq))], 1)
-        qpts = rays * zq[:, None]
         # Occlusion: the fraction of the outline where something is in front of the plane.
         denom = np.einsum("ij,ij->i", rays, zax[ring_l])
         safe = np.where(np.abs(denom) > 1e-6, denom, 1.0)
@@ -750,6 +749,7 @@ class LeafSegDetector:
         if p.thin_vote_weight:
             # Thin structures (not smooth) at the leaf's depth beyond either end.
             thin = ~f.smooth.reshape(-1)[ring_q]
+            qpts = rays * zq[:, None]
             s_q = np.einsum("ij,ij->i", qpts - centre[ring_l], xax[ring_l])
             near_depth = np.abs(zq - centre[ring_l, 2]) < 0.15 * length[ring_l] + 0.01
             sel = thin & near_depth

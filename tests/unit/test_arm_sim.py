@@ -89,15 +89,23 @@ def test_check_turns_the_symmetric_chamber_the_short_way_round(model) -> None:
     assert dot == pytest.approx(1.0, abs=1e-4)
 
 
-def test_check_validates_the_quickest_of_the_approaches_it_solved_first(model) -> None:
-    # the asked approach is the home cutter's turned 25 deg about its y axis (the leaf's
-    # normal); the variant turned back by 25 deg is the home orientation: no wrist motion
+def _turned_from_home(model) -> tuple[Pose, Pose]:
+    """A cut and an offset pose 8 cm in front of the home cutter, the approach the home
+    cutter's turned 25 deg about its y axis (the leaf's normal)."""
     home = model.fk(model.home_q, "cutter")
     r = Rotation.from_quat(home.quat_xyzw) * Rotation.from_euler("y", np.radians(25.0))
     z = r.as_matrix()[:, 2]
     centre = home.position + 0.08 * home.rotation_matrix()[:, 2]
-    cut = Pose.from_arrays(centre + 0.05 * z, r.as_quat())
-    offset = Pose.from_arrays(centre - 0.05 * z, r.as_quat())
+    return (
+        Pose.from_arrays(centre + 0.05 * z, r.as_quat()),
+        Pose.from_arrays(centre - 0.05 * z, r.as_quat()),
+    )
+
+
+def test_check_validates_the_quickest_of_the_approaches_it_solved_first(model) -> None:
+    # the asked approach is the home cutter's turned 25 deg about its y axis (the leaf's
+    # normal); the variant turned back by 25 deg is the home orientation: no wrist motion
+    cut, offset = _turned_from_home(model)
     results = {}
     for prefer in ("nearest", "quickest"):
         planner = Planner(model, MAXIMUM, 0.2)
@@ -126,12 +134,7 @@ def _leaf_along(cut: Pose, length_m: float, width_m: float):
 def test_check_keeps_only_approaches_that_keep_the_blade_inside_the_chamber(model) -> None:
     # as above, the quickest approach is turned 25 deg; a 140 x 80 mm leaf turned 25 deg
     # about its stem puts its tip outside the 110 mm width, a 60 x 30 mm leaf does not
-    home = model.fk(model.home_q, "cutter")
-    r = Rotation.from_quat(home.quat_xyzw) * Rotation.from_euler("y", np.radians(25.0))
-    z = r.as_matrix()[:, 2]
-    centre = home.position + 0.08 * home.rotation_matrix()[:, 2]
-    cut = Pose.from_arrays(centre + 0.05 * z, r.as_quat())
-    offset = Pose.from_arrays(centre - 0.05 * z, r.as_quat())
+    cut, offset = _turned_from_home(model)
     planner = Planner(model, MAXIMUM, 0.2)
     planner.max_ik_variants = 50
     for (length, width), may_turn in (((0.140, 0.080), False), ((0.060, 0.030), True)):
