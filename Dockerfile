@@ -46,6 +46,7 @@ ENTRYPOINT ["leafbot"]
 FROM runtime AS open3d-runtime
 RUN apt-get update \
  && apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 libgl1 \
+    libegl1 libegl-mesa0 libgl1-mesa-dri \
  && rm -rf /var/lib/apt/lists/*
 
 FROM open3d-runtime AS world

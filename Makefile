@@ -10,9 +10,10 @@ SYSSTAMP := $(VENV)/.leafbot-sysdeps
 DEMO_ARGS ?=
 PYTEST_ARGS ?=
 
-# Debian packages: libusb for Open3D, g++ and make for the cutter firmware's host build,
-# docker-compose to validate the compose file, iproute2 for the multi-host tests.
-DEB_PACKAGES := libusb-1.0-0 g++ make iproute2
+# Debian packages: libusb for Open3D, EGL and Mesa's software OpenGL for the synthetic
+# camera's rasteriser, g++ and make for the cutter firmware's host build, docker-compose to
+# validate the compose file, iproute2 for the multi-host tests.
+DEB_PACKAGES := libusb-1.0-0 libegl1 libegl-mesa0 libgl1-mesa-dri g++ make iproute2
 
 .PHONY: setup demo test lint format schemas clean sysdeps
 
@@ -33,6 +34,10 @@ $(STAMP): pyproject.toml $(VENV)/bin/python
 $(SYSSTAMP): Makefile
 	@missing=""; \
 	ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || missing="$$missing libusb-1.0-0"; \
+	ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1' || missing="$$missing libegl1"; \
+	ldconfig -p 2>/dev/null | grep -q 'libEGL_mesa.so.0' || missing="$$missing libegl-mesa0"; \
+	{ ls /usr/lib/*/dri/swrast_dri.so || ls /usr/lib/*/dri/libdril_dri.so; } >/dev/null 2>&1 || \
+	  missing="$$missing libgl1-mesa-dri"; \
 	command -v g++ >/dev/null || missing="$$missing g++"; \
 	command -v ip >/dev/null || missing="$$missing iproute2"; \
 	if [ -n "$$missing" ]; then \

@@ -3,9 +3,11 @@
 The canopy the demo uses (`world.distance_m` in front of the home camera) is rendered from
 camera poses along a slow joint sweep around home, as during an approach, so every frame
 needs fresh geometry ("moving"), and from one pose over and over ("at rest": the geometry
-is cached and only the sensor model runs). Baseline in the same run: the same moving
-frames cast one ray per pixel (`adaptive=False`). Each figure is the median of `--runs`
-runs of `--frames` frames; the goal is 30 frames per second (the camera's rate).
+is cached and only the sensor model runs), by the renderer the camera service uses
+(`backend="auto"`: OpenGL rasterisation where it works). Baseline in the same run: the
+same moving frames ray cast by Open3D, one ray per pixel (`adaptive=False`), and the
+adaptive ray casting that was the default before rasterisation. Each figure is the median
+of `--runs` runs of `--frames` frames; the goal is 30 frames per second (the camera's rate).
 """
 
 from __future__ import annotations
@@ -47,23 +49,31 @@ def run(args: argparse.Namespace) -> int:
             renderer.render(cam.position, cam.quat_xyzw, k, rng)
         return args.frames / (time.perf_counter() - t0)
 
-    adaptive = DepthRenderer(canopy)
-    per_pixel = DepthRenderer(canopy, adaptive=False)
-    results: dict[str, list[float]] = {"moving": [], "moving, a ray per pixel": [], "at rest": []}
+    default = DepthRenderer(canopy)
+    per_pixel = DepthRenderer(canopy, backend="raycast", adaptive=False)
+    adaptive = DepthRenderer(canopy, backend="raycast")
+    results: dict[str, list[float]] = {
+        f"moving ({default.backend})": [],
+        "moving, a ray per pixel": [],
+        "moving, adaptive rays": [],
+        f"at rest ({default.backend})": [],
+    }
     valid = []
     for r in range(args.runs):
         print(f"run {r + 1}/{args.runs}", file=sys.stderr, flush=True)
         rng = np.random.default_rng(r)
-        results["moving"].append(fps(adaptive, True, rng))
-        results["moving, a ray per pixel"].append(fps(per_pixel, True, rng))
-        results["at rest"].append(fps(adaptive, False, rng))
-        frame = adaptive.render(poses[0].position, poses[0].quat_xyzw, k, rng)
+        moving, base_name, adaptive_name, rest = results
+        results[moving].append(fps(default, True, rng))
+        results[base_name].append(fps(per_pixel, True, rng))
+        results[adaptive_name].append(fps(adaptive, True, rng))
+        results[rest].append(fps(default, False, rng))
+        frame = default.render(poses[0].position, poses[0].quat_xyzw, k, rng)
         valid.append(float((frame.depth_m > 0).mean()))
     base = statistics.median(results["moving, a ray per pixel"])
     print(
         f"synthetic D435i, {k.width}x{k.height}, scene {args.seed} ({len(canopy.leaves)} leaves, "
-        f"{statistics.median(valid) * 100:.0f} % valid pixels), medians of {args.runs} runs "
-        f"x {args.frames} frames"
+        f"{statistics.median(valid) * 100:.0f} % valid pixels), renderer {default.backend}, "
+        f"medians of {args.runs} runs x {args.frames} frames"
     )
     print(f"{'':26} {'fps':>7} {'ms/frame':>9} {'vs per-pixel':>13} {'vs 30 Hz':>9}")
     for name, values in results.items():

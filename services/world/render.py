@@ -1,9 +1,12 @@
-"""Synthetic D435i depth frames of a canopy, ray cast with Open3D.
+"""Synthetic D435i depth frames of a canopy, rasterised with OpenGL or ray cast with Open3D.
 
 The camera frame is x right, y down, z forward; a camera pose is its position and
-orientation in `base`. `render` casts one ray per pixel (or, with `adaptive=True`, every
-other pixel in each direction plus the pixels between samples that disagree: see
-`DepthRenderer`), then applies the D435i model of FACTS.md in this order: Gaussian noise
+orientation in `base`. `render` finds the true depth and the surface of every pixel, by
+rasterising the canopy's triangles (`backend="raster"`: OpenGL through EGL, see
+`raster.py`) or by casting rays with Open3D (`"raycast"`: one ray per pixel, or, with
+`adaptive=True`, every other pixel in each direction plus the pixels between samples
+that disagree: see `DepthRenderer`); `"auto"` rasterises where OpenGL works and casts rays
+elsewhere. It then applies the D435i model of FACTS.md in this order: Gaussian noise
 sigma = z^2 * subpixel / (fx * baseline) * sunlight_factor; flying pixels and holes where
 the 3x3 range of the true depth exceeds `edge_threshold_m`; petiole pixels dropping out;
 the invalid band on the left (pixel column u < fx * baseline / z); min / max range; 1 mm
@@ -12,6 +15,7 @@ quantisation. 0 marks an invalid depth.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -21,6 +25,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
+from . import raster
 from .canopy import Canopy, cylinder_mesh
 from .errors import InvalidIntrinsicsError, InvalidParameterError, UnknownLeafError
 
@@ -28,6 +33,10 @@ LABEL_NONE = -1
 LABEL_BRANCH = -2
 LABEL_BACKGROUND = -3
 _INVALID_ID = o3d.t.geometry.RaycastingScene.INVALID_ID
+BACKENDS = ("auto", "raster", "raycast")
+
+log = logging.getLogger(__name__)
+_fallback_logged = False
 
 
 class Intrinsics(NamedTuple):
@@ -203,10 +212,15 @@ class DepthRenderer:
     of the last pose, and what the sensor model takes from it alone (`_Static`), are kept,
     so a camera at rest only pays for the noise and the random artefacts.
 
-    With `adaptive=True` (default) rays are cast on every other row and column; a pixel
-    between samples takes the mean of its 2 or 4 neighbouring samples when they all hit
-    the same geometry within `adaptive_tolerance_m` of each other, else its own ray is
-    cast. Objects thinner than ~2 px that fall between samples are missed; everything
+    `backend`: "raster" (OpenGL; every pixel sampled at its centre, as one ray per pixel
+    would), "raycast" (Open3D) or "auto" (raster where OpenGL works, else raycast, said
+    once in the log); `self.backend` is the one in use. "raster" where OpenGL does not work
+    raises `raster.RasterUnavailableError`.
+
+    Ray casting only: with `adaptive=True` (default) rays are cast on every other row and
+    column; a pixel between samples takes the mean of its 2 or 4 neighbouring samples when
+    they all hit the same geometry within `adaptive_tolerance_m` of each other, else its
+    own ray is cast. Objects thinner than ~2 px that fall between samples are missed; everything
     else matches per-pixel casting to well under 1 mm."""
 
     def __init__(
@@ -220,9 +234,12 @@ class DepthRenderer:
         adaptive: bool = True,
         adaptive_tolerance_m: float = 0.002,
         seed: int = 0,
+        backend: Literal["auto", "raster", "raycast"] = "auto",
     ) -> None:
         if background not in ("indoor", "outdoor", "none"):
             raise InvalidParameterError("background", background, "'indoor', 'outdoor' or 'none'")
+        if backend not in BACKENDS:
+            raise InvalidParameterError("backend", backend, "'auto', 'raster' or 'raycast'")
         self.canopy = canopy
         self.model = model or D435Model()
         self.adaptive = adaptive
@@ -240,16 +257,26 @@ class DepthRenderer:
             meshes.append((v, t, LABEL_BRANCH, branch.branch_id, False))
         for v, t in self._background_meshes(background, wall_distance_m, ground_z_m, seed):
             meshes.append((v, t, LABEL_BACKGROUND, -1, False))
-        self._meshes = [
-            (
-                o3d.core.Tensor(v.astype(np.float32)),
-                o3d.core.Tensor(t.astype(np.uint32)),
-                lab,
-                br,
-                thin,
-            )
-            for v, t, lab, br, thin in meshes
-        ]
+        self._mesh_label = np.array([lab for _, _, lab, _, _ in meshes], np.int32)
+        self._mesh_branch = np.array([br for _, _, _, br, _ in meshes], np.int32)
+        self._mesh_thin = np.array([thin for *_, thin in meshes], bool)
+        self._raster: raster.Rasteriser | None = None
+        if backend != "raycast":
+            try:
+                self._raster = raster.Rasteriser([(v, t) for v, t, *_ in meshes])
+            except raster.RasterUnavailableError as exc:
+                if backend == "raster":
+                    raise
+                _log_fallback(exc)
+        self.backend = "raster" if self._raster is not None else "raycast"
+        self._meshes = (
+            []
+            if self._raster is not None
+            else [
+                (o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(t.astype(np.uint32)))
+                for v, t, *_ in meshes
+            ]
+        )
         self._build()
 
     def _background_meshes(
@@ -280,23 +307,24 @@ class DepthRenderer:
         return out
 
     def _build(self) -> None:
-        scene = o3d.t.geometry.RaycastingScene()
-        labels, branches, thin = [], [], []
-        for v, t, lab, br, is_thin in self._meshes:
-            if lab >= 0 and lab in self._removed:
-                continue
-            gid = scene.add_triangles(v, t)
-            assert gid == len(labels)
-            labels.append(lab)
-            branches.append(br)
-            thin.append(is_thin)
-        self._scene = scene
+        """Geometry ids for the meshes left (removed leaves dropped), in mesh order."""
+        lab = self._mesh_label
+        kept = ~np.isin(lab, sorted(self._removed)) | (lab < 0)
+        gid_of_mesh = np.where(kept, np.cumsum(kept) - 1, -1)
+        if self._raster is not None:
+            self._raster.set_active(gid_of_mesh)
+        else:
+            scene = o3d.t.geometry.RaycastingScene()
+            for i in np.flatnonzero(kept):
+                gid = scene.add_triangles(*self._meshes[i])
+                assert gid == gid_of_mesh[i]
+            self._scene = scene
         self._version = getattr(self, "_version", 0) + 1
         self._cached: tuple[tuple, _Static] | None = None
-        # Extra last entry for INVALID_ID (ray hit nothing), see _cast.
-        self.geometry_label = np.array([*labels, LABEL_BACKGROUND], np.int32)
-        self.geometry_branch = np.array([*branches, -1], np.int32)
-        self._geometry_thin = np.array([*thin, False])
+        # Extra last entry for no hit (INVALID_ID of a ray, the clear value of a raster).
+        self.geometry_label = np.array([*lab[kept], LABEL_BACKGROUND], np.int32)
+        self.geometry_branch = np.array([*self._mesh_branch[kept], -1], np.int32)
+        self._geometry_thin = np.array([*self._mesh_thin[kept], False])
 
     @property
     def removed_leaf_ids(self) -> frozenset[int]:
@@ -332,6 +360,8 @@ class DepthRenderer:
         self, p: np.ndarray, rot: np.ndarray, k: Intrinsics
     ) -> tuple[np.ndarray, np.ndarray]:
         """True z-depth (inf where nothing is hit) and geometry index per pixel."""
+        if self._raster is not None:
+            return self._raster.render(p, rot, tuple(k), len(self.geometry_label) - 1)
         rays = self._rays_for(k)
         h, w = k.height, k.width
         if not self.adaptive:
@@ -435,14 +465,15 @@ class DepthRenderer:
         spread = _filter3(far, np.maximum)
         spread -= lo_3x3
         edges = np.flatnonzero(spread > m.edge_threshold_m)
-        thin = np.flatnonzero(self._geometry_thin[gid])
+        thin = np.flatnonzero(self._geometry_thin.take(gid))
         invalid = ~hit | (true_depth < m.min_range_for(k))
         if m.left_band:
             # Column u is in the band where u < fx * baseline * scale / z.
             cols = self._rays_for(k).columns[None, :]
             invalid |= cols * true_depth < np.float32(k.fx * m.baseline_m * m.left_band_scale)
-        sigma = m.noise_sigma_m(true_depth, k.fx).astype(np.float32)
-        labels = self.geometry_label[gid]
+        sigma = m.noise_sigma_m(true_depth, k.fx).astype(np.float32, copy=False)
+        z_max = np.float64(true_depth.max())
+        labels = self.geometry_label.take(gid)
         # Kept for the frames to come and handed to every caller: read-only.
         labels.flags.writeable = False
         true_depth.flags.writeable = False
@@ -455,9 +486,17 @@ class DepthRenderer:
             edge_spread=spread.reshape(-1)[edges],
             thin_pixels=thin,
             invalid=invalid,
-            # the noise can carry a depth past the maximum range only this near it
-            may_pass_max_range=bool(np.any(true_depth + 10.0 * sigma > m.max_range_m)),
+            # the noise can carry a depth past the maximum range only this near it (sigma
+            # grows with the depth: the deepest pixel decides)
+            may_pass_max_range=bool(z_max + 10.0 * m.noise_sigma_m(z_max, k.fx) > m.max_range_m),
         )
+
+
+def _log_fallback(exc: Exception) -> None:
+    global _fallback_logged
+    if not _fallback_logged:
+        log.warning("depth rendering by Open3D ray casting (slower): %s", exc)
+        _fallback_logged = True
 
 
 def visible_fraction(

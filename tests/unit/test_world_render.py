@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from leafbot.services.world import raster
 from leafbot.services.world.canopy import Canopy, generate_canopy
 from leafbot.services.world.errors import InvalidIntrinsicsError, UnknownLeafError, WorldError
 from leafbot.services.world.render import (
@@ -103,12 +104,51 @@ def test_canopy_frame_has_leaves_branches_edges_and_invalid_pixels(canopy):
 
 def test_adaptive_casting_matches_per_pixel_casting(canopy):
     cam, q = _front_view(canopy, 0.3)
-    fast = DepthRenderer(canopy).render(cam, q, K848, None)
-    exact = DepthRenderer(canopy, adaptive=False).render(cam, q, K848, None)
+    fast = DepthRenderer(canopy, backend="raycast").render(cam, q, K848, None)
+    exact = DepthRenderer(canopy, backend="raycast", adaptive=False).render(cam, q, K848, None)
     same = fast.leaf_id == exact.leaf_id
     assert same.mean() > 0.998
     diff = np.abs(fast.true_depth_m - exact.true_depth_m)[same]
     assert np.quantile(diff, 0.999) < 0.001
+
+
+@pytest.mark.parametrize("width", [848, 640])
+def test_rasterising_matches_a_ray_per_pixel(canopy, width):
+    """The default renderer here is OpenGL (make setup installs EGL and Mesa); it samples
+    every pixel centre as a ray would, before and after leaves are removed."""
+    k = intrinsics_d435(width)
+    cam, q = _front_view(canopy, 0.3)
+    gl = DepthRenderer(canopy)
+    rays = DepthRenderer(canopy, backend="raycast", adaptive=False)
+    assert gl.backend == "raster" and rays.backend == "raycast"
+    for removed in ([], [3, 5, 8]):
+        gl.remove_leaves(removed)
+        rays.remove_leaves(removed)
+        a, b = gl.render(cam, q, k, None), rays.render(cam, q, k, None)
+        assert a.depth_m.shape == (480, width) and a.depth_m.dtype == np.float32
+        same = a.leaf_id == b.leaf_id
+        assert same.mean() > 0.9995  # only ties on triangle edges differ
+        assert not np.isin(a.leaf_id, removed).any()
+        both = same & (a.true_depth_m > 0)
+        diff = np.abs(a.true_depth_m - b.true_depth_m)[both]
+        # a label can be two surfaces (blade and petiole, wall and ground): ties again
+        assert np.mean(diff > 1e-4) < 1e-4
+        assert np.mean((a.depth_m > 0) == (b.depth_m > 0)) > 0.9995
+
+
+def test_without_opengl_auto_casts_rays_and_raster_says_why(canopy, monkeypatch):
+    def missing():
+        raise raster.RasterUnavailableError("OpenGL through EGL is not available (test)")
+
+    monkeypatch.setattr(raster, "_context", missing)
+    renderer = DepthRenderer(canopy)
+    assert renderer.backend == "raycast"
+    cam, q = _front_view(canopy, 0.3)
+    assert (renderer.render(cam, q, K848, None).leaf_id >= 0).any()
+    with pytest.raises(raster.RasterUnavailableError, match="EGL"):
+        DepthRenderer(canopy, backend="raster")
+    with pytest.raises(WorldError, match="backend"):
+        DepthRenderer(canopy, backend="vulkan")
 
 
 def test_removed_leaves_vanish(canopy):
@@ -122,7 +162,7 @@ def test_removed_leaves_vanish(canopy):
     assert not np.isin(after.leaf_id, gone).any()
     assert renderer.removed_leaf_ids == frozenset(gone)
     was = np.isin(before.leaf_id, gone)
-    # what was behind them shows (a few pixels differ by the adaptive interpolation)
+    # what was behind them shows
     assert np.mean(after.true_depth_m[was] >= before.true_depth_m[was] - 1e-6) > 0.999
     with pytest.raises(UnknownLeafError):
         renderer.remove_leaves([10_000])
