@@ -105,7 +105,13 @@ def run(args: argparse.Namespace) -> int:
             plan.cut_pose.position_array(),
         )
         # the blade as the service passes it: only approaches that keep it in the chamber
-        blade = blade_outline(leaf.centre_m, leaf.quat_xyzw, c.size_m, leaf.blade_start_m)
+        blade = blade_outline(
+            leaf.centre_m,
+            leaf.quat_xyzw,
+            c.size_m,
+            leaf.blade_start_m,
+            turn_rad=planner.capture_turn_rad,
+        )
         t0 = time.perf_counter()
         kinematic = planner.check(model.home_q, plan.cut_pose, plan.offset_pose, None, blade)
         without.append(time.perf_counter() - t0)

@@ -96,6 +96,8 @@ class ArmSection(_Section, frozen=True):
     # Only approaches that keep the detected blade this far inside the chamber's sides count
     # (room for perception's error; negative lets it stick out that far, -0.2 turns it off)
     capture_margin_m: Annotated[float, msgspec.Meta(ge=-0.2, le=0.02)] = 0.01
+    # ... with the blade turned this far either way about its stem (the midrib's error)
+    capture_turn_deg: Annotated[float, msgspec.Meta(ge=0, le=30)] = 0.0
 
 
 class CutterSection(_Section, frozen=True):

@@ -92,6 +92,8 @@ class Planner:
         # an approach must keep the detected blade this far inside the chamber's sides
         # (the 110 mm width and the 45 mm slot): room for perception's error
         self.capture_margin_m = 0.010
+        # ... for a detected midrib this far off either way in the blade's plane
+        self.capture_turn_rad = 0.0
 
     @classmethod
     def from_config(cls, model: ArmModel, cfg: ArmSection, speed: str | None = None) -> Planner:
@@ -101,6 +103,7 @@ class Planner:
         planner.max_ik_variants = cfg.check_approaches
         planner.prefer = cfg.prefer_approach
         planner.capture_margin_m = cfg.capture_margin_m
+        planner.capture_turn_rad = float(np.radians(cfg.capture_turn_deg))
         return planner
 
     def joint_move(self, q: np.ndarray, goal: np.ndarray):
@@ -344,11 +347,33 @@ def blade_outline(
     size_m: Sequence[float],
     stem_m: np.ndarray | None = None,
     samples: int = 12,
+    turn_rad: float = 0.0,
 ) -> np.ndarray:
     """Points of a detected blade in the base frame: the obovate outline (half-width ~
     u^0.8 (1 - u)^0.5 along the midrib, u from the stem point to the tip, widest at
     width / 2) on both faces (+-thickness / 2 along the normal). Without a stem point the
-    blade is centred on `centre_m`."""
+    blade is centred on `centre_m`. With `turn_rad` > 0 also the outline turned that far
+    either way in the blade's plane about the stem point (the detected midrib's
+    uncertainty: a blade that must fit all three fits a midrib that far off)."""
+    if turn_rad > 0:
+        base = Rotation.from_quat(quat_xyzw)
+        start = (
+            np.asarray(stem_m, dtype=float)
+            if stem_m is not None
+            else np.asarray(centre_m, dtype=float) - base.as_matrix()[:, 0] * size_m[0] / 2
+        )
+        return np.concatenate(
+            [
+                blade_outline(
+                    centre_m,
+                    (base * Rotation.from_rotvec([0, 0, a])).as_quat(),
+                    size_m,
+                    start,
+                    samples,
+                )
+                for a in (0.0, turn_rad, -turn_rad)
+            ]
+        )
     rot = Rotation.from_quat(quat_xyzw).as_matrix()
     x, y, z = rot[:, 0], rot[:, 1], rot[:, 2]
     length, width, thickness = (float(v) for v in size_m)
@@ -626,6 +651,7 @@ def run(ctx: ServiceContext) -> None:
                     cmd.leaf_pose.quat_array(),
                     cmd.leaf_size_m,
                     stem,
+                    turn_rad=planner.capture_turn_rad,
                 )
             res = planner.check(q, cmd.pose, cmd.offset_pose, obstacles, blade)
         except ArmError as exc:

@@ -185,3 +185,30 @@ def test_the_simulated_arm_implements_the_backend_interface(model) -> None:
 
     assert isinstance(SimArm(model.home_q), ArmBackend)
     assert not isinstance(object(), ArmBackend)
+
+
+def test_a_turn_tolerance_asks_the_blade_to_fit_turned_either_way(model) -> None:
+    cut, offset = _turned_from_home(model)
+    r = Rotation.from_quat(cut.quat_array()).as_matrix()
+    x_leaf, y_leaf, z_leaf = -r[:, 2], r[:, 0], -r[:, 1]
+    stem = cut.position_array() + x_leaf * 0.008
+    quat = Rotation.from_matrix(np.column_stack([x_leaf, y_leaf, z_leaf])).as_quat()
+    size = (0.130, 0.080, 0.006)
+    centre = stem + x_leaf * 0.065
+    plain = blade_outline(centre, quat, size, stem)
+    turned = blade_outline(centre, quat, size, stem, turn_rad=np.radians(15))
+    assert len(turned) == 3 * len(plain)
+    np.testing.assert_allclose(turned[: len(plain)], plain)
+    # turned about the stem point, in the blade's plane
+    d = np.linalg.norm(turned - stem, axis=1).reshape(3, -1)
+    np.testing.assert_allclose(d[1], d[0], atol=1e-9)
+    np.testing.assert_allclose(d[2], d[0], atol=1e-9)
+    np.testing.assert_allclose((turned - stem) @ z_leaf, np.tile((plain - stem) @ z_leaf, 3))
+    # the tip swings 130 mm x sin 15 deg = 34 mm sideways: an 80 mm wide leaf that fits the
+    # 110 mm chamber straight does not fit it turned
+    planner = Planner(model, MAXIMUM, 0.2)
+    planner.max_ik_variants = 50
+    planner.approach_variants = [(0.0, 0.0, 0.0)]
+    assert planner.check(model.home_q, cut, offset, None, plain).viable
+    res = planner.check(model.home_q, cut, offset, None, turned)
+    assert not res.viable and "does not fit the chamber" in res.reason
