@@ -119,6 +119,9 @@ class OrchestratorSection(_Section, frozen=True):
     min_leaf_length_m: NonNegative = 0.04
     max_leaf_length_m: Positive = 0.175
     petiole_margin_m: NonNegative = 0.008
+    # a leaf whose outline runs along nearer surfaces more than this (a fraction) is not
+    # viable: it may go on under them (1.0: off)
+    max_hidden_outline: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.05
     verify: bool = True
     resume_after_fault: bool = True
     resume_settle_s: NonNegative = 1.0

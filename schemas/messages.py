@@ -55,6 +55,9 @@ class LeafCandidate(msgspec.Struct, frozen=True, kw_only=True):
     score: float
     # the chance that the x axis points the right way (stem to tip): 1.0 where unknown
     stem_confidence: float = 1.0
+    # the fraction of the blade's outline that runs along a nearer surface (the blade may go
+    # on under it: what was seen may be part of the leaf); None where not measured
+    hidden_outline: float | None = None
 
 
 class LeafCandidates(Message, frozen=True, kw_only=True):

@@ -118,6 +118,20 @@ def same_plan(
     return float(np.degrees(np.arccos(np.clip(za @ zb, -1.0, 1.0)))) <= axis_tol_deg
 
 
+def outline_ok(candidate: LeafCandidate, max_hidden: float) -> tuple[bool, str]:
+    """Whether the leaf was seen whole enough to be retrieved: at most `max_hidden` of its
+    outline runs along nearer surfaces (perception's `hidden_outline`; unmeasured passes).
+    A leaf that goes on under another is longer, turned otherwise or stemmed elsewhere than
+    it looks, and its blade does not end up in the chamber."""
+    hidden = candidate.hidden_outline
+    if hidden is None or hidden <= max_hidden:
+        return True, ""
+    return False, (
+        f"partly hidden: {hidden * 100:.0f} % of its outline runs along nearer surfaces "
+        f"(at most {max_hidden * 100:.0f} %)"
+    )
+
+
 def size_ok(candidate: LeafCandidate, min_length_m: float, max_length_m: float) -> tuple[bool, str]:
     length = candidate.size_m[0]
     if length < min_length_m:

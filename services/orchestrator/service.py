@@ -39,7 +39,7 @@ from leafbot.schemas import (
 from leafbot.services.bus import Latest, RequestError
 
 from .machine import RetrievalMachine
-from .retrieval import CandidateQueue, Target, size_ok
+from .retrieval import CandidateQueue, Target, outline_ok, size_ok
 
 log = logging.getLogger("leafbot.orchestrator")
 
@@ -421,6 +421,10 @@ class Orchestrator:
         t.planned_from = t.plan
         if reply.detail.get("candidate"):
             t.label = "candidate"
+        whole, why = outline_ok(c, self.cfg.max_hidden_outline)
+        if reply.viable and not whole:  # reachable, but not seen whole: a candidate
+            t.label, t.reason = "candidate", why
+            return
         if reply.viable:
             t.label = "viable"
             if reply.cut_pose is not None and reply.offset_pose is not None:

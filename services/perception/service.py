@@ -20,6 +20,7 @@ from leafbot.schemas import DepthFrame, LeafCandidate, LeafCandidates, NDArray, 
 from leafbot.services.bus import TypedPublisher
 
 from .errors import PerceptionError
+from .occlusion import hidden_outline
 from .paper import PaperDetector, PaperParams
 from .types import Detection, LeafDetector
 
@@ -42,8 +43,11 @@ def frame_depth_m(frame: DepthFrame) -> np.ndarray:
     return depth.astype(np.float32) * np.float32(frame.depth_scale_m)
 
 
-def to_candidate(i: int, d: Detection, camera_pose: Pose) -> LeafCandidate:
-    """A detection in the camera frame, also expressed in the base frame."""
+def to_candidate(
+    i: int, d: Detection, camera_pose: Pose, hidden: float | None = None
+) -> LeafCandidate:
+    """A detection in the camera frame, also expressed in the base frame; `hidden`: the
+    fraction of its outline under a nearer surface (`occlusion.hidden_outline`)."""
     r_cam = Rotation.from_quat(camera_pose.quat_array())
     t_cam = camera_pose.position_array()
     # (Detection's arrays are read-only; scipy's apply needs writable buffers)
@@ -67,6 +71,7 @@ def to_candidate(i: int, d: Detection, camera_pose: Pose) -> LeafCandidate:
         points=int(d.points),
         score=float(d.score),
         stem_confidence=float(d.stem_confidence),
+        hidden_outline=hidden,
     )
 
 
@@ -80,12 +85,22 @@ def process(
     timing: dict[str, float] = {}
     try:
         intr = frame.intrinsics
-        result = detector.detect(frame_depth_m(frame), intr.as_tuple())
+        depth_m = frame_depth_m(frame)
+        result = detector.detect(depth_m, intr.as_tuple())
+        t_hidden = time.perf_counter()
+        hidden: list[float | None] = [None] * len(result.detections)
+        try:
+            hidden = hidden_outline(depth_m, [d.pixel_indices for d in result.detections])
+        except ValueError as exc:  # the detections stand without it
+            log.warning("frame %d: no hidden outlines: %s", frame.header.seq, exc)
+        hidden_ms = (time.perf_counter() - t_hidden) * 1000.0
         candidates = [
-            to_candidate(i, d, frame.camera_pose) for i, d in enumerate(result.detections)
+            to_candidate(i, d, frame.camera_pose, h)
+            for i, (d, h) in enumerate(zip(result.detections, hidden, strict=True))
         ]
         mask_bits = blade_mask_bits(result.detections, (intr.height, intr.width))
         timing = dict(result.timing_ms)
+        timing["hidden_outline"] = hidden_ms
     except (PerceptionError, ValueError) as exc:  # a bad frame: an empty result, keep serving
         error = str(exc)
         log.warning("frame %d: %s", frame.header.seq, exc)

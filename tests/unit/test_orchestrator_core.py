@@ -10,7 +10,12 @@ from statemachine.exceptions import TransitionNotAllowed
 from leafbot.schemas import LeafCandidate, Pose
 from leafbot.services.orchestrator import stats
 from leafbot.services.orchestrator.machine import ACTIVE, RetrievalMachine
-from leafbot.services.orchestrator.retrieval import CandidateQueue, plan_retrieval, size_ok
+from leafbot.services.orchestrator.retrieval import (
+    CandidateQueue,
+    outline_ok,
+    plan_retrieval,
+    size_ok,
+)
 
 
 class Model:
@@ -207,3 +212,14 @@ def test_ranking_prefers_leaves_that_look_whole_then_the_nearest() -> None:
     ]
     order = [t.candidate.candidate_id for t in sorted(ts, key=lambda t: rank_key(t, home))]
     assert order == [3, 2, 1, 4]
+
+
+def test_a_leaf_seen_partly_hidden_is_not_viable() -> None:
+    import msgspec
+
+    whole = leaf(1, (0, 0, 0))
+    assert outline_ok(whole, 0.05) == (True, "")  # not measured: passes
+    assert outline_ok(msgspec.structs.replace(whole, hidden_outline=0.05), 0.05)[0]
+    ok, why = outline_ok(msgspec.structs.replace(whole, hidden_outline=0.2), 0.05)
+    assert not ok and "20 %" in why and "partly hidden" in why
+    assert outline_ok(msgspec.structs.replace(whole, hidden_outline=0.2), 1.0)[0]

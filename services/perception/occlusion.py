@@ -1,0 +1,74 @@
+"""How much of a detected blade's outline lies under something nearer (pure numpy).
+
+A blade whose outline runs along a nearer leaf or branch may go on under it: what was
+seen is part of the leaf, and its size, midrib and stem point are those of the part. On
+the demo's first views (seeds 11-30), 10 of the 13 leaves the robot captured had no
+nearer surface along their outline, and most of the attempts that failed did (the
+blade was longer or turned otherwise than it looked, or its stem was hidden).
+
+For each pixel on a blade's outline (a 4-neighbour is not of the blade) and each of 8
+directions, the pixel `ring_px` further out is a sample when it is not of the blade;
+the sample is *nearer* when its depth is valid and less than the outline pixel's by more
+than `nearer_m`. The fraction of nearer samples is the blade's hidden outline.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+_DIRECTIONS = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)])
+
+
+def hidden_outline(
+    depth_m: np.ndarray,
+    blades: Sequence[np.ndarray | None],
+    *,
+    ring_px: int = 3,
+    nearer_m: float = 0.01,
+) -> list[float | None]:
+    """Per blade (flat pixel indices into `depth_m`, or None), the fraction of its
+    outline samples that see a nearer surface; None for a blade without pixels."""
+    h, w = depth_m.shape
+    label = np.full(h * w, -1, np.int32)
+    out: list[float | None] = [None] * len(blades)
+    sizes = np.zeros(len(blades), np.int64)
+    for i, idx in enumerate(blades):
+        if idx is None or len(idx) == 0:
+            continue
+        idx = np.asarray(idx, dtype=np.int64)
+        if idx.min() < 0 or idx.max() >= h * w:
+            raise ValueError(f"blade {i}: pixel indices outside the {h} x {w} image")
+        label[idx] = i
+        sizes[i] = len(idx)
+    if not sizes.any():
+        return out
+    lab = label.reshape(h, w)
+    # outline: blade pixels with a 4-neighbour of another label (the image border counts)
+    edge = np.zeros((h, w), bool)
+    inner = lab >= 0
+    edge[:-1] |= inner[:-1] & (lab[:-1] != lab[1:])
+    edge[1:] |= inner[1:] & (lab[1:] != lab[:-1])
+    edge[:, :-1] |= inner[:, :-1] & (lab[:, :-1] != lab[:, 1:])
+    edge[:, 1:] |= inner[:, 1:] & (lab[:, 1:] != lab[:, :-1])
+    edge[[0, -1], :] |= inner[[0, -1], :]
+    edge[:, [0, -1]] |= inner[:, [0, -1]]
+    rows, cols = np.nonzero(edge)
+    own = lab[rows, cols]
+    z = depth_m[rows, cols]
+    n = len(blades)
+    samples = np.zeros(n, np.int64)
+    nearer = np.zeros(n, np.int64)
+    for dv, du in _DIRECTIONS * ring_px:
+        r, c = rows + dv, cols + du
+        inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+        r, c, o, zo = r[inside], c[inside], own[inside], z[inside]
+        other = lab[r, c] != o
+        zq = depth_m[r[other], c[other]]
+        o, zo = o[other], zo[other]
+        samples += np.bincount(o, minlength=n)
+        nearer += np.bincount(o[(zq > 0) & (zq < zo - nearer_m)], minlength=n)
+    for i in np.flatnonzero(sizes):
+        out[i] = float(nearer[i] / samples[i]) if samples[i] else 0.0
+    return out

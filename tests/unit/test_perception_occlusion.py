@@ -1,0 +1,38 @@
+import numpy as np
+import pytest
+
+from leafbot.services.perception.occlusion import hidden_outline
+
+
+def _square(shape, r0, r1, c0, c1):
+    _, w = shape
+    rows, cols = np.mgrid[r0:r1, c0:c1]
+    return (rows * w + cols).reshape(-1)
+
+
+def test_a_blade_before_a_far_wall_is_not_hidden_and_one_under_a_nearer_leaf_is():
+    depth = np.full((100, 120), 1.2, np.float32)  # a wall behind
+    depth[20:60, 20:60] = 0.5  # blade A, free
+    depth[20:60, 70:110] = 0.5  # blade B ...
+    depth[10:70, 95:115] = 0.4  # ... whose right side lies under a nearer leaf
+    depth[60:80, 75:90] = 0.0  # invalid pixels below B are not nearer
+    a = _square(depth.shape, 20, 60, 20, 60)
+    b = _square(depth.shape, 20, 60, 70, 95)
+    near_leaf = _square(depth.shape, 10, 70, 95, 115)
+    hidden = hidden_outline(depth, [a, b, None, near_leaf, np.zeros(0, np.int64)])
+    assert hidden[0] == 0.0
+    # B's outline: 40 px on the right of 4 sides (2 x 40 + 2 x 25): about 30 % of it
+    assert 0.2 < hidden[1] < 0.4
+    assert hidden[2] is None and hidden[4] is None
+    assert hidden[3] == 0.0  # the nearer leaf itself is in front of everything
+
+
+def test_touching_blades_at_the_same_depth_do_not_hide_each_other():
+    depth = np.full((60, 60), 0.5, np.float32)
+    left, right = _square(depth.shape, 0, 60, 0, 30), _square(depth.shape, 0, 60, 30, 60)
+    assert hidden_outline(depth, [left, right]) == [0.0, 0.0]
+
+
+def test_pixels_outside_the_image_are_an_error():
+    with pytest.raises(ValueError, match="outside"):
+        hidden_outline(np.ones((10, 10), np.float32), [np.array([5, 100])])
