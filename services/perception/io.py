@@ -10,6 +10,7 @@ Every failure to read raises `InputFileError` (a `PerceptionError`) naming the f
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -19,6 +20,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .errors import PerceptionError
+from .occlusion import hidden_outline
 from .types import DetectionResult, Intrinsics
 
 SUFFIXES = (".npz", ".ply", ".pcd", ".mcap")
@@ -119,10 +121,17 @@ def read_mcap(path: Path) -> Iterator[Frame]:
         raise InputFileError(path, f"not a readable MCAP recording ({exc})") from exc
 
 
-def result_to_dict(result: DetectionResult) -> dict:
-    """The JSON form of a result (issue 3), in the input's camera frame, metres."""
+def result_to_dict(result: DetectionResult, depth_m: np.ndarray | None = None) -> dict:
+    """The JSON form of a result (issue 3), in the input's camera frame, metres. Given the
+    depth image, each candidate also says how much of its outline runs along nearer
+    surfaces ("hidden_outline", `occlusion.hidden_outline`; null where not measured)."""
+    hidden: list[float | None] = [None] * len(result.detections)
+    if depth_m is not None:
+        # (pixel indices of another image: left unmeasured)
+        with contextlib.suppress(ValueError):
+            hidden = hidden_outline(depth_m, [d.pixel_indices for d in result.detections])
     candidates = []
-    for d in result.detections:
+    for d, h in zip(result.detections, hidden, strict=True):
         candidates.append(
             {
                 "position": [float(v) for v in d.position_m],
@@ -131,6 +140,7 @@ def result_to_dict(result: DetectionResult) -> dict:
                 "stem": None if d.stem_m is None else [float(v) for v in d.stem_m],
                 "points": int(d.points),
                 "score": float(d.score),
+                "hidden_outline": h,
             }
         )
     timing = {"total": float(result.timing_ms.get("total", 0.0))}

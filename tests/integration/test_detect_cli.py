@@ -50,10 +50,13 @@ def test_npz_to_json_and_png(leafbot_cmd, inputs, tmp_path) -> None:
     c = data["candidates"][0]
     assert len(c["position"]) == 3 and len(c["orientation"]) == 4 and len(c["size"]) == 3
     assert c["stem"] is None or len(c["stem"]) == 3
+    hidden = [c["hidden_outline"] for c in data["candidates"]]
+    assert all(0.0 <= h <= 1.0 for h in hidden) and min(hidden) < 0.05 < max(hidden)
     assert data["timing_ms"]["total"] > 0
     assert (tmp_path / "frame.png").stat().st_size > 1000
     cloud = json.loads((tmp_path / "cloud.json").read_text())
     assert len(cloud["candidates"]) >= 5
+    assert all(c["hidden_outline"] is None for c in cloud["candidates"])  # no image
 
 
 def test_stdout_and_paper_method(leafbot_cmd, inputs) -> None:
