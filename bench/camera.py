@@ -1,9 +1,11 @@
 """`leafbot bench camera`: how fast the synthetic D435i renders the simulated canopy.
 
 The canopy the demo uses (`world.distance_m` in front of the home camera) is rendered from
-camera poses along a slow joint sweep around home, as during an approach, so every frame
-needs fresh geometry ("moving"), and from one pose over and over ("at rest": the geometry
-is cached and only the sensor model runs), by the renderer the camera service uses
+camera poses along a slow joint sweep around home, so every frame needs fresh geometry
+("moving": the whole tree is in view), along the home camera's axis from the home pose
+to 0.15 m closer ("approaching": the canopy's centre from 0.40 to 0.25 m away, a patch of
+it in view, as during an approach), and from one pose over and over ("at rest": the
+geometry is cached and only the sensor model runs), by the renderer the camera service uses
 (`backend="auto"`: OpenGL rasterisation where it works). Baseline in the same run: the
 same moving frames ray cast by Open3D, one ray per pixel (`adaptive=False`), and the
 adaptive ray casting that was the default before rasterisation. Each figure is the median
@@ -16,10 +18,16 @@ import argparse
 import statistics
 import sys
 import time
+from typing import NamedTuple
 
 import numpy as np
 
 GOAL_FPS = 30.0
+
+
+class _Camera(NamedTuple):
+    position: np.ndarray
+    quat_xyzw: np.ndarray
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from scipy.spatial.transform import Rotation
+
     from leafbot import config
     from leafbot.services.world.layout import arm_model, make_canopy
     from leafbot.services.world.render import DepthRenderer, intrinsics_d435
@@ -41,11 +51,17 @@ def run(args: argparse.Namespace) -> int:
     # an approach-like sweep: every frame a little further along (0.5 mrad per joint)
     steps = np.linspace(0.0, 1.0, args.frames)[:, None] * np.array([0.05, 0.04, -0.04, 0, 0.03, 0])
     poses = [model.fk(model.home_q + s, "camera") for s in steps]
+    home = model.fk(model.home_q, "camera")
+    forward = Rotation.from_quat(home.quat_xyzw).as_matrix()[:, 2]
+    closer = [
+        _Camera(home.position + d * forward, home.quat_xyzw)
+        for d in np.linspace(0.0, 0.15, args.frames)
+    ]
 
-    def fps(renderer: DepthRenderer, moving: bool, rng: np.random.Generator) -> float:
+    def fps(renderer: DepthRenderer, path: list, moving: bool, rng: np.random.Generator) -> float:
         t0 = time.perf_counter()
         for i in range(args.frames):
-            cam = poses[i if moving else 0]
+            cam = path[i if moving else 0]
             renderer.render(cam.position, cam.quat_xyzw, k, rng)
         return args.frames / (time.perf_counter() - t0)
 
@@ -56,17 +72,21 @@ def run(args: argparse.Namespace) -> int:
         f"moving ({default.backend})": [],
         "moving, a ray per pixel": [],
         "moving, adaptive rays": [],
+        f"approaching ({default.backend})": [],
+        "approaching, adaptive rays": [],
         f"at rest ({default.backend})": [],
     }
     valid = []
     for r in range(args.runs):
         print(f"run {r + 1}/{args.runs}", file=sys.stderr, flush=True)
         rng = np.random.default_rng(r)
-        moving, base_name, adaptive_name, rest = results
-        results[moving].append(fps(default, True, rng))
-        results[base_name].append(fps(per_pixel, True, rng))
-        results[adaptive_name].append(fps(adaptive, True, rng))
-        results[rest].append(fps(default, False, rng))
+        moving, base_name, adaptive_name, closing, closing_rays, rest = results
+        results[moving].append(fps(default, poses, True, rng))
+        results[base_name].append(fps(per_pixel, poses, True, rng))
+        results[adaptive_name].append(fps(adaptive, poses, True, rng))
+        results[closing].append(fps(default, closer, True, rng))
+        results[closing_rays].append(fps(adaptive, closer, True, rng))
+        results[rest].append(fps(default, poses, False, rng))
         frame = default.render(poses[0].position, poses[0].quat_xyzw, k, rng)
         valid.append(float((frame.depth_m > 0).mean()))
     base = statistics.median(results["moving, a ray per pixel"])
@@ -75,10 +95,10 @@ def run(args: argparse.Namespace) -> int:
         f"{statistics.median(valid) * 100:.0f} % valid pixels), renderer {default.backend}, "
         f"medians of {args.runs} runs x {args.frames} frames"
     )
-    print(f"{'':26} {'fps':>7} {'ms/frame':>9} {'vs per-pixel':>13} {'vs 30 Hz':>9}")
+    print(f"{'':28} {'fps':>7} {'ms/frame':>9} {'vs per-pixel':>13} {'vs 30 Hz':>9}")
     for name, values in results.items():
         f = statistics.median(values)
-        print(f"{name:26} {f:7.1f} {1000 / f:9.1f} {f / base:12.2f}x {f / GOAL_FPS:8.2f}x")
+        print(f"{name:28} {f:7.1f} {1000 / f:9.1f} {f / base:12.2f}x {f / GOAL_FPS:8.2f}x")
     return 0
 
 

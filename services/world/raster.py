@@ -101,9 +101,9 @@ def projection(fx: float, fy: float, cx: float, cy: float, width: int, height: i
 
 
 class Rasteriser:
-    """The triangles of several geometries, rendered together; geometry i's fragments
-    carry index i. `set_active` picks which geometries are drawn and the index each gets
-    (removed leaves are left out). Not for use across `fork`."""
+    """The triangles of several geometries, rendered together; each geometry's fragments
+    carry its integer value (below 2^24 in magnitude). `set_active` sets the values and
+    which geometries are drawn (removed leaves are left out). Not for use across `fork`."""
 
     def __init__(self, meshes: Sequence[tuple[np.ndarray, np.ndarray]]) -> None:
         with _lock:
@@ -122,15 +122,18 @@ class Rasteriser:
             self._vao = None
             self._n_indices = 0
             self._fbos: dict[tuple[int, int], tuple[object, np.ndarray]] = {}
-        self.set_active(np.arange(len(meshes)))
+            self._no_hit = -1
+        self.set_active(np.arange(len(meshes)), np.ones(len(meshes), bool), -1)
 
-    def set_active(self, index_of_mesh: np.ndarray) -> None:
-        """`index_of_mesh[i]`: the index mesh i's pixels get, or -1 to leave it out."""
-        index_of_mesh = np.asarray(index_of_mesh)
+    def set_active(self, value_of_mesh: np.ndarray, drawn: np.ndarray, no_hit: int) -> None:
+        """Mesh i's pixels get `value_of_mesh[i]`, where `drawn[i]`; pixels with nothing
+        drawn get `no_hit`."""
+        value_of_mesh = np.asarray(value_of_mesh)
+        self._no_hit = int(no_hit)
         data = np.empty((len(self._positions), 4), np.float32)
         data[:, :3] = self._positions
-        data[:, 3] = index_of_mesh[self._vertex_mesh]
-        tris = [t for t, g in zip(self._triangles, index_of_mesh, strict=True) if g >= 0]
+        data[:, 3] = value_of_mesh[self._vertex_mesh]
+        tris = [t for t, d in zip(self._triangles, drawn, strict=True) if d]
         indices = np.concatenate(tris) if tris else np.zeros((0, 3), np.uint32)
         with _lock, self._ctx:  # type: ignore[attr-defined]
             self._release_buffers()
@@ -149,10 +152,9 @@ class Rasteriser:
         origin: np.ndarray,
         rot: np.ndarray,
         intrinsics: tuple[float, float, float, float, int, int],
-        no_hit_index: int,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """z-depth (inf where nothing is drawn) and geometry index (`no_hit_index` there)
-        per pixel, for a camera at `origin` with camera-to-base rotation `rot`."""
+        """z-depth (inf where nothing is drawn) and value (int32; `no_hit` there) per
+        pixel, for a camera at `origin` with camera-to-base rotation `rot`."""
         import moderngl
 
         fx, fy, cx, cy, w, h = intrinsics
@@ -163,7 +165,8 @@ class Rasteriser:
         with _lock, self._ctx:  # type: ignore[attr-defined]
             fbo, out = self._framebuffer(int(w), int(h))
             fbo.use()  # type: ignore[attr-defined]
-            fbo.clear(0.0, float(no_hit_index), depth=1.0)  # type: ignore[attr-defined]
+            # z = 0: nothing drawn (every surface drawn lies beyond the near plane)
+            fbo.clear(0.0, float(self._no_hit), depth=1.0)  # type: ignore[attr-defined]
             if self._vao is not None:
                 self._prog["clip_from_base"].write(clip.T.astype(np.float32).tobytes())  # type: ignore[index]
                 self._prog["camera_from_base"].write(  # type: ignore[index]
@@ -172,10 +175,10 @@ class Rasteriser:
                 self._ctx.enable(moderngl.DEPTH_TEST)  # type: ignore[attr-defined]
                 self._vao.render(moderngl.TRIANGLES)  # type: ignore[attr-defined]
             fbo.read_into(out, components=2, dtype="f4")  # type: ignore[attr-defined]
-        gid = out[..., 1].astype(np.int32)
+        value = out[..., 1].astype(np.int32)
         depth = out[..., 0].copy()
-        np.copyto(depth, np.float32(np.inf), where=gid == no_hit_index)
-        return depth, gid
+        np.copyto(depth, np.float32(np.inf), where=depth <= 0)
+        return depth, value
 
     def _framebuffer(self, w: int, h: int) -> tuple[object, np.ndarray]:
         if (w, h) not in self._fbos:

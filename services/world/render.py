@@ -312,7 +312,7 @@ class DepthRenderer:
         kept = ~np.isin(lab, sorted(self._removed)) | (lab < 0)
         gid_of_mesh = np.where(kept, np.cumsum(kept) - 1, -1)
         if self._raster is not None:
-            self._raster.set_active(gid_of_mesh)
+            self._raster.set_active(2 * lab + self._mesh_thin, kept, 2 * LABEL_BACKGROUND)
         else:
             scene = o3d.t.geometry.RaycastingScene()
             for i in np.flatnonzero(kept):
@@ -324,7 +324,9 @@ class DepthRenderer:
         # Extra last entry for no hit (INVALID_ID of a ray, the clear value of a raster).
         self.geometry_label = np.array([*lab[kept], LABEL_BACKGROUND], np.int32)
         self.geometry_branch = np.array([*self._mesh_branch[kept], -1], np.int32)
-        self._geometry_thin = np.array([*self._mesh_thin[kept], False])
+        # What the sensor model needs of a pixel's surface, in one int: 2 x label + thin.
+        thin = np.array([*self._mesh_thin[kept], False])
+        self._geometry_code = (2 * self.geometry_label + thin).astype(np.int32)
 
     @property
     def removed_leaf_ids(self) -> frozenset[int]:
@@ -359,9 +361,17 @@ class DepthRenderer:
     def _geometry(
         self, p: np.ndarray, rot: np.ndarray, k: Intrinsics
     ) -> tuple[np.ndarray, np.ndarray]:
-        """True z-depth (inf where nothing is hit) and geometry index per pixel."""
+        """True z-depth (inf where nothing is hit) and surface code (2 x label + thin) per
+        pixel."""
         if self._raster is not None:
-            return self._raster.render(p, rot, tuple(k), len(self.geometry_label) - 1)
+            return self._raster.render(p, rot, tuple(k))
+        depth, gid = self._cast_image(p, rot, k)
+        return depth, self._geometry_code.take(gid)
+
+    def _cast_image(
+        self, p: np.ndarray, rot: np.ndarray, k: Intrinsics
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Ray cast: true z-depth (inf where nothing is hit) and geometry index per pixel."""
         rays = self._rays_for(k)
         h, w = k.height, k.width
         if not self.adaptive:
@@ -456,7 +466,7 @@ class DepthRenderer:
             depth *= np.float32(m.depth_unit_m)
         return RenderResult(depth_m=depth, leaf_id=st.labels, true_depth_m=st.true_depth)
 
-    def _static(self, true_d: np.ndarray, gid: np.ndarray, k: Intrinsics) -> _Static:
+    def _static(self, true_d: np.ndarray, code: np.ndarray, k: Intrinsics) -> _Static:
         m = self.model
         hit = np.isfinite(true_d)
         true_depth = np.where(hit, true_d, np.float32(0.0)).astype(np.float32)
@@ -465,7 +475,7 @@ class DepthRenderer:
         spread = _filter3(far, np.maximum)
         spread -= lo_3x3
         edges = np.flatnonzero(spread > m.edge_threshold_m)
-        thin = np.flatnonzero(self._geometry_thin.take(gid))
+        thin = np.flatnonzero(code & 1)
         invalid = ~hit | (true_depth < m.min_range_for(k))
         if m.left_band:
             # Column u is in the band where u < fx * baseline * scale / z.
@@ -473,7 +483,7 @@ class DepthRenderer:
             invalid |= cols * true_depth < np.float32(k.fx * m.baseline_m * m.left_band_scale)
         sigma = m.noise_sigma_m(true_depth, k.fx).astype(np.float32, copy=False)
         z_max = np.float64(true_depth.max())
-        labels = self.geometry_label.take(gid)
+        labels = code >> 1
         # Kept for the frames to come and handed to every caller: read-only.
         labels.flags.writeable = False
         true_depth.flags.writeable = False
