@@ -163,6 +163,7 @@ def score_trial(summary: TrialSummary, outcomes: list[CutOutcome]) -> dict:
         "counts": counts,
         "believed": believed,
         "ended_because": summary.ended_because,
+        "not_viable": dict(summary.not_viable),
         "attempts": [
             {
                 "attempt": a.attempt,
@@ -217,6 +218,10 @@ def build_summary(trials: list[dict], config: Config) -> dict:
         "cut": sum(t["believed"]["cut"] for t in trials),
         "attempts": sum(t["believed"]["attempts"] for t in trials),
     }
+    not_viable: dict[str, int] = {}
+    for t in trials:
+        for kind, n in t.get("not_viable", {}).items():
+            not_viable[kind] = not_viable.get(kind, 0) + n
     rates = stats.rates(counts)
     # The paper's viable leaves were all attempted (about one a trial); here a scene holds
     # several and a trial ends at the first leaf the robot believes cut, so captured of
@@ -230,6 +235,7 @@ def build_summary(trials: list[dict], config: Config) -> dict:
         "times_s": times,
         "actuation_phases_s": actuation_phases,
         "believed": believed,
+        "not_viable": dict(sorted(not_viable.items(), key=lambda kv: -kv[1])),
         "trials": trials,
         "config": {
             "seed": config.world.seed,
@@ -505,6 +511,11 @@ def run_demo(args: argparse.Namespace) -> int:
         + ("" if r is None else f" ({100 * r:.1f} % of attempted)")
         + f"; the robot believed {b['cut']} cut"
     )
+    if summary["not_viable"]:
+        print(
+            "not viable (first views' checked leaves): "
+            + ", ".join(f"{kind} {n}" for kind, n in summary["not_viable"].items())
+        )
     print()
     print(f"wrote {run_dir / 'summary.json'}")
     if not args.no_record:

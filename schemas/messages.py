@@ -212,6 +212,8 @@ class TrialSummary(Message, frozen=True, kw_only=True):
     attempts: list[AttemptRecord]
     perception_s: float
     ended_because: str = ""
+    # why the first view's checked leaves are not viable: reason kind -> count
+    not_viable: dict[str, int] = {}
 
 
 class OrchestratorCommand(Message, frozen=True, kw_only=True):

@@ -118,6 +118,30 @@ def same_plan(
     return float(np.degrees(np.arccos(np.clip(za @ zb, -1.0, 1.0)))) <= axis_tol_deg
 
 
+# Why a checked leaf is not viable, by the start of its reason (the size and outline
+# filters' and the arm check's wording); anything else is "other".
+REASON_KINDS = (
+    ("is shorter than", "too small"),
+    ("long does not fit the chamber", "too long"),
+    ("partly hidden", "partly hidden"),
+    ("the leaf does not fit the chamber", "does not fit the chamber turned"),
+    ("cut pose unreachable", "cut pose unreachable"),
+    ("offset pose unreachable", "offset pose unreachable"),
+    ("approach line infeasible", "approach line infeasible"),
+    ("approach line in self-collision", "approach line in self-collision"),
+    ("the move to the offset pose hits", "move to the offset pose blocked"),
+    ("collision: the chamber would sweep", "approach blocked"),
+    ("unreachable", "unreachable"),
+)
+
+
+def reason_kind(reason: str) -> str:
+    for text, kind in REASON_KINDS:
+        if text in reason:
+            return kind
+    return "other"
+
+
 def outline_ok(candidate: LeafCandidate, max_hidden: float) -> tuple[bool, str]:
     """Whether the leaf was seen whole enough to be retrieved: at most `max_hidden` of its
     outline runs along nearer surfaces (perception's `hidden_outline`; unmeasured passes).
@@ -247,6 +271,15 @@ class CandidateQueue:
         candidate = sum(1 for t in counted if t.label in ("candidate", "viable"))
         viable = sum(1 for t in counted if t.label == "viable")
         return {"potential": potential, "candidate": candidate, "viable": viable}
+
+    def not_viable(self) -> dict[str, int]:
+        """Why the leaves of the first view that were checked are not viable, by kind."""
+        out: dict[str, int] = {}
+        for t in self.counted or []:
+            if t.checked and t.label != "viable":
+                kind = reason_kind(t.reason)
+                out[kind] = out.get(kind, 0) + 1
+        return dict(sorted(out.items(), key=lambda kv: -kv[1]))
 
     def __len__(self) -> int:
         return sum(

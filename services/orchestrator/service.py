@@ -609,6 +609,7 @@ class Orchestrator:
             attempts=run.attempts,
             perception_s=run.perception_s,
             ended_because=run.ended_because,
+            not_viable=run.queue.not_viable(),
         )
 
     # --- the loop -----------------------------------------------------------------------

@@ -84,6 +84,14 @@ def test_demo_runs_a_trial_and_records_every_key(
     assert counts["captured"] <= attempted and f"attempted {attempted} viable leaves" in proc.stdout
     rate = summary["rates"]["captured_of_attempted"]
     assert rate is None if attempted == 0 else rate == counts["captured"] / attempted
+    # every first-view leaf the robot checked and found not viable is there, with its kind
+    not_viable = summary["not_viable"]
+    # (a leaf seen otherwise after an attempt is checked again: one not yet is left out)
+    assert 0 < sum(not_viable.values()) <= counts["potential"] - counts["viable"]
+    assert "not viable (first views' checked leaves): " in proc.stdout
+    assert not_viable == {
+        k: sum(t["not_viable"].get(k, 0) for t in summary["trials"]) for k in not_viable
+    }
     # a picture per trial: the first frame of the trial with what was found and what came of it
     for t in summary["trials"]:
         assert t["picture"] == f"trial-{t['trial']:02d}.png"

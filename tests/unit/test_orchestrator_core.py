@@ -223,3 +223,24 @@ def test_a_leaf_seen_partly_hidden_is_not_viable() -> None:
     ok, why = outline_ok(msgspec.structs.replace(whole, hidden_outline=0.2), 0.05)
     assert not ok and "20 %" in why and "partly hidden" in why
     assert outline_ok(msgspec.structs.replace(whole, hidden_outline=0.2), 1.0)[0]
+
+
+def test_reasons_for_not_viable_are_counted_by_kind() -> None:
+    from leafbot.services.orchestrator.retrieval import reason_kind
+
+    assert reason_kind("leaf 30 mm long is shorter than 40 mm") == "too small"
+    assert reason_kind("leaf 200 mm long does not fit the chamber (max 175 mm)") == "too long"
+    assert reason_kind("partly hidden: 20 % of its outline ...") == "partly hidden"
+    assert reason_kind("the leaf does not fit the chamber 10 mm inside its sides at any of 50")
+    assert reason_kind("collision: the chamber would sweep at least 3 points") == "approach blocked"
+    assert reason_kind("the move to the offset pose hits 9 points of the cloud") == (
+        "move to the offset pose blocked"
+    )
+    assert reason_kind("something new") == "other"
+    q = CandidateQueue()
+    q.refresh([leaf(1, (0, 0, 0)), leaf(2, (0.2, 0, 0)), leaf(3, (0.4, 0, 0))])
+    a, b, c = q.targets
+    a.checked, a.label, a.reason = True, "candidate", "partly hidden: 20 %"
+    b.checked, b.label, b.reason = True, "viable", ""
+    c.checked, c.label, c.reason = True, "potential", "leaf 30 mm long is shorter than 40 mm"
+    assert q.not_viable() == {"partly hidden": 1, "too small": 1}
