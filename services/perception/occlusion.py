@@ -47,28 +47,31 @@ def hidden_outline(
     lab = label.reshape(h, w)
     # outline: blade pixels with a 4-neighbour of another label (the image border counts)
     edge = np.zeros((h, w), bool)
-    inner = lab >= 0
-    edge[:-1] |= inner[:-1] & (lab[:-1] != lab[1:])
-    edge[1:] |= inner[1:] & (lab[1:] != lab[:-1])
-    edge[:, :-1] |= inner[:, :-1] & (lab[:, :-1] != lab[:, 1:])
-    edge[:, 1:] |= inner[:, 1:] & (lab[:, 1:] != lab[:, :-1])
-    edge[[0, -1], :] |= inner[[0, -1], :]
-    edge[:, [0, -1]] |= inner[:, [0, -1]]
-    rows, cols = np.nonzero(edge)
-    own = lab[rows, cols]
-    z = depth_m[rows, cols]
+    across = lab[:-1] != lab[1:]
+    edge[:-1] |= across
+    edge[1:] |= across
+    along = lab[:, :-1] != lab[:, 1:]
+    edge[:, :-1] |= along
+    edge[:, 1:] |= along
+    edge[[0, -1], :] = True
+    edge[:, [0, -1]] = True
+    edge &= lab >= 0
+    flat = np.flatnonzero(edge)
+    rows, cols = np.divmod(flat, w)
+    own = label[flat]
+    z = depth_m.reshape(-1)[flat] - np.float32(nearer_m)
+    depth_flat = depth_m.reshape(-1)
     n = len(blades)
-    samples = np.zeros(n, np.int64)
-    nearer = np.zeros(n, np.int64)
+    samples = np.zeros(n)
+    nearer = np.zeros(n)
+    row_ok = {d: (rows + d >= 0) & (rows + d < h) for d in (-ring_px, 0, ring_px)}
+    col_ok = {d: (cols + d >= 0) & (cols + d < w) for d in (-ring_px, 0, ring_px)}
     for dv, du in _DIRECTIONS * ring_px:
-        r, c = rows + dv, cols + du
-        inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
-        r, c, o, zo = r[inside], c[inside], own[inside], z[inside]
-        other = lab[r, c] != o
-        zq = depth_m[r[other], c[other]]
-        o, zo = o[other], zo[other]
-        samples += np.bincount(o, minlength=n)
-        nearer += np.bincount(o[(zq > 0) & (zq < zo - nearer_m)], minlength=n)
+        q = np.clip(flat + (dv * w + du), 0, h * w - 1)
+        other = row_ok[dv] & col_ok[du] & (label[q] != own)
+        zq = depth_flat[q]
+        samples += np.bincount(own, other, n)
+        nearer += np.bincount(own, other & (zq > 0) & (zq < z), n)
     for i in np.flatnonzero(sizes):
         out[i] = float(nearer[i] / samples[i]) if samples[i] else 0.0
     return out
