@@ -16,6 +16,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "cutter": ("leafbot.bench.cutter", "command round trip over the pty, cut to gates closed"),
     "arm": ("leafbot.bench.arm", "IK, viability check against a cloud, retrieval motion time"),
     "camera": ("leafbot.bench.camera", "synthetic D435i frames per second, moving and at rest"),
+    "capture": ("leafbot.bench.capture", "first views' viable leaves judged: captured or why not"),
 }
 
 

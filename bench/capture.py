@@ -1,0 +1,243 @@
+"""`leafbot bench capture`: would the robot capture the leaves it calls viable?
+
+A quick stand-in for `leafbot demo` when tuning perception or the viability check: for each
+seeded scene (the demo's canopy in front of the home camera), one noisy frame is rendered,
+perception runs on it (the perception service's conversion, blade pixels and hidden
+outlines), every leaf is checked as the orchestrator checks it (size, the arm's check
+against the cloud, the hidden outline), and every viable leaf is judged by the world's
+rules at the cut pose the check chose, swept along the move there (the joint move from
+home, then the line). No processes and no re-perception: a first view's every viable leaf,
+not the one a trial would pick, so its rate sits below a demo's rate of attempted leaves.
+
+Each `--set` (repeatable, `key=value`) is run against the defaults on the same scenes
+(the baseline); it prints viable, captured (and the rate), cut clean, collisions, and why
+the others failed: a collision, the blade not in the chamber past its side ("width"),
+through its slot ("slot") or out of its opening ("base out": the cut pose lies inside the
+blade), or a reversed midrib ("flip").
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import Counter
+
+import numpy as np
+
+FAILURES = ("collision", "flip", "width", "slot", "base out", "deep")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seed", type=int, default=41, help="first scene seed (default 41)")
+    p.add_argument("--count", type=int, default=20, help="scenes (default 20)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a configuration to compare with the defaults, e.g. arm.capture_margin_m=0.005 "
+        "(repeatable: each is one configuration)",
+    )
+
+
+def _scene_frames(cfg, seeds: range):
+    """(seed, canopy, DepthFrame) of the home camera's first view of each scene."""
+    from leafbot.schemas import DepthFrame, Header, Intrinsics, NDArray, Pose
+    from leafbot.services.world.layout import arm_model, make_canopy
+    from leafbot.services.world.render import DepthRenderer, intrinsics_d435
+
+    model = arm_model(cfg)
+    cam = model.fk(model.home_q, "camera")
+    k = intrinsics_d435(cfg.camera.width)
+    for seed in seeds:
+        canopy = make_canopy(cfg, seed, model)
+        rng = np.random.default_rng([seed, 3])
+        depth = DepthRenderer(canopy).render(cam.position, cam.quat_xyzw, k, rng).depth_m
+        yield (
+            seed,
+            canopy,
+            DepthFrame(
+                header=Header(stamp_ns=0, seq=seed, frame_id="camera", source="bench"),
+                depth=NDArray.from_numpy(np.round(depth * 1000).astype(np.uint16)),
+                intrinsics=Intrinsics(fx=k[0], fy=k[1], cx=k[2], cy=k[3], width=k[4], height=k[5]),
+                camera_pose=Pose.from_arrays(cam.position, cam.quat_xyzw),
+            ),
+        )
+
+
+def _judge_view(cfg, canopy, frame, detector) -> Counter:
+    """Check every leaf of one view as the orchestrator does; judge the viable ones."""
+    from scipy.spatial.transform import Rotation
+
+    from leafbot.services.arm.clearance import exclude_leaf
+    from leafbot.services.arm.service import CloudCache, Planner, blade_outline
+    from leafbot.services.orchestrator.retrieval import outline_ok, plan_retrieval, size_ok
+    from leafbot.services.world.judge import judge_cut
+    from leafbot.services.world.layout import arm_model
+
+    model = arm_model(cfg)
+    planner = Planner.from_config(model, cfg.arm)
+    leaves = _perceive(detector, frame)
+    cache = CloudCache(twig_prior_m=cfg.arm.twig_prior_m)
+    cache.blade_margin_px = cfg.arm.blade_margin_px
+    cache.use_blade_pixels = cfg.arm.clearance_blades == "pixels"
+    cache.set_frame(frame)
+    cache.set_leaves(leaves)
+    present = canopy.leaf_ids
+    out: Counter = Counter()
+    o = cfg.orchestrator
+    for c in leaves.candidates:
+        if not size_ok(c, o.min_leaf_length_m, o.max_leaf_length_m)[0]:
+            continue
+        plan = plan_retrieval(c, o.petiole_margin_m)
+        stem = None if c.stem_base is None else np.asarray(c.stem_base, dtype=float)
+        obstacles = cache.obstacles()
+        if obstacles is not None:
+            obstacles = exclude_leaf(
+                obstacles,
+                c.pose_base.position_array(),
+                c.pose_base.quat_array(),
+                c.size_m,
+                stem,
+                plan.cut_pose.position_array(),
+            )
+            twigs = cache.twig_points(stem, planner.max_hits + 1)
+            obstacles = np.vstack([obstacles, twigs]) if len(twigs) else obstacles
+        blade = blade_outline(
+            c.pose_base.position_array(),
+            c.pose_base.quat_array(),
+            c.size_m,
+            stem,
+            turn_rad=planner.capture_turn_rad,
+        )
+        res = planner.check(model.home_q, plan.cut_pose, plan.offset_pose, obstacles, blade)
+        if not res.viable:
+            continue
+        if not outline_ok(c, o.max_hidden_outline)[0]:
+            out["partly hidden"] += 1
+            continue
+        out["viable"] += 1
+        to_offset = planner.joint_move(model.home_q, np.asarray(res.offset_joints_rad))
+        line = planner.linear_move(to_offset.goal, res.cut_pose, "cutter")
+        sweep = []
+        for traj, dt in ((to_offset, 0.05), (line, 0.02)):
+            for q in traj.sampled(dt)[1]:
+                pose = model.fk(q, "cutter")
+                sweep.append((pose.position, pose.quat_xyzw))
+        # the leaf the robot was after: the one whose stem (or centre) is nearest its stem
+        aim = stem if stem is not None else c.pose_base.position_array()
+        target = min(canopy.leaves, key=lambda leaf: np.linalg.norm(leaf.blade_start_m - aim))
+        cut = res.cut_pose
+        j = judge_cut(
+            canopy,
+            present,
+            cut.position_array(),
+            cut.quat_array(),
+            sweep,
+            target_id=target.leaf_id,
+        )
+        if target.leaf_id in j.captured_ids:
+            out["captured"] += 1
+            out["clean"] += j.category == "clean"
+            continue
+        r = Rotation.from_quat(cut.quat_array()).as_matrix()
+        local = (target.blade_vertices_m - cut.position_array()) @ r
+        midrib = Rotation.from_quat(c.pose_base.quat_array()).as_matrix()[:, 0]
+        if j.collision:
+            why = "collision"
+        elif float(midrib @ target.axis) < 0:
+            why = "flip"
+        elif np.abs(local[:, 0]).max() > planner.box.width_m / 2:
+            why = "width"
+        elif np.abs(local[:, 1]).max() > planner.box.height_m / 2:
+            why = "slot"
+        elif local[:, 2].max() > 0:
+            why = "base out"
+        else:
+            why = "deep"
+        out[why] += 1
+    return out
+
+
+def _perceive(detector, frame):
+    """What the perception service publishes for the frame (no bus)."""
+    from leafbot.schemas import Header, LeafCandidates
+    from leafbot.services.perception.occlusion import hidden_outline
+    from leafbot.services.perception.service import (
+        blade_mask_bits,
+        frame_depth_m,
+        to_candidate,
+    )
+
+    depth = frame_depth_m(frame)
+    intr = frame.intrinsics
+    result = detector.detect(depth, intr.as_tuple())
+    hidden = hidden_outline(depth, [d.pixel_indices for d in result.detections])
+    return LeafCandidates(
+        header=Header(stamp_ns=0, seq=frame.header.seq, frame_id="camera", source="bench"),
+        frame_seq=frame.header.seq,
+        frame_stamp_ns=0,
+        camera_pose=frame.camera_pose,
+        method=detector.name,
+        candidates=[
+            to_candidate(i, d, frame.camera_pose, h)
+            for i, (d, h) in enumerate(zip(result.detections, hidden, strict=True))
+        ],
+        timing_ms={},
+        blade_mask_bits=blade_mask_bits(result.detections, (intr.height, intr.width)),
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from leafbot import config
+    from leafbot.services.perception.service import make_detector
+
+    configs = {"defaults": config.load()}
+    for item in args.set:
+        configs[item] = config.load(overrides=[item])
+    seeds = range(args.seed, args.seed + args.count)
+    totals = {name: Counter() for name in configs}
+    base = configs["defaults"]
+    t0 = time.perf_counter()
+    for n, (_, canopy, frame) in enumerate(_scene_frames(base, seeds), 1):
+        for name, cfg in configs.items():
+            p = cfg.perception
+            detector = make_detector(p.method, p.paper if p.method == "paper" else None)
+            totals[name] += _judge_view(cfg, canopy, frame, detector)
+        done = totals["defaults"]
+        print(
+            f"scene {n}/{args.count} (seed {seeds[n - 1]}): defaults so far viable "
+            f"{done['viable']}, captured {done['captured']} ({time.perf_counter() - t0:.0f} s)",
+            file=sys.stderr,
+            flush=True,
+        )
+    print(
+        f"first views of seeds {seeds.start}-{seeds.stop - 1}: every leaf the check calls "
+        "viable, judged at the cut pose it chose"
+    )
+    wn = max(len(name) for name in totals) + 2
+    head = f"{'':{wn}}{'viable':>7}{'captured':>9}{'rate':>7}{'clean':>6}{'hidden':>7}"
+    print(head + "".join(f"{f:>10}" for f in FAILURES))
+    ref = totals["defaults"]
+    for name, t in totals.items():
+        rate = t["captured"] / t["viable"] if t["viable"] else float("nan")
+        line = (
+            f"{name:{wn}}{t['viable']:7d}{t['captured']:9d}{rate:7.2f}{t['clean']:6d}"
+            f"{t['partly hidden']:7d}" + "".join(f"{t[f]:10d}" for f in FAILURES)
+        )
+        if name != "defaults" and ref["viable"] and ref["captured"]:
+            base_rate = ref["captured"] / ref["viable"]
+            line += f"   rate {rate / base_rate:.2f}x the defaults'"
+        print(line)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="leafbot bench capture", description=__doc__)
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

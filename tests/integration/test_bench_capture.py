@@ -1,0 +1,44 @@
+"""`leafbot bench capture` runs the orchestrator's checks and the world's judgement on a
+first view, the same way for every configuration it compares."""
+
+import subprocess
+import sys
+
+from leafbot import config
+from leafbot.bench.capture import FAILURES, _judge_view, _scene_frames
+from leafbot.services.perception.service import make_detector
+
+
+def test_every_viable_leaf_is_captured_or_has_a_reason() -> None:
+    cfg = config.load()
+    detector = make_detector("default")
+    total = {}
+    for _, canopy, frame in _scene_frames(cfg, range(41, 43)):
+        for k, v in _judge_view(cfg, canopy, frame, detector).items():
+            total[k] = total.get(k, 0) + v
+    assert total.get("viable", 0) > 0
+    assert total["viable"] == total.get("captured", 0) + sum(total.get(f, 0) for f in FAILURES)
+    assert total.get("clean", 0) <= total.get("captured", 0)
+    # a check that lets no blade turn off the chamber's sides calls fewer leaves viable
+    strict = config.load(overrides=["arm.capture_margin_m=0.02"])
+    viable = sum(
+        _judge_view(strict, canopy, frame, detector)["viable"]
+        for _, canopy, frame in _scene_frames(strict, range(41, 43))
+    )
+    assert viable <= total["viable"]
+
+
+def test_the_command_compares_a_setting_with_the_defaults() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "leafbot", "bench", "capture", "--count", "1",
+         "--set", "orchestrator.max_hidden_outline=1.0"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines[0].startswith("first views of seeds 41-41")
+    rows = {line.split()[0]: line.split() for line in lines[2:]}
+    assert set(rows) == {"defaults", "orchestrator.max_hidden_outline=1.0"}
+    # without the hidden-outline filter nothing is left out as partly hidden
+    assert rows["orchestrator.max_hidden_outline=1.0"][5] == "0"
+    assert "scene 1/1" in proc.stderr
