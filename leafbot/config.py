@@ -116,6 +116,9 @@ class OrchestratorSection(_Section, frozen=True):
     check_timeout_s: Positive = 10.0
     perception_timeout_s: Positive = 20.0
     max_attempts: Annotated[int, msgspec.Meta(ge=1)] = 20
+    # the trial ends once the robot believes this many leaves cut; 0: when no viable leaf
+    # is left, as the paper's trials did (its rates are of every viable leaf, all attempted)
+    leaves_per_trial: Annotated[int, msgspec.Meta(ge=0)] = 0
     min_leaf_length_m: NonNegative = 0.04
     max_leaf_length_m: Positive = 0.175
     petiole_margin_m: NonNegative = 0.008

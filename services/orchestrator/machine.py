@@ -4,7 +4,7 @@ States follow the paper's retrieval (home, perceive, select, check, offset, appr
 retreat, verify) plus the ones a field robot needs: FAULT, PAUSED and E-STOP, reachable from
 every active state. The machine only decides which transitions are legal; the runner
 (`runner.py`) does each state's work and sends the event its outcome names. Guards read the
-runner (the machine's model): `has_target`, `target_viable`, `target_cut`.
+runner (the machine's model): `has_target`, `target_viable`, `enough_cut`.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ class RetrievalMachine(StateMachine):
     # a motion refused or a cut that did not happen: back out and try the next leaf
     failed = offset.to(retreat) | approach.to(retreat) | cut.to(retreat)
     retreated = retreat.to(verify)
-    verified = verify.to(done, cond="target_cut") | verify.to(select)
+    verified = verify.to(done, cond="enough_cut") | verify.to(select)
     finish = done.to(idle)
 
     fail = (

@@ -127,6 +127,15 @@ class Orchestrator:
     def target_cut(self) -> bool:
         return self.run is not None and self.run.target_cut
 
+    @property
+    def enough_cut(self) -> bool:
+        """The trial's leaves are in: `leaves_per_trial` believed cut (0: never, the
+        queue running out ends the trial)."""
+        n = self.cfg.leaves_per_trial
+        if self.run is None or n <= 0 or not self.run.target_cut:
+            return False
+        return sum(1 for a in self.run.attempts if a.believed_cut) >= n
+
     # --- machine listener: every transition goes out with its reason --------------------
     def after_transition(self, event: str, source, target) -> None:
         trial = self.run.trial if self.run else 0
@@ -558,8 +567,9 @@ class Orchestrator:
     def do_done(self) -> None:
         run = self.run
         assert run is not None
-        if run.target_cut:
-            run.ended_because = "leaf cut"
+        if self.enough_cut:
+            n = self.cfg.leaves_per_trial
+            run.ended_because = "leaf cut" if n == 1 else f"{n} leaves cut"
         self.trial_pub.put(self.summary())
         self.send("finish", run.ended_because)
 

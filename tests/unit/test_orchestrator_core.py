@@ -21,7 +21,7 @@ from leafbot.services.orchestrator.retrieval import (
 class Model:
     has_target = True
     target_viable = True
-    target_cut = False
+    enough_cut = False
 
 
 def leaf(
@@ -72,7 +72,7 @@ def test_a_full_retrieval_walks_the_paper_sequence() -> None:
         "RETREAT",
         "VERIFY",
     ]
-    m.send("verified")  # target not cut: next leaf
+    m.send("verified")  # not the trial's last leaf: the next one
     assert m.state_name == "SELECT"
 
 
@@ -83,6 +83,12 @@ def test_guards_decide_the_branches() -> None:
         m.send(e)
     model.has_target = False
     m.send("selected")
+    assert m.state_name == "DONE"
+    # verified with the trial's leaves in: done
+    model = Model()  # (the machine keeps its state on its model)
+    m = RetrievalMachine(model=model, start_value="verify")
+    model.enough_cut = True
+    m.send("verified")
     assert m.state_name == "DONE"
 
 
