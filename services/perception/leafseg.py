@@ -51,7 +51,12 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
      neighbours) and a cylinder term (the curvature across, of h = a x^2 + b y^2 fitted
      to the offsets from the plane, less one standard error: branches and twigs, 4-12 mm
      in radius, bend across far more than a blade; over `max_cross_curvature` scores 0);
-     regions under `min_score` are dropped.
+     regions under `min_score` are dropped;
+   - midrib: the long axis turns (by up to `curvature_turn_max_deg`, weighted by the
+     significance) to the nearer principal direction of the blade's curvature (h = a x^2
+     + b y^2 + t x y): a blade bends along its midrib and cups across it whatever part of
+     it is seen, while an oblique occluder tilts the outline's axis (seeds 0-99 indoor,
+     unflipped leaves: midrib error median 6.7 -> 3.1 deg, mean 12.7 -> 9.8 deg).
 7. Stem end: the sign of x is a vote of antisymmetric cues, weights fitted by logistic
    regression on the tuning scenes (seeds 0-99: about 92 % right indoors, 91 % outdoors):
    - `towards_weight`: tips are held out of the canopy towards the viewer, so the tip
@@ -72,7 +77,10 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
      9.9 -> 7.7 %, outdoor 14.5 -> 9.0 %, with the weights refitted);
    - `skew_weight`, `thin_vote_weight` (off by default): the outline's third moment, and
      thin unsmooth structures at the leaf's depth leaving one end.
-   The stem point is the outline's midline at the stem end (the 1st percentile along x).
+   The stem point is the outline's midline at the stem end (the 1st percentile along x),
+   carried on by `stem_extension` x length, on the blade's own surface there (the
+   offset from the plane of the pixels near the stem end, carried on along x: a bent
+   blade's base lies off the plane through its centroid).
 
 Detections are sorted by score, best first. `points` counts the (decimated) depth
 pixels of the blade fit; `pixel_indices` are the flat indices of the full-resolution
@@ -111,6 +119,8 @@ _MAY_BE_ZERO = (
     "logit_weight",
     "support_weight",
     "support_min_valid",
+    "curvature_axis_z",
+    "stem_surface_max",
 )
 _EMPTY_STAGES = ("prepare", "smooth", "normals", "edges", "label", "fit")
 
@@ -165,6 +175,20 @@ class LeafSegParams:
     logit_weight: float = 1.75
     widen_weight: float = 0.65
     support_weight: float = 2.45
+    # The midrib turns from the outline's long axis towards the blade's curvature
+    # direction (see `_curvature_turn`) with the weight z^2 / (z^2 + curvature_axis_z^2),
+    # z that direction's significance (0: the outline's axis). Off by default: at 5 it
+    # improved the bench scenes (seeds 0-99 indoor: unflipped midrib mean 12.7 -> 9.8 deg,
+    # flips 8.1 -> 7.4 %; held-out seeds 1000-1009 flips 4.4 -> 6.9 %), but on the demo's
+    # first views (`leafbot bench capture`, seeds 41-80) it left fewer leaves viable and
+    # fewer captured: 43 viable, 20 captured with it, 49 and 28 without.
+    curvature_axis_z: float = 0.0
+    # Turns of up to curvature_turn_full_deg are taken whole, falling to none at
+    # curvature_turn_max_deg: an outline ~45 deg off the midrib is as near the width's
+    # direction, and a turn to it would flip the midrib's line (flips on seeds 0-99
+    # indoor: 7.4 % at 25/40, 8.2 % at 45/45).
+    curvature_turn_full_deg: float = 25.0
+    curvature_turn_max_deg: float = 40.0
     skew_weight: float = 0.0
     thin_vote_weight: float = 0.0
     # Support samples: on the midline from support_near_m to support_far_m beyond each
@@ -180,6 +204,15 @@ class LeafSegParams:
     # is extended beyond it by this fraction of the measured length. Measured on the tuning
     # scenes (seeds 12-23 indoor): the stem end sat a median 0.138 x length inside the blade.
     stem_extension: float = 0.13
+    # The stem point is put on the blade's own surface (see `_stem_height`), carried on
+    # from the pixels within 0.1 and stem_surface_span x length of the stem end; the
+    # offset from the plane is clipped to stem_surface_max x length (0: on the plane). Off
+    # by default: at 0.08 the stem's error along the normal fell (seeds 0-99 indoor, median
+    # 2.7 -> 0.9 mm) but bench capture (seeds 41-80) fell from 49 viable, 28 captured to
+    # 46 and 24.
+    stem_surface_span: float = 0.3
+    stem_surface_max: float = 0.0
+    stem_surface_prior: float = 0.02
     # Branches and twigs (radius 4-12 mm) are cylinders: a region that bends across its
     # width with a radius under 1 / max_cross_curvature is not a blade (avocado blades,
     # 24-86 mm wide, are nearly flat across); the score falls to zero from 0.7 x it.
@@ -218,6 +251,7 @@ class LeafSegParams:
             ("min_length_m", "max_length_m"),
             ("min_width_m", "max_width_m"),
             ("support_near_m", "support_far_m"),
+            ("curvature_turn_full_deg", "curvature_turn_max_deg"),
         ):
             if getattr(self, low) >= getattr(self, high):
                 raise ParamsError(f"need {low} < {high}")
@@ -654,7 +688,8 @@ class LeafSegDetector:
         _, centre, cov = _moments(lp, pts, np.ones(len(lp)), m)
         _, vecs = _eigh(cov)
         normal = vecs[:, :, 0]
-        off = np.abs(np.einsum("ij,ij->i", pts - centre[lp], normal[lp]))
+        # (np.take: a row gather ~8 times quicker than fancy indexing)
+        off = np.abs(np.einsum("ij,ij->i", pts - np.take(centre, lp, 0), np.take(normal, lp, 0)))
         inl = off <= 3.0 * f.sigma(p, zp) + 0.002
         lp, pts, zp, idx = lp[inl], pts[inl], zp[inl], idx[inl]
         # Pass 2: each pixel covers an area ~ z^2 on the blade: weight by it.
@@ -714,32 +749,54 @@ class LeafSegDetector:
         rq, cq = np.divmod(ring_q, w)
         rays = np.stack([(cq - k.cx_px) / k.fx_px, (rq - k.cy_px) / k.fy_px, np.ones(len(rq))], 1)
         # Occlusion: the fraction of the outline where something is in front of the plane.
-        denom = np.einsum("ij,ij->i", rays, zax[ring_l])
+        zax_q = np.take(zax, ring_l, 0)
+        denom = np.einsum("ij,ij->i", rays, zax_q)
         safe = np.where(np.abs(denom) > 1e-6, denom, 1.0)
         plane_z = np.where(
-            np.abs(denom) > 1e-6, np.einsum("ij,ij->i", centre[ring_l], zax[ring_l]) / safe, zq
+            np.abs(denom) > 1e-6,
+            np.einsum("ij,ij->i", np.take(centre, ring_l, 0), zax_q) / safe,
+            zq,
         )
         margin = 3.0 * f.sigma(p, zq) + 0.003
         ring_n = np.bincount(ring_l, minlength=m)
         occ = np.bincount(ring_l, zq < plane_z - margin, m) / np.maximum(ring_n, 1)
         score *= np.where(ring_n > 0, _ramps(-occ, -0.95, -0.8), 1.0)
-        local = pts - centre[lp]
-        sx = np.einsum("ij,ij->i", local, xax[lp])
-        sy = np.einsum("ij,ij->i", local, yax[lp])
+        local = pts - np.take(centre, lp, 0)
+        sx = np.einsum("ij,ij->i", local, np.take(xax, lp, 0))
+        sy = np.einsum("ij,ij->i", local, np.take(yax, lp, 0))
+        sh = np.einsum("ij,ij->i", local, np.take(zax, lp, 0))  # offsets from the plane
         wn = wts / wsum[lp]
         # Cylinders: a blade is nearly flat across; a branch or twig bends across it
         # with its own radius (a few mm) and runs straight along it.
         # Only a curvature well above its noise counts (far frames are noisy).
-        k_across, k_var = _cross_curvature(
-            lp, sx, sy, np.einsum("ij,ij->i", local, zax[lp]), wn, vals[:, 2], vals[:, 1]
+        k_across, k_var, system = _cross_curvature(
+            lp, sx, sy, sh, wn, vals[:, 2], vals[:, 1], with_twist=bool(p.curvature_axis_z)
         )
         k_sure = np.abs(k_across) - 1.0 * np.sqrt(k_var * noise_var / np.maximum(npts, 1))
         score *= _ramps(-k_sure, -p.max_cross_curvature, -0.7 * p.max_cross_curvature)
         rejected["shape"] = int(np.count_nonzero(~ok[1:]))
         good = ok & (score >= p.min_score)
         rejected["score"] = int(np.count_nonzero(ok & ~good))
+        var_x, var_y = vals[:, 2], vals[:, 1]
+        if p.curvature_axis_z:
+            # The midrib from the blade's bend and cup (see `_curvature_turn`).
+            turn = _curvature_turn(*system, noise_var / np.maximum(npts, 1))
+            weight = 1.0 / (1.0 + np.square(p.curvature_axis_z / np.maximum(turn[1], 1e-9)))
+            # Near 45 deg the nearer direction may as well be the width's: turn less.
+            weight *= _ramps(
+                -np.abs(turn[0]),
+                -math.radians(p.curvature_turn_max_deg),
+                -math.radians(p.curvature_turn_full_deg),
+            )
+            phi = np.where(good, turn[0] * weight, 0.0)
+            c, s_ = np.cos(phi), np.sin(phi)
+            xax, yax = c[:, None] * xax + s_[:, None] * yax, c[:, None] * yax - s_[:, None] * xax
+            cp, sp = c[lp], s_[lp]
+            sx, sy = cp * sx + sp * sy, cp * sy - sp * sx
+            # x and y were uncorrelated (principal axes): the variances turn exactly
+            var_x, var_y = c * c * var_x + s_ * s_ * var_y, s_ * s_ * var_x + c * c * var_y
         # Stem end (see the module docs): a vote of antisymmetric cues along +x.
-        var_x, var_y = np.maximum(vals[:, 2], 1e-12), np.maximum(vals[:, 1], 1e-12)
+        var_x, var_y = np.maximum(var_x, 1e-12), np.maximum(var_y, 1e-12)
         sd_x = np.sqrt(var_x)
         widen = np.bincount(lp, wn * sx * (sy**2 - var_y[lp]), m) / (sd_x * var_y)
         # The cues that are off by default cost nothing then.
@@ -799,7 +856,9 @@ class LeafSegDetector:
         n_near = np.bincount(lp, near, m)
         stem_y = np.bincount(lp, near * sy, m) / np.maximum(n_near, 1)
         extend = p.stem_extension * length
-        stem = centre + (lo - extend)[:, None] * xax + stem_y[:, None] * yax
+        stem_x = lo - extend
+        stem_h = self._stem_height(lp, sx, sh, near, lo, length, stem_x, noise_var, m)
+        stem = centre + stem_x[:, None] * xax + stem_y[:, None] * yax + stem_h[:, None] * zax
         length = length + extend
         frames = np.stack([xax, yax, zax], axis=2)
         quats = Rotation.from_matrix(frames[good]).as_quat()
@@ -819,6 +878,51 @@ class LeafSegDetector:
                 )
             )
         return detections, rejected
+
+    def _stem_height(
+        self,
+        lp: np.ndarray,
+        sx: np.ndarray,
+        sh: np.ndarray,
+        near: np.ndarray,
+        lo: np.ndarray,
+        length: np.ndarray,
+        stem_x: np.ndarray,
+        noise_var: np.ndarray,
+        m: int,
+    ) -> np.ndarray:
+        """Per region, the blade's own surface at the stem point, as an offset along the
+        normal from the plane: the plane fits the whole blade, and a blade bent along its
+        midrib (the middle bowed towards the viewer, mostly) has its base behind that
+        plane, the more the farther out (the stem point lies beyond the outline). The
+        mean offset of the pixels within 0.1 x length of the stem end and of those within
+        `stem_surface_span` x length give a line along x, carried on to the stem point;
+        clipped to `stem_surface_max` x length (a sag of at most ~5 % of the length).
+        On the tuning scenes (seeds 0-99 indoor, unflipped leaves) the stem point's
+        error along the normal fell from a median 2.7 mm (2.0 mm in front) to 0.9 mm."""
+        p = self.params
+        if not p.stem_surface_max:
+            return np.zeros(m)
+        # only the pixels near the stem end (a third of them) take part
+        wide = np.flatnonzero(sx <= (lo + p.stem_surface_span * length)[lp])
+        lw, xw, hw, nw = lp[wide], sx[wide], sh[wide], near[wide]
+        n1 = np.maximum(np.bincount(lw, nw, m), 1)
+        n2 = np.maximum(np.bincount(lw, minlength=m), 1)
+        h1 = np.bincount(lw, nw * hw, m) / n1
+        h2 = np.bincount(lw, hw, m) / n2
+        x1 = np.bincount(lw, nw * xw, m) / n1
+        x2 = np.bincount(lw, xw, m) / n2
+        dx = x2 - x1
+        ok = dx > 0.05 * length
+        a = np.where(ok, (stem_x - x1) / np.where(ok, dx, 1.0), 0.0)
+        h = (1.0 - a) * h1 + a * h2
+        # Shrunk by its noise (far frames): the depth noise of the two means, carried
+        # out to the stem point, against a prior spread of stem_surface_prior x length.
+        var = noise_var * ((1.0 - a) ** 2 / n1 + a**2 / n2)
+        prior = np.square(p.stem_surface_prior * length)
+        h = h * prior / np.maximum(prior + var, 1e-30)
+        cap = p.stem_surface_max * length
+        return np.clip(h, -cap, cap)
 
     def _support(
         self,
@@ -1092,25 +1196,68 @@ def _cross_curvature(
     wn: np.ndarray,
     mx: np.ndarray,
     my: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
+    with_twist: bool = False,
+) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
     """Per label, the curvature across (1/m) of h = a x^2 + b y^2 + c fitted by weighted
     least squares to the points' offsets `sh` from their plane (x, y in the plane, about
     the weighted centroid; `wn` sums to 1 per label; `mx`, `my` the weighted means of
     x^2 and y^2): 2 b; and its variance per unit noise variance and point (times
-    sigma^2 / n is the estimate's variance)."""
+    sigma^2 / n is the estimate's variance). With `with_twist`, also the normal
+    equations (m, 3, 3) and right-hand sides (m, 3) of h = a x^2 + b y^2 + t x y (for
+    `_curvature_turn`; x and y are principal axes, so x y has mean 0), sharing the sums
+    of the first fit."""
     m = len(mx)
-    x2, y2 = sx * sx, sy * sy
-    qx, qy = x2 - mx[labels], y2 - my[labels]
-    cxx = np.bincount(labels, wn * qx * qx, m)
-    cyy = np.bincount(labels, wn * qy * qy, m)
-    cxy = np.bincount(labels, wn * qx * qy, m)
-    bx = np.bincount(labels, wn * qx * sh, m)
-    by = np.bincount(labels, wn * qy * sh, m)
+    qx, qy = sx * sx - mx[labels], sy * sy - my[labels]
+    wqx, wqy = wn * qx, wn * qy
+    cxx = np.bincount(labels, wqx * qx, m)
+    cyy = np.bincount(labels, wqy * qy, m)
+    cxy = np.bincount(labels, wqx * qy, m)
+    bx = np.bincount(labels, wqx * sh, m)
+    by = np.bincount(labels, wqy * sh, m)
     det = cxx * cyy - cxy * cxy
     ok = det > 1e-12 * np.maximum(cxx * cyy, 1e-300)
     safe = np.where(ok, det, 1.0)
     b = np.where(ok, (cxx * by - cxy * bx) / safe, 0.0)
-    return 2.0 * b, np.where(ok, 4.0 * cxx / safe, 0.0)
+    system = None
+    if with_twist:
+        qt = sx * sy
+        wqt = wn * qt
+        ct = [np.bincount(labels, w, m) for w in (wqx * qt, wqy * qt, wqt * qt)]
+        mat = np.stack(
+            [np.stack([cxx, cxy, ct[0]], 1), np.stack([cxy, cyy, ct[1]], 1), np.stack(ct, 1)], 1
+        )
+        system = mat, np.stack([bx, by, np.bincount(labels, wqt * sh, m)], 1)
+    return 2.0 * b, np.where(ok, 4.0 * cxx / safe, 0.0), system
+
+
+def _curvature_turn(
+    mat: np.ndarray, rhs: np.ndarray, noise: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per label, the turn (rad, within +-45 deg) in the plane from x to the nearer
+    principal direction of the blade's curvature, and that direction's significance (the
+    difference of the principal curvatures over its standard error). A blade bends along
+    its midrib and cups across it, so its curvature's principal directions are the
+    midrib and the width whatever part of it is seen, while the outline's long axis
+    tilts off the midrib where an occluder cuts the blade obliquely. From the normal
+    equations `mat` and `rhs` of h = a x^2 + b y^2 + t x y (`_cross_curvature`) and
+    `noise`, the depth noise variance over the number of points. On the tuning scenes
+    (seeds 0-49 indoor) the curvature's direction was off the midrib by a median
+    4.4 deg, the outline's long axis by 7.1 deg."""
+    diag = np.prod(np.diagonal(mat, axis1=1, axis2=2), axis=1)
+    ok = np.linalg.det(mat) > 1e-12 * np.maximum(diag, 1e-300)
+    inv = np.linalg.inv(np.where(ok[:, None, None], mat, np.eye(3)))
+    a, b, t = np.einsum("ijk,ik->ij", inv, np.where(ok[:, None], rhs, 0.0)).T
+    # Hessian [[2a, t], [t, 2b]]: its principal directions lie at 0.5 atan2(t, a - b)
+    # from x and 90 deg from there; the nearer of the two to x.
+    turn = 0.5 * np.arctan2(t, a - b)
+    turn = np.where(turn > np.pi / 4, turn - np.pi / 2, turn)
+    turn = np.where(turn < -np.pi / 4, turn + np.pi / 2, turn)
+    # the principal curvatures differ by |(2a - 2b, 2t)|; its variance, the mean of
+    # its two components' (least squares: inv(mat) x noise)
+    diff = 2.0 * np.hypot(a - b, t)
+    var = 2.0 * (inv[:, 0, 0] + inv[:, 1, 1] - 2.0 * inv[:, 0, 1] + inv[:, 2, 2]) * noise
+    z = diff / np.sqrt(np.maximum(var, 1e-30))
+    return np.where(ok, turn, 0.0), np.where(ok, z, 0.0)
 
 
 def _ramps(x: np.ndarray, zero_at: float, one_at: float) -> np.ndarray:

@@ -296,3 +296,76 @@ def test_a_branch_is_not_a_leaf() -> None:
     depth = (np.round(z * 1000) / 1000).astype(np.float32)
     result = LeafSegDetector().detect(depth, K)
     assert result.detections == []
+
+
+def _bent_blade_depth(sag: float, cut_slope: float | None = None) -> tuple:
+    """The blade of `_obovate_leaf_depth(True)`, bent along its midrib: the midrib
+    sags by `sag` x length at its middle (h = 4 sag length u (1 - u) along the normal,
+    the middle farther from the camera), optionally cut off beyond the line across =
+    12 mm - cut_slope x (along - length / 2) (an occluder's oblique edge). Returns the
+    depth image, the true midrib (stem to tip) and the true stem point."""
+    angle = np.radians(30.0)
+    tip_dir = np.array([0.0, np.cos(angle), -np.sin(angle)])
+    side = np.array([1.0, 0.0, 0.0])
+    normal = np.cross(side, tip_dir)
+    length, width = 0.09, 0.048
+    u = np.linspace(0, 1, 2001)
+    g = u**0.8 * (1 - u) ** 0.5
+    centre = np.array([0.0, 0.0, 0.25])
+    stem = centre - float(np.sum(u * g) / np.sum(g)) * length * tip_dir
+    rr, cc = np.mgrid[0:480, 0:848]
+    rays = np.stack([(cc - K[2]) / K[0], (rr - K[3]) / K[1], np.ones_like(rr, float)], -1)
+    p = rays * ((centre @ normal) / (rays @ normal))[..., None]
+    along = (p - stem) @ tip_dir
+    across = (p - stem) @ side
+    a = np.clip(along / length, 0, 1)
+    half = 0.5 * width * a**0.8 * (1 - a) ** 0.5 / g.max()
+    inside = (along > 0) & (along < length) & (np.abs(across) <= half)
+    if cut_slope is not None:
+        inside &= across < 0.012 - cut_slope * (along - 0.5 * length)
+    # the offset along the normal, as depth along each pixel's ray (small offsets)
+    h = sag * length * 4.0 * a * (1.0 - a)
+    z = p[..., 2] + h * normal[2] / (rays @ normal)
+    depth = np.where(inside, np.round(z * 1000) / 1000, 0.0).astype(np.float32)
+    return depth, tip_dir, stem
+
+
+def test_midrib_follows_the_blade_curvature_where_an_occluder_cuts_it_obliquely() -> None:
+    """An oblique cut tilts the outline's long axis off the midrib; the blade's bend
+    along its midrib does not tilt with it."""
+    depth, tip_dir, _ = _bent_blade_depth(0.04, cut_slope=0.4)
+
+    def midrib_error(params: LeafSegParams) -> float:
+        (d,) = LeafSegDetector(params).detect(depth, K).detections
+        return float(np.degrees(np.arccos(np.clip(abs(d.midrib @ tip_dir), -1, 1))))
+
+    assert midrib_error(LeafSegParams()) > 8.0  # the default: the outline's axis
+    assert midrib_error(LeafSegParams(curvature_axis_z=5.0)) < 3.0
+
+
+def test_curvature_turn_finds_the_bend_direction() -> None:
+    from leafbot.services.perception.leafseg import _cross_curvature, _curvature_turn
+
+    x, y = (a.ravel() for a in np.mgrid[-0.04:0.04:41j, -0.02:0.02:21j])
+    labels = np.ones(len(x), np.int64)
+    wn = np.full(len(x), 1.0 / len(x))
+    mx, my = np.array([0.0, np.mean(x * x)]), np.array([0.0, np.mean(y * y)])
+    for deg in (-30.0, 0.0, 20.0):
+        t = np.radians(deg)
+        xr, yr = np.cos(t) * x + np.sin(t) * y, -np.sin(t) * x + np.cos(t) * y
+        h = 4.0 * xr**2 + 12.0 * yr**2  # bent along, cupped across (1/m)
+        h -= h.mean()
+        _, _, system = _cross_curvature(labels, x, y, h, wn, mx, my, with_twist=True)
+        turn, z = _curvature_turn(*system, np.array([0.0, 1e-10]))
+        assert np.degrees(turn[1]) == pytest.approx(deg, abs=0.5)
+        assert z[1] > 50.0  # far above its noise
+
+
+def test_stem_point_lies_on_the_bent_blade() -> None:
+    """The plane through a bent blade's centroid passes ~3 mm off its base; the stem
+    point carried on along the blade's own surface lies on it."""
+    depth, _, stem = _bent_blade_depth(0.05)
+    for params, lo, hi in ((LeafSegParams(), 2.0, 6.0),  # the default: on the plane
+                           (LeafSegParams(stem_surface_max=0.08), 0.0, 1.0)):  # fmt: skip
+        (d,) = LeafSegDetector(params).detect(depth, K).detections
+        assert lo <= abs((d.stem_m - stem) @ d.normal) * 1e3 <= hi
