@@ -863,20 +863,17 @@ class LeafSegDetector:
         frames = np.stack([xax, yax, zax], axis=2)
         quats = Rotation.from_matrix(frames[good]).as_quat()
         pixels = self._full_pixels(f, lp, idx, good, m) if p.trace_pixels else None
-        detections = []
-        for j, i in enumerate(np.flatnonzero(good)):
-            detections.append(
-                Detection(
-                    position_m=centre[i],
-                    quat_xyzw=quats[j],
-                    size_m=(float(length[i]), float(width[i]), float(thickness[i])),
-                    stem_m=stem[i],
-                    points=int(npts[i]),
-                    score=float(score[i]),
-                    stem_confidence=float(end_p[i]),
-                    pixel_indices=None if pixels is None else pixels[i],
-                )
-            )
+        gi = np.flatnonzero(good)
+        detections = Detection.checked_batch(
+            position_m=centre[gi],
+            quat_xyzw=quats,
+            size_m=np.stack([length[gi], width[gi], thickness[gi]], axis=1),
+            stem_m=stem[gi],
+            points=npts[gi],
+            score=score[gi],
+            stem_confidence=end_p[gi],
+            pixel_indices=None if pixels is None else [pixels[i] for i in gi],
+        )
         return detections, rejected
 
     def _stem_height(
@@ -997,10 +994,9 @@ class LeafSegDetector:
         g = round(p.merge_gap_m * f.k.fx_px / f.z_ref)
         if g < 1 or m < 3:
             return None
-        size = 2 * g + 1
         big = np.int32(np.iinfo(np.int32).max)
-        hi = ndimage.maximum_filter(lab, size=size)
-        lo = ndimage.minimum_filter(np.where(lab > 0, lab, big), size=size)
+        hi = _window_extreme(lab, g, np.maximum)
+        lo = _window_extreme(np.where(lab > 0, lab, big), g, np.minimum)
         sel = (lo < hi) & (hi > 0)
         pair = lo[sel].astype(np.int64) * m + hi[sel]
         key = np.unique(pair)
@@ -1167,18 +1163,31 @@ def _eigh(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.linalg.eigh(cov + np.eye(3) * 1e-18)
 
 
+def _window_extreme(a: np.ndarray, radius: int, op: np.ufunc) -> np.ndarray:
+    """Maximum or minimum (`op` = np.maximum / np.minimum) over the (2 radius + 1)^2 window
+    of each pixel, the window clipped at the image's border (the same as scipy.ndimage's
+    'reflect' for these, and as 'constant' with a value that never wins): shifted ufuncs,
+    rows then columns, several times quicker than `ndimage.maximum_filter` here."""
+    rows = a.copy()
+    for k in range(1, min(radius, a.shape[0] - 1) + 1):
+        op(rows[k:], a[:-k], out=rows[k:])
+        op(rows[:-k], a[k:], out=rows[:-k])
+    out = rows.copy()
+    for k in range(1, min(radius, a.shape[1] - 1) + 1):
+        op(out[:, k:], rows[:, :-k], out=out[:, k:])
+        op(out[:, :-k], rows[:, k:], out=out[:, :-k])
+    return out
+
+
 def _ring(lab: np.ndarray, valid: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
     """(label, flat pixel) pairs: valid pixels not of the label within `radius` pixels
     (Chebyshev) of one of its pixels, each pair once. Per pixel, the highest and the lowest
     label in its window stand for the labels near it: a third one, where three regions
     meet within the window, is left out (a few pixels of a region's ring), which costs
     two rank filters instead of a pass per offset and a sort of all the pairs."""
-    size = 2 * radius + 1
     big = int(lab.max()) + 1  # stands for "no label" in the minimum
-    hi = ndimage.maximum_filter(lab, size=size, mode="constant", cval=0)
-    lo = ndimage.minimum_filter(
-        np.where(lab > 0, lab, big).astype(lab.dtype), size=size, mode="constant", cval=big
-    )
+    hi = _window_extreme(lab, radius, np.maximum)
+    lo = _window_extreme(np.where(lab > 0, lab, big).astype(lab.dtype), radius, np.minimum)
     own = lab
     first = valid & (hi > 0) & (hi != own)
     second = valid & (lo != big) & (lo != own) & (lo != hi)

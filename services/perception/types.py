@@ -80,6 +80,67 @@ class Detection:
             indices.setflags(write=False)
             object.__setattr__(self, "pixel_indices", indices)
 
+    @classmethod
+    def checked_batch(
+        cls,
+        position_m: np.ndarray,
+        quat_xyzw: np.ndarray,
+        size_m: np.ndarray,
+        stem_m: np.ndarray,
+        points: np.ndarray,
+        score: np.ndarray,
+        stem_confidence: np.ndarray,
+        pixel_indices: list[np.ndarray] | None,
+    ) -> list[Detection]:
+        """Detections from per-row arrays (n x 3 positions and stems, n x 4 quaternions,
+        n x 3 sizes, n counts, scores, confidences), checked once for all rows (finite,
+        unit quaternions, sizes >= 0) rather than one by one: a detector's many
+        detections for the price of a few. Rows that fail go through the single checks
+        (and raise as they would)."""
+        n = len(position_m)
+        ok = (
+            np.isfinite(position_m).all(axis=1)
+            & np.isfinite(quat_xyzw).all(axis=1)
+            & (np.abs(np.linalg.norm(quat_xyzw, axis=1) - 1.0) <= 1e-6)
+            & np.isfinite(size_m).all(axis=1)
+            & (size_m >= 0).all(axis=1)
+            & np.isfinite(stem_m).all(axis=1)
+        )
+        arrays = []
+        for a in (position_m, quat_xyzw, stem_m):
+            a = np.array(a, dtype=np.float64)  # an own copy: its rows are handed out
+            a.setflags(write=False)
+            arrays.append(a)
+        pos, quat, stem = arrays
+        out = []
+        for i in range(n):
+            pix = None if pixel_indices is None else pixel_indices[i]
+            fields = {
+                "size_m": (float(size_m[i, 0]), float(size_m[i, 1]), float(size_m[i, 2])),
+                "points": int(points[i]),
+                "score": float(score[i]),
+                "stem_confidence": float(stem_confidence[i]),
+            }
+            if not ok[i]:
+                out.append(
+                    cls(pos[i], quat[i], stem_m=stem[i], pixel_indices=pix, **fields)  # type: ignore[arg-type]
+                )
+                continue
+            d = object.__new__(cls)
+            if pix is not None:
+                pix = np.asarray(pix, dtype=np.int64).reshape(-1)
+                pix.setflags(write=False)
+            for name, value in (
+                ("position_m", pos[i]),
+                ("quat_xyzw", quat[i]),
+                ("stem_m", stem[i]),
+                ("pixel_indices", pix),
+                *fields.items(),
+            ):
+                object.__setattr__(d, name, value)
+            out.append(d)
+        return out
+
     @property
     def rotation(self) -> np.ndarray:
         """3x3 rotation matrix; its columns are the leaf frame's x, y, z in the camera frame."""
