@@ -369,3 +369,45 @@ def test_stem_point_lies_on_the_bent_blade() -> None:
                            (LeafSegParams(stem_surface_max=0.08), 0.0, 1.0)):  # fmt: skip
         (d,) = LeafSegDetector(params).detect(depth, K).detections
         assert lo <= abs((d.stem_m - stem) @ d.normal) * 1e3 <= hi
+
+
+def test_window_extremes_match_scipy_rank_filters() -> None:
+    from scipy import ndimage
+
+    from leafbot.services.perception.leafseg import _window_extreme
+
+    rng = np.random.default_rng(3)
+    lab = rng.integers(0, 40, (37, 53)).astype(np.int32)
+    for r in (1, 2, 5):
+        size = 2 * r + 1
+        np.testing.assert_array_equal(
+            _window_extreme(lab, r, np.maximum), ndimage.maximum_filter(lab, size=size)
+        )
+        np.testing.assert_array_equal(
+            _window_extreme(lab, r, np.minimum),
+            ndimage.minimum_filter(lab, size=size, mode="constant", cval=99),
+        )
+
+
+def test_batched_detections_check_every_row() -> None:
+    from leafbot.services.perception.errors import InvalidInputError
+    from leafbot.services.perception.types import Detection
+
+    rows = dict(
+        position_m=np.array([[0.0, 0.0, 0.3], [0.1, 0.0, 0.3]]),
+        quat_xyzw=np.array([[0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 1.0]]),
+        size_m=np.array([[0.09, 0.05, 0.002], [0.08, 0.04, 0.002]]),
+        stem_m=np.array([[-0.04, 0.0, 0.3], [0.06, 0.0, 0.3]]),
+        points=np.array([400, 300]),
+        score=np.array([0.9, 0.8]),
+        stem_confidence=np.array([0.95, 0.6]),
+        pixel_indices=[np.array([1, 2, 3]), np.array([7, 8])],
+    )
+    a, b = Detection.checked_batch(**rows)
+    assert a.size_m == (0.09, 0.05, 0.002) and b.points == 300 and b.stem_confidence == 0.6
+    assert not a.position_m.flags.writeable and not b.pixel_indices.flags.writeable
+    rows["position_m"][0, 0] = 5.0  # the detections hold their own copies
+    assert a.position_m[0] == 0.0
+    rows["quat_xyzw"][1] = [0.0, 0.0, 0.0, 2.0]  # a bad row raises as one detection would
+    with pytest.raises(InvalidInputError, match="unit quaternion"):
+        Detection.checked_batch(**rows)
