@@ -12,6 +12,10 @@ point of the canopy from a slightly oblique direction.
 The reported seeds (`--seeds`, default 1000-1009) are kept apart from the seeds the
 default method's parameters were chosen on (0-99): `--tune` runs the latter.
 
+`--cores N` pins the run to N of the machine's cores and Open3D's (OpenMP) threads to N,
+for both methods: the issue's time goal is on one core (`--cores 1`). The default method
+is single-threaded numpy; the paper's DBSCAN and outlier removal use Open3D's threads.
+
 The paper method runs with its indoor defaults indoors and with parameters retuned for
 distance outdoors (`PAPER_OUTDOOR`), as the paper itself had to.
 """
@@ -20,6 +24,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -189,11 +195,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sunlight", type=float, default=1.5, help="outdoor noise factor")
     p.add_argument("--repeats", type=int, default=1, help="timed runs per frame and method")
     p.add_argument("--progress", action="store_true", help="print each frame's outcome")
+    p.add_argument("--cores", type=int, default=0,
+                   help="pin the run to this many cores, Open3D's threads too "
+                   "(0: as started)")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
     from leafbot.services.perception.leafseg import parse_params
 
+    cores = _pin(args.cores)
     seeds = list(args.seeds) if args.seeds else list(TUNE_SEEDS if args.tune else REPORT_SEEDS)
     if args.count:
         seeds = list(range(seeds[0], seeds[0] + args.count)) if not args.seeds else seeds
@@ -207,9 +217,27 @@ def run(args: argparse.Namespace) -> int:
         repeats=args.repeats,
         progress=args.progress,
     )
-    print(f"seeds {seeds[0]}..{seeds[-1]} ({len(seeds)} scenes per range); wall-clock times")
+    print(
+        f"seeds {seeds[0]}..{seeds[-1]} ({len(seeds)} scenes per range); wall-clock times "
+        f"on {cores}"
+    )
     print(format_table(results))
     return 0
+
+
+def _pin(n: int) -> str:
+    """Pin this process to its first `n` allowed cores (0: leave it) and say where it runs.
+    Open3D's OpenMP reads its thread count when it loads: it must not be loaded yet."""
+    allowed = sorted(os.sched_getaffinity(0))
+    if n <= 0:
+        return f"{len(allowed)} cores (as started)"
+    if n > len(allowed):
+        raise SystemExit(f"leafbot bench perception: --cores {n}, but {len(allowed)} are allowed")
+    if "open3d" in sys.modules:
+        raise SystemExit("leafbot bench perception: --cores must be set before Open3D loads")
+    os.environ["OMP_NUM_THREADS"] = str(n)
+    os.sched_setaffinity(0, allowed[:n])
+    return f"{n} core{'s' if n > 1 else ''} (cpu {', '.join(map(str, allowed[:n]))})"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
