@@ -87,7 +87,7 @@ class ArmSection(_Section, frozen=True):
     # Detected blades are left out of the clearance check's cloud: as perception's blade
     # pixels, grown by blade_margin_px ("pixels"), or as each blade's bounding box ("boxes")
     clearance_blades: Literal["pixels", "boxes"] = "pixels"
-    blade_margin_px: Annotated[int, msgspec.Meta(ge=0, le=20)] = 3
+    blade_margin_px: Annotated[int, msgspec.Meta(ge=0, le=20)] = 10
     # The viability check solves IK for at most this many clear approaches (of the 50 about
     # the nominal one) and validates the quickest retrieval first ("quickest") or the one
     # nearest the nominal approach first ("nearest")

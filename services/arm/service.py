@@ -442,7 +442,8 @@ class CloudCache:
         # left out: a blade's rim and flying pixels belong to no segment. On the first views
         # of 4 demo scenes (seed 11 on): 0 px left 1 viable leaf of 319, 3 px 14 (the blade
         # boxes 14) while keeping 36 of the 104 cloud points that lay on branches the chamber
-        # later hit (the boxes kept 24); 4 px 17 and 30.
+        # later hit (the boxes kept 24); 4 px 17 and 30. The service takes
+        # arm.blade_margin_px (10: see config/default.toml).
         self.blade_margin_px = 3
         self.use_blade_pixels = True  # False: always the blade boxes
         self._cached: tuple[int, np.ndarray] | None = None
