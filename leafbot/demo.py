@@ -235,6 +235,8 @@ def build_summary(trials: list[dict], config: Config) -> dict:
         "times_s": times,
         "actuation_phases_s": actuation_phases,
         "believed": believed,
+        # a sample from the tree: the trials in which some leaf ended up in the chamber
+        "trials_with_a_capture": sum(1 for t in trials if t["counts"].get("captured", 0) > 0),
         "not_viable": dict(sorted(not_viable.items(), key=lambda kv: -kv[1])),
         "trials": trials,
         "config": {
@@ -509,7 +511,8 @@ def run_demo(args: argparse.Namespace) -> int:
     print(
         f"\nattempted {b['attempts']} viable leaves: captured {summary['counts']['captured']}"
         + ("" if r is None else f" ({100 * r:.1f} % of attempted)")
-        + f"; the robot believed {b['cut']} cut"
+        + f"; the robot believed {b['cut']} cut; a leaf captured in "
+        + f"{summary['trials_with_a_capture']} of {len(summary['trials'])} trials"
     )
     if summary["not_viable"]:
         print(

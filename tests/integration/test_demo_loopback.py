@@ -84,6 +84,9 @@ def test_demo_runs_a_trial_and_records_every_key(
     assert counts["captured"] <= attempted and f"attempted {attempted} viable leaves" in proc.stdout
     rate = summary["rates"]["captured_of_attempted"]
     assert rate is None if attempted == 0 else rate == counts["captured"] / attempted
+    with_capture = sum(1 for t in summary["trials"] if t["counts"]["captured"] > 0)
+    assert summary["trials_with_a_capture"] == with_capture
+    assert f"a leaf captured in {with_capture} of {len(summary['trials'])} trials" in proc.stdout
     # every first-view leaf the robot checked and found not viable is there, with its kind
     not_viable = summary["not_viable"]
     # (a leaf seen otherwise after an attempt is checked again: one not yet is left out)
