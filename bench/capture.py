@@ -6,8 +6,11 @@ perception runs on it (the perception service's conversion, blade pixels and hid
 outlines), every leaf is checked as the orchestrator checks it (size, the arm's check
 against the cloud, the hidden outline), and every viable leaf is judged by the world's
 rules at the cut pose the check chose, swept along the move there (the joint move from
-home, then the line). No processes and no re-perception: a first view's every viable leaf,
-not the one a trial would pick, so its rate sits below a demo's rate of attempted leaves.
+home, then the line). No processes and no re-perception: a first view's every viable leaf
+on a canopy nothing has touched yet, not the ones a trial would pick in turn; its rate is
+not a demo's (on seeds 41-80 it ran above the demo's on 11-40: a trial's later attempts, on
+a canopy already pushed and cut, do worse), so compare settings with it and check the
+winner with `leafbot demo`.
 
 Each `--set` (repeatable, `key=value`) is run against the defaults on the same scenes
 (the baseline); it prints viable, captured (and the rate), cut clean, collisions, and why
