@@ -25,8 +25,15 @@ import argparse
 import sys
 import time
 from collections import Counter
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from leafbot.config import Config
+    from leafbot.services.arm.kinematics import ArmModel
+    from leafbot.services.arm.service import Planner
+    from leafbot.services.perception.types import LeafDetector
 
 FAILURES = ("collision", "flip", "width", "slot", "base out", "deep")
 
@@ -44,17 +51,36 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _scene_frames(cfg, seeds: range):
-    """(seed, canopy, DepthFrame) of the home camera's first view of each scene."""
-    from leafbot.schemas import DepthFrame, Header, Intrinsics, NDArray, Pose
-    from leafbot.services.world.layout import arm_model, make_canopy
-    from leafbot.services.world.render import DepthRenderer, intrinsics_d435
+class Setup(NamedTuple):
+    """What one configuration judges with: made once, used on every scene."""
+
+    cfg: Config
+    model: ArmModel
+    planner: Planner
+    detector: LeafDetector
+
+
+def setup(cfg: Config) -> Setup:
+    from leafbot.services.arm.service import Planner
+    from leafbot.services.perception.service import make_detector
+    from leafbot.services.world.layout import arm_model
 
     model = arm_model(cfg)
-    cam = model.fk(model.home_q, "camera")
-    k = intrinsics_d435(cfg.camera.width)
+    p = cfg.perception
+    detector = make_detector(p.method, p.paper if p.method == "paper" else None)
+    return Setup(cfg, model, Planner.from_config(model, cfg.arm), detector)
+
+
+def scene_frames(s: Setup, seeds: range):
+    """(seed, canopy, DepthFrame) of the home camera's first view of each scene."""
+    from leafbot.schemas import DepthFrame, Header, Intrinsics, NDArray, Pose
+    from leafbot.services.world.layout import make_canopy
+    from leafbot.services.world.render import DepthRenderer, intrinsics_d435
+
+    cam = s.model.fk(s.model.home_q, "camera")
+    k = intrinsics_d435(s.cfg.camera.width)
     for seed in seeds:
-        canopy = make_canopy(cfg, seed, model)
+        canopy = make_canopy(s.cfg, seed, s.model)
         rng = np.random.default_rng([seed, 3])
         depth = DepthRenderer(canopy).render(cam.position, cam.quat_xyzw, k, rng).depth_m
         yield (
@@ -69,22 +95,21 @@ def _scene_frames(cfg, seeds: range):
         )
 
 
-def _judge_view(cfg, canopy, frame, detector) -> Counter:
-    """Check every leaf of one view as the orchestrator does; judge the viable ones."""
+def judge_view(s: Setup, canopy, frame) -> Counter:
+    """Check every leaf of one view as the orchestrator does (what perception publishes,
+    the size filter, the arm's check, the hidden outline); judge the viable ones."""
     from scipy.spatial.transform import Rotation
 
-    from leafbot.services.arm.clearance import exclude_leaf
-    from leafbot.services.arm.service import CloudCache, Planner, blade_outline
+    from leafbot.schemas import Header
+    from leafbot.services.arm.service import CloudCache, check_leaf
     from leafbot.services.orchestrator.retrieval import outline_ok, plan_retrieval, size_ok
+    from leafbot.services.perception.service import process
     from leafbot.services.world.judge import judge_cut
-    from leafbot.services.world.layout import arm_model
 
-    model = arm_model(cfg)
-    planner = Planner.from_config(model, cfg.arm)
-    leaves = _perceive(detector, frame)
-    cache = CloudCache(twig_prior_m=cfg.arm.twig_prior_m)
-    cache.blade_margin_px = cfg.arm.blade_margin_px
-    cache.use_blade_pixels = cfg.arm.clearance_blades == "pixels"
+    cfg, model, planner = s.cfg, s.model, s.planner
+    header = Header(stamp_ns=0, seq=frame.header.seq, frame_id="camera", source="bench")
+    leaves = process(s.detector, frame, header, 0)
+    cache = CloudCache.from_config(cfg.arm)
     cache.set_frame(frame)
     cache.set_leaves(leaves)
     present = canopy.leaf_ids
@@ -94,27 +119,16 @@ def _judge_view(cfg, canopy, frame, detector) -> Counter:
         if not size_ok(c, o.min_leaf_length_m, o.max_leaf_length_m)[0]:
             continue
         plan = plan_retrieval(c, o.petiole_margin_m)
-        stem = None if c.stem_base is None else np.asarray(c.stem_base, dtype=float)
-        obstacles = cache.obstacles()
-        if obstacles is not None:
-            obstacles = exclude_leaf(
-                obstacles,
-                c.pose_base.position_array(),
-                c.pose_base.quat_array(),
-                c.size_m,
-                stem,
-                plan.cut_pose.position_array(),
-            )
-            twigs = cache.twig_points(stem, planner.max_hits + 1)
-            obstacles = np.vstack([obstacles, twigs]) if len(twigs) else obstacles
-        blade = blade_outline(
-            c.pose_base.position_array(),
-            c.pose_base.quat_array(),
+        res = check_leaf(
+            planner,
+            cache,
+            model.home_q,
+            plan.cut_pose,
+            plan.offset_pose,
+            c.pose_base,
             c.size_m,
-            stem,
-            turn_rad=planner.capture_turn_rad,
+            c.stem_base,
         )
-        res = planner.check(model.home_q, plan.cut_pose, plan.offset_pose, obstacles, blade)
         if not res.viable:
             continue
         if not outline_ok(c, o.max_hidden_outline)[0]:
@@ -129,7 +143,7 @@ def _judge_view(cfg, canopy, frame, detector) -> Counter:
                 pose = model.fk(q, "cutter")
                 sweep.append((pose.position, pose.quat_xyzw))
         # the leaf the robot was after: the one whose stem (or centre) is nearest its stem
-        aim = stem if stem is not None else c.pose_base.position_array()
+        aim = c.pose_base.position_array() if c.stem_base is None else np.asarray(c.stem_base)
         target = min(canopy.leaves, key=lambda leaf: np.linalg.norm(leaf.blade_start_m - aim))
         cut = res.cut_pose
         j = judge_cut(
@@ -163,51 +177,18 @@ def _judge_view(cfg, canopy, frame, detector) -> Counter:
     return out
 
 
-def _perceive(detector, frame):
-    """What the perception service publishes for the frame (no bus)."""
-    from leafbot.schemas import Header, LeafCandidates
-    from leafbot.services.perception.occlusion import hidden_outline
-    from leafbot.services.perception.service import (
-        blade_mask_bits,
-        frame_depth_m,
-        to_candidate,
-    )
-
-    depth = frame_depth_m(frame)
-    intr = frame.intrinsics
-    result = detector.detect(depth, intr.as_tuple())
-    hidden = hidden_outline(depth, [d.pixel_indices for d in result.detections])
-    return LeafCandidates(
-        header=Header(stamp_ns=0, seq=frame.header.seq, frame_id="camera", source="bench"),
-        frame_seq=frame.header.seq,
-        frame_stamp_ns=0,
-        camera_pose=frame.camera_pose,
-        method=detector.name,
-        candidates=[
-            to_candidate(i, d, frame.camera_pose, h)
-            for i, (d, h) in enumerate(zip(result.detections, hidden, strict=True))
-        ],
-        timing_ms={},
-        blade_mask_bits=blade_mask_bits(result.detections, (intr.height, intr.width)),
-    )
-
-
 def run(args: argparse.Namespace) -> int:
     from leafbot import config
-    from leafbot.services.perception.service import make_detector
 
-    configs = {"defaults": config.load()}
+    setups = {"defaults": setup(config.load())}
     for item in args.set:
-        configs[item] = config.load(overrides=[item])
+        setups[item] = setup(config.load(overrides=[item]))
     seeds = range(args.seed, args.seed + args.count)
-    totals = {name: Counter() for name in configs}
-    base = configs["defaults"]
+    totals = {name: Counter() for name in setups}
     t0 = time.perf_counter()
-    for n, (_, canopy, frame) in enumerate(_scene_frames(base, seeds), 1):
-        for name, cfg in configs.items():
-            p = cfg.perception
-            detector = make_detector(p.method, p.paper if p.method == "paper" else None)
-            totals[name] += _judge_view(cfg, canopy, frame, detector)
+    for n, (_, canopy, frame) in enumerate(scene_frames(setups["defaults"], seeds), 1):
+        for name, s in setups.items():
+            totals[name] += judge_view(s, canopy, frame)
         done = totals["defaults"]
         print(
             f"scene {n}/{args.count} (seed {seeds[n - 1]}): defaults so far viable "

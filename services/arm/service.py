@@ -452,6 +452,14 @@ class CloudCache:
         #: its frame is gone)
         self.exclusion = ""
 
+    @classmethod
+    def from_config(cls, cfg: ArmSection) -> CloudCache:
+        """A cache with the `[arm]` section's clearance settings."""
+        cache = cls(voxel_m=0.005, twig_prior_m=cfg.twig_prior_m)
+        cache.use_blade_pixels = cfg.clearance_blades == "pixels"
+        cache.blade_margin_px = cfg.blade_margin_px
+        return cache
+
     def set_frame(self, frame: DepthFrame) -> None:
         with self._lock:
             self._recent.append(frame)
@@ -572,6 +580,46 @@ class CloudCache:
         return voxel_downsample(base, self.voxel_m)
 
 
+def check_leaf(
+    planner: Planner,
+    cloud: CloudCache,
+    q: np.ndarray,
+    cut: Pose,
+    offset: Pose | None,
+    leaf_pose: Pose | None,
+    leaf_size_m: Sequence[float] | None,
+    stem_m: Sequence[float] | None,
+) -> CheckResult:
+    """The viability check the arm serves: the latest cloud less the detected blades and
+    this leaf's own blade and petiole, plus the twigs the other leaves hang on, and (given
+    the leaf) its blade's outline that the chamber must hold."""
+    stem = None if stem_m is None else np.asarray(stem_m, dtype=float)
+    leaf = leaf_pose is not None and bool(leaf_size_m)
+    obstacles = cloud.obstacles()
+    if obstacles is not None and leaf:
+        obstacles = exclude_leaf(
+            obstacles,
+            leaf_pose.position_array(),  # type: ignore[union-attr]
+            leaf_pose.quat_array(),  # type: ignore[union-attr]
+            leaf_size_m,  # type: ignore[arg-type]
+            stem,
+            cut.position_array(),
+        )
+    if obstacles is not None:
+        twigs = cloud.twig_points(stem, planner.max_hits + 1)
+        obstacles = np.vstack([obstacles, twigs]) if len(twigs) else obstacles
+    blade = None
+    if leaf:
+        blade = blade_outline(
+            leaf_pose.position_array(),  # type: ignore[union-attr]
+            leaf_pose.quat_array(),  # type: ignore[union-attr]
+            leaf_size_m,  # type: ignore[arg-type]
+            stem,
+            turn_rad=planner.capture_turn_rad,
+        )
+    return planner.check(q, cut, offset, obstacles, blade)
+
+
 def run(ctx: ServiceContext) -> None:
     from leafbot.services.world.layout import arm_model
 
@@ -590,9 +638,7 @@ def run(ctx: ServiceContext) -> None:
             header=pub.header("base"), command_id=cmd.command_id, accepted=ok, reason=reason, **kw
         )
 
-    cloud = CloudCache(voxel_m=0.005, twig_prior_m=cfg.twig_prior_m)
-    cloud.use_blade_pixels = cfg.clearance_blades == "pixels"
-    cloud.blade_margin_px = cfg.blade_margin_px
+    cloud = CloudCache.from_config(cfg)
 
     def handle(cmd: ArmCommand) -> ArmReply:
         if cmd.kind == "check":
@@ -630,31 +676,16 @@ def run(ctx: ServiceContext) -> None:
         if cmd.pose is None:
             return reply(cmd, False, "check needs a cut pose")
         try:
-            stem = None if cmd.stem_m is None else np.asarray(cmd.stem_m, dtype=float)
-            leaf = cmd.leaf_pose is not None and bool(cmd.leaf_size_m)
-            obstacles = cloud.obstacles()
-            if obstacles is not None and leaf:
-                obstacles = exclude_leaf(
-                    obstacles,
-                    cmd.leaf_pose.position_array(),
-                    cmd.leaf_pose.quat_array(),
-                    cmd.leaf_size_m,
-                    stem,
-                    cmd.pose.position_array(),
-                )
-            if obstacles is not None:
-                twigs = cloud.twig_points(stem, planner.max_hits + 1)
-                obstacles = np.vstack([obstacles, twigs]) if len(twigs) else obstacles
-            blade = None
-            if leaf:
-                blade = blade_outline(
-                    cmd.leaf_pose.position_array(),
-                    cmd.leaf_pose.quat_array(),
-                    cmd.leaf_size_m,
-                    stem,
-                    turn_rad=planner.capture_turn_rad,
-                )
-            res = planner.check(q, cmd.pose, cmd.offset_pose, obstacles, blade)
+            res = check_leaf(
+                planner,
+                cloud,
+                q,
+                cmd.pose,
+                cmd.offset_pose,
+                cmd.leaf_pose,
+                cmd.leaf_size_m,
+                cmd.stem_m,
+            )
         except ArmError as exc:
             return reply(cmd, False, str(exc))
         return reply(

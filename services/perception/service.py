@@ -16,8 +16,15 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from leafbot.runtime import ServiceContext
-from leafbot.schemas import DepthFrame, LeafCandidate, LeafCandidates, NDArray, Pose, keys
-from leafbot.services.bus import TypedPublisher
+from leafbot.schemas import (
+    DepthFrame,
+    Header,
+    LeafCandidate,
+    LeafCandidates,
+    NDArray,
+    Pose,
+    keys,
+)
 
 from .errors import PerceptionError
 from .occlusion import hidden_outline
@@ -76,8 +83,9 @@ def to_candidate(
 
 
 def process(
-    detector: LeafDetector, frame: DepthFrame, pub: TypedPublisher, dropped: int
+    detector: LeafDetector, frame: DepthFrame, header: Header, dropped: int
 ) -> LeafCandidates:
+    """Perception's answer to one frame (an empty one, with the error, for a bad frame)."""
     t0 = time.perf_counter()
     error = ""
     candidates: list[LeafCandidate] = []
@@ -106,7 +114,7 @@ def process(
         log.warning("frame %d: %s", frame.header.seq, exc)
     timing["total"] = (time.perf_counter() - t0) * 1000.0
     return LeafCandidates(
-        header=pub.header("camera"),
+        header=header,
         frame_seq=frame.header.seq,
         frame_stamp_ns=frame.header.stamp_ns,
         camera_pose=frame.camera_pose,
@@ -155,5 +163,5 @@ def run(ctx: ServiceContext) -> None:
                 continue
             frame, slot[0] = slot[0], None
             dropped = counters["dropped"]
-        pub.put(process(detector, frame, pub, dropped))
+        pub.put(process(detector, frame, pub.header("camera"), dropped))
         counters["processed"] += 1

@@ -9,7 +9,8 @@ ray per pixel, at about a third of that cost on this machine's two cores (see `l
 bench camera`).
 
 Needs the `moderngl` package and the EGL and Mesa libraries (Debian: libegl1,
-libgl1-mesa-dri); `available()` says whether they work here, and why not.
+libgl1-mesa-dri); without them `Rasteriser` raises `RasterUnavailableError` saying which
+step failed.
 """
 
 from __future__ import annotations
@@ -73,16 +74,6 @@ def _context() -> tuple[object, object]:
 
 class RasterUnavailableError(RuntimeError):
     """moderngl, EGL or Mesa is missing (the message says which step failed)."""
-
-
-def available() -> tuple[bool, str]:
-    """(True, renderer name) when rasterising works in this process, else (False, why)."""
-    with _lock:
-        try:
-            ctx, _ = _context()
-        except RasterUnavailableError as exc:
-            return False, str(exc)
-        return True, str(ctx.info["GL_RENDERER"])  # type: ignore[attr-defined]
 
 
 def projection(fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> np.ndarray:

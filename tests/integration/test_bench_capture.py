@@ -5,25 +5,23 @@ import subprocess
 import sys
 
 from leafbot import config
-from leafbot.bench.capture import FAILURES, _judge_view, _scene_frames
-from leafbot.services.perception.service import make_detector
+from leafbot.bench.capture import FAILURES, judge_view, scene_frames, setup
 
 
 def test_every_viable_leaf_is_captured_or_has_a_reason() -> None:
-    cfg = config.load()
-    detector = make_detector("default")
+    defaults = setup(config.load())
     total = {}
-    for _, canopy, frame in _scene_frames(cfg, range(41, 43)):
-        for k, v in _judge_view(cfg, canopy, frame, detector).items():
+    for _, canopy, frame in scene_frames(defaults, range(41, 43)):
+        for k, v in judge_view(defaults, canopy, frame).items():
             total[k] = total.get(k, 0) + v
     assert total.get("viable", 0) > 0
     assert total["viable"] == total.get("captured", 0) + sum(total.get(f, 0) for f in FAILURES)
     assert total.get("clean", 0) <= total.get("captured", 0)
     # a check that lets no blade turn off the chamber's sides calls fewer leaves viable
-    strict = config.load(overrides=["arm.capture_margin_m=0.02"])
+    strict = setup(config.load(overrides=["arm.capture_margin_m=0.02"]))
     viable = sum(
-        _judge_view(strict, canopy, frame, detector)["viable"]
-        for _, canopy, frame in _scene_frames(strict, range(41, 43))
+        judge_view(strict, canopy, frame)["viable"]
+        for _, canopy, frame in scene_frames(strict, range(41, 43))
     )
     assert viable <= total["viable"]
 
