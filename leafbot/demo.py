@@ -23,6 +23,7 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,6 +38,7 @@ from leafbot.schemas import (
     OrchestratorCommand,
     OrchestratorReply,
     OrchestratorState,
+    RetreatOutcome,
     TrialEvent,
     TrialSummary,
     WorldCommand,
@@ -141,8 +143,14 @@ class Cluster:
             self.stop(name)
 
 
-def score_trial(summary: TrialSummary, outcomes: list[CutOutcome]) -> dict:
-    """One trial's counts: potential/candidate/viable from the robot, the rest from the world."""
+def score_trial(
+    summary: TrialSummary,
+    outcomes: list[CutOutcome],
+    retreats: Sequence[RetreatOutcome] = (),
+) -> dict:
+    """One trial's counts: potential/candidate/viable from the robot, the rest from the world.
+    A collision is a retrieval whose chamber touched a branch on the way to the cut or on
+    the way back (`retreats`, by cut index)."""
     c = summary.counts
     counts = {k: int(c.get(k, 0)) for k in ("potential", "candidate", "viable")}
     # the paper's definitions, for the leaf the robot meant (the world's target_id):
@@ -156,7 +164,8 @@ def score_trial(summary: TrialSummary, outcomes: list[CutOutcome]) -> dict:
     counts["near_miss"] = sum(1 for o in cut if o.category == "near_miss")
     counts["middle"] = sum(1 for o in cut if o.category == "middle")
     counts["collateral"] = sum(1 for o in outcomes if o.collateral_ids)
-    counts["collisions"] = sum(1 for o in outcomes if o.collision)
+    back = {r.cut_index for r in retreats if r.collision}
+    counts["collisions"] = sum(1 for o in outcomes if o.collision or o.cut_index in back)
     believed = {"cut": int(c.get("believed_cut", 0)), "attempts": int(c.get("attempts", 0))}
     return {
         "trial": summary.trial,
@@ -186,6 +195,7 @@ def score_trial(summary: TrialSummary, outcomes: list[CutOutcome]) -> dict:
                 "severed_ids": o.severed_ids,
                 "collateral_ids": o.collateral_ids,
                 "collision": o.collision,
+                "retreat_collision": o.cut_index in back,
                 "cut_distance_from_stem_m": o.cut_distance_from_stem_m,
             }
             for o in outcomes
@@ -255,6 +265,7 @@ class Conductor:
         self.bus = bus
         self.alive: set[str] = set()
         self.outcomes: list[CutOutcome] = []
+        self.retreats: list[RetreatOutcome] = []
         self.summaries: Latest[TrialSummary] = Latest()
         self.frames: Latest[DepthFrame] = Latest()
         self.state: Latest[OrchestratorState] = Latest()
@@ -270,6 +281,7 @@ class Conductor:
         self.targets: list[tuple[int, tuple[float, float, float]]] = []
         bus.watch_alive(self._on_alive)
         bus.subscribe(keys.WORLD_OUTCOME, CutOutcome, self._on_outcome)
+        bus.subscribe(keys.WORLD_RETREAT, RetreatOutcome, self._on_retreat)
         bus.subscribe(keys.ORCHESTRATOR_TRIAL, TrialSummary, self.summaries.set)
         bus.subscribe(keys.CAMERA_DEPTH, DepthFrame, self._on_frame)
         bus.subscribe(keys.ORCHESTRATOR_STATE, OrchestratorState, self._on_state)
@@ -307,9 +319,18 @@ class Conductor:
         with self._lock:
             self.outcomes.append(o)
 
+    def _on_retreat(self, r: RetreatOutcome) -> None:
+        with self._lock:
+            self.retreats.append(r)
+
     def take_outcomes(self) -> list[CutOutcome]:
         with self._lock:
             out, self.outcomes = self.outcomes, []
+        return out
+
+    def take_retreats(self) -> list[RetreatOutcome]:
+        with self._lock:
+            out, self.retreats = self.retreats, []
         return out
 
     def wait_alive(self, names: tuple[str, ...], cluster: Cluster, timeout_s: float) -> None:
@@ -345,6 +366,7 @@ class Conductor:
     ) -> TrialSummary:
         """Run one trial; `scene` (when given) is the only scene its picture may show."""
         self.take_outcomes()
+        self.take_retreats()
         with self._lock:
             self._trial_active, self.first_view, self.targets = True, None, []
             self._scene = scene
@@ -474,7 +496,7 @@ def run_demo(args: argparse.Namespace) -> int:
                 print(f"  trial {i} faulted ({summary.ended_because}); resetting", flush=True)
                 conductor.reset_orchestrator()
             outcomes = conductor.take_outcomes()
-            scored = score_trial(summary, outcomes)
+            scored = score_trial(summary, outcomes, conductor.take_retreats())
             scored["scene_seed"] = scene
             scored["picture"] = _trial_picture(run_dir, i, conductor, outcomes, summary)
             trials.append(scored)

@@ -23,6 +23,7 @@ ORCHESTRATOR_TRIAL = "orchestrator/trial"
 ORCHESTRATOR_CMD = "orchestrator/cmd"
 WORLD_TRUTH = "world/truth"
 WORLD_OUTCOME = "world/outcome"
+WORLD_RETREAT = "world/retreat"
 WORLD_CMD = "world/cmd"
 ALIVE = "alive"
 
@@ -37,6 +38,7 @@ PUBLISHED: dict[str, type[m.Message]] = {
     ORCHESTRATOR_TRIAL: m.TrialSummary,
     WORLD_TRUTH: m.WorldTruth,
     WORLD_OUTCOME: m.CutOutcome,
+    WORLD_RETREAT: m.RetreatOutcome,
 }
 
 #: Queryable keys: request type -> reply type.

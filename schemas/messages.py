@@ -265,6 +265,17 @@ class CutOutcome(Message, frozen=True, kw_only=True):
     cutter_pose: Pose
 
 
+class RetreatOutcome(Message, frozen=True, kw_only=True):
+    """The world's judgement of the way back after cut `cut_index`: the chamber swept from
+    the cut pose until the arm was at rest at home again. Branches the cut's own approach
+    touched are that incident, not listed again here."""
+
+    scene_seed: int
+    cut_index: int
+    collision: bool
+    collision_branch_ids: list[int]
+
+
 class WorldCommand(Message, frozen=True, kw_only=True):
     command_id: str
     kind: Literal["reset"]
@@ -293,6 +304,7 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     OrchestratorReply,
     WorldTruth,
     CutOutcome,
+    RetreatOutcome,
     WorldCommand,
     WorldReply,
 )

@@ -3,6 +3,11 @@
 It publishes `world/truth` (for scoring; the orchestrator never reads it), judges every cut
 from the cutter's closing and the cutter pose at that moment (`world/outcome`), removes the
 severed leaves, and resets to a new scene on `world/cmd`.
+
+A cut's sweep (what its collision is judged on) is the chamber's path from the last time
+the arm was at rest at home; the way back after the cut, until the arm is at rest at home
+again, is judged on its own (`world/retreat`), so a retreat through a branch is not charged
+to the next leaf's approach.
 """
 
 from __future__ import annotations
@@ -10,6 +15,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections import deque
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -18,9 +24,11 @@ from leafbot.schemas import (
     ArmState,
     CutOutcome,
     CutterStatus,
+    Header,
     LeafTruth,
     OrchestratorState,
     Pose,
+    RetreatOutcome,
     WorldCommand,
     WorldReply,
     WorldTruth,
@@ -30,7 +38,7 @@ from leafbot.services.bus import TypedPublisher
 
 from .canopy import Canopy
 from .errors import WorldError
-from .judge import judge_cut
+from .judge import chamber_collisions, judge_cut
 from .layout import arm_model, make_canopy
 
 log = logging.getLogger("leafbot.world")
@@ -38,6 +46,18 @@ log = logging.getLogger("leafbot.world")
 #: How far the robot's announced target stem may be from a leaf for the world to take
 #: that leaf as the intended one (the paper method's stem is a guess from its box).
 INTENT_TOLERANCE_M = 0.04
+#: The arm is home when at rest with every joint within this of the home configuration.
+HOME_TOLERANCE_RAD = 0.02
+
+
+@dataclass
+class Retreat:
+    """The way back after a cut: the chamber's poses from the cut pose on, and the branches
+    the cut's approach touched (the same incident if the way back touches them again)."""
+
+    cut_index: int
+    approach_branch_ids: frozenset[int]
+    poses: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
 
 
 def _t3(v: np.ndarray) -> tuple[float, float, float]:
@@ -58,6 +78,7 @@ class World:
         self.cut_index = 0
         self.last_cut_count: int | None = None
         self.sweep: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=2000)
+        self.retreat: Retreat | None = None
         self.last_pose: Pose | None = None
         self.intended_stem_m: tuple[float, float, float] | None = None
         self.visibility_stale = False
@@ -69,6 +90,7 @@ class World:
             self.seed, self.canopy = seed, canopy
             self.removed.clear()
             self.sweep.clear()
+            self.retreat = None
             self.visibility_stale = False
             self._update_visibility()
         log.info("scene %d: %d leaves, %d branches", seed, len(canopy.leaves), len(canopy.branches))
@@ -115,11 +137,48 @@ class World:
                 removed_ids=sorted(self.removed),
             )
 
-    def on_arm(self, state: ArmState) -> None:
+    def at_home(self, state: ArmState) -> bool:
+        if state.moving or len(state.joints_rad) != len(self.model.home_q):
+            return False
+        d = np.asarray(state.joints_rad, dtype=float) - self.model.home_q
+        d = (d + np.pi) % (2 * np.pi) - np.pi  # continuous joints may be a turn round
+        return bool(np.all(np.abs(d) <= HOME_TOLERANCE_RAD))
+
+    def on_arm(self, state: ArmState, pub: TypedPublisher | None = None) -> RetreatOutcome | None:
+        """Follow the chamber. At rest at home a retrieval's sweep starts afresh, and a way
+        back under way since a cut ends: its judgement is returned (and put on `pub`)."""
+        pose = (state.tool_pose.position_array(), state.tool_pose.quat_array())
         with self.lock:
             self.last_pose = state.tool_pose
             if state.moving or not self.sweep:
-                self.sweep.append((state.tool_pose.position_array(), state.tool_pose.quat_array()))
+                self.sweep.append(pose)
+            if self.retreat is not None and state.moving:
+                self.retreat.poses.append(pose)
+            if not self.at_home(state):
+                return None
+            self.sweep.clear()
+            self.sweep.append(pose)
+            done, self.retreat = self.retreat, None
+            if done is None:
+                return None
+            done.poses.append(pose)
+            hit = chamber_collisions(self.canopy, done.poses)
+            new = sorted(b for b in hit if b not in done.approach_branch_ids)
+            seed = self.seed
+        if new:
+            log.warning("cut %d: the way back touched branches %s", done.cut_index, new)
+        outcome = RetreatOutcome(
+            header=pub.header("base")
+            if pub is not None
+            else Header(stamp_ns=0, seq=0, frame_id="base", source="world"),
+            scene_seed=seed,
+            cut_index=done.cut_index,
+            collision=bool(new),
+            collision_branch_ids=new,
+        )
+        if pub is not None:
+            pub.put(outcome)
+        return outcome
 
     def on_orchestrator(self, state: OrchestratorState) -> None:
         with self.lock:
@@ -173,6 +232,11 @@ class World:
             )
             self.cut_index += 1
             self.removed.update(j.severed_ids)
+            self.retreat = Retreat(
+                self.cut_index,
+                frozenset(j.collision_branch_ids),
+                [(pose.position_array(), pose.quat_array())],
+            )
             # the visibility (a render, about 1 s) is brought up to date after the outcome
             # and the removal have gone out: until then the camera still drew the cut leaves,
             # which at a time scale of 10 outlasted the retreat and fooled verification
@@ -224,7 +288,9 @@ def run(ctx: ServiceContext) -> None:
         publish_truth()
         return WorldReply(header=truth_pub.header(), command_id=cmd.command_id, accepted=True)
 
-    ctx.bus.subscribe(keys.ARM_STATE, ArmState, world.on_arm)
+    retreat_pub = ctx.bus.publisher(keys.WORLD_RETREAT)
+
+    ctx.bus.subscribe(keys.ARM_STATE, ArmState, lambda s: world.on_arm(s, retreat_pub))
     ctx.bus.subscribe(keys.ORCHESTRATOR_STATE, OrchestratorState, world.on_orchestrator)
 
     def on_cutter(status: CutterStatus) -> None:

@@ -117,6 +117,7 @@ def test_demo_runs_a_trial_and_records_every_key(
     expected = {keys.key("r1", k) for k in keys.PUBLISHED}
     if not any(t["outcomes"] for t in summary["trials"]):
         expected.discard(keys.key("r1", keys.WORLD_OUTCOME))  # no cut was attempted
+        expected.discard(keys.key("r1", keys.WORLD_RETREAT))
     assert expected <= set(per_topic), f"missing {expected - set(per_topic)}"
     assert per_topic[keys.key("r1", keys.ARM_STATE)] > 20
 

@@ -128,6 +128,9 @@ def sample_messages() -> list[m.Message]:
             cut_distance_from_stem_m=-0.006,
             cutter_pose=P,
         ),
+        m.RetreatOutcome(
+            header=H, scene_seed=3, cut_index=1, collision=True, collision_branch_ids=[4]
+        ),
         m.WorldCommand(header=H, command_id="c5", kind="reset", scene_seed=4),
         m.WorldReply(header=H, command_id="c5", accepted=True),
     ]

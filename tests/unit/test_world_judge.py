@@ -180,3 +180,105 @@ def test_a_cut_goes_out_before_the_visibility_render_and_then_updates_it():
     assert world.refresh_visibility()
     assert world.visible.get(leaf.leaf_id, 0.0) == 0.0
     assert not world.refresh_visibility()  # nothing left to do
+
+
+def test_a_retreat_through_a_branch_is_judged_on_its_own_not_charged_to_the_next_cut():
+    """The world's sweep of a cut starts where the arm last rested at home: the way back
+    after a cut (here through a branch) goes out on `world/retreat` as that cut's, and the
+    next cut, from home, is judged on its own path."""
+    import threading
+    from types import SimpleNamespace
+
+    from leafbot import config
+    from leafbot.schemas import ArmState, CutOutcome, CutterStatus, Header, Pose, RetreatOutcome
+    from leafbot.services.world.judge import chamber_collisions
+    from leafbot.services.world.service import World
+
+    cfg = config.load()
+    world = World(SimpleNamespace(config=cfg, stop=threading.Event()))
+    home = world.model.fk(world.model.home_q, "cutter")
+    home_pose = (home.position, home.quat_xyzw)
+
+    def clear_from_home(lf) -> bool:  # its ideal cut is clean and the way from home is free
+        cut = ideal_cut_pose(lf)
+        j = judge_cut(world.canopy, world.canopy.leaf_ids, *cut)
+        return (
+            j.target_id == lf.leaf_id
+            and j.category == "clean"
+            and not j.collateral_ids
+            and not chamber_collisions(world.canopy, [home_pose, cut])
+        )
+
+    first, second = [lf for lf in world.canopy.leaves if clear_from_home(lf)][:2]
+    branch = world.canopy.branches[0]
+    through_branch = ((branch.start_m + branch.end_m) / 2, home.quat_xyzw)
+    assert chamber_collisions(world.canopy, [through_branch])
+    header = Header(stamp_ns=0, seq=1, frame_id="base", source="t")
+
+    def arm(pose, moving: bool, at_home: bool = False) -> ArmState:
+        joints = list(world.model.home_q) if at_home else [0.0] * 6
+        return ArmState(header=header, joints_rad=joints, tool_pose=Pose.from_arrays(*pose),
+                        moving=moving)  # fmt: skip
+
+    def status(count: int) -> CutterStatus:
+        return CutterStatus(header=header, state="ARMED", armed=True, switch_armed=True,
+                            gate_pulse_us=1500, gates_closed=True, cut_count=count)  # fmt: skip
+
+    class Pub:
+        def __init__(self) -> None:
+            self.sent: list = []
+
+        def header(self, frame_id: str = "") -> Header:
+            return header
+
+        def put(self, msg) -> None:
+            self.sent.append(msg)
+
+    pub = Pub()
+    world.on_cutter(status(0), pub)
+    assert world.on_arm(arm(home_pose, moving=False, at_home=True), pub) is None
+    for lf, count in ((first, 1), (second, 2)):
+        world.on_arm(arm(ideal_cut_pose(lf), moving=True), pub)
+        world.on_arm(arm(ideal_cut_pose(lf), moving=False), pub)
+        assert world.on_cutter(status(count), pub)
+        if count == 1:  # the way back through a branch, to rest at home
+            world.on_arm(arm(through_branch, moving=True), pub)
+            world.on_arm(arm(home_pose, moving=True), pub)
+            assert world.on_arm(arm(home_pose, moving=False, at_home=True), pub) is not None
+    outcomes = [m for m in pub.sent if isinstance(m, CutOutcome)]
+    retreats = [m for m in pub.sent if isinstance(m, RetreatOutcome)]
+    assert [o.target_id for o in outcomes] == [first.leaf_id, second.leaf_id]
+    assert [o.collision for o in outcomes] == [False, False]
+    assert [o.category for o in outcomes] == ["clean", "clean"]
+    assert len(retreats) == 1 and retreats[0].cut_index == outcomes[0].cut_index
+    assert retreats[0].collision and branch.branch_id in retreats[0].collision_branch_ids
+
+
+def test_the_demo_counts_a_retrieval_with_a_collision_once_on_either_way():
+    """score_trial: collisions are retrievals whose chamber touched a branch going in
+    (`world/outcome`) or coming back (`world/retreat`); one that did both counts once."""
+    from leafbot.demo import score_trial
+    from leafbot.schemas import CutOutcome, Header, Pose, RetreatOutcome, TrialSummary
+
+    h = Header(stamp_ns=0, seq=1, frame_id="base", source="t")
+    pose = Pose.from_arrays([0.0, 0.0, 0.5], [0.0, 0.0, 0.0, 1.0])
+
+    def cut(i: int, collision: bool) -> CutOutcome:
+        return CutOutcome(header=h, scene_seed=1, cut_index=i, target_id=i,
+                          category="miss" if collision else "clean",
+                          captured_ids=[] if collision else [i],
+                          severed_ids=[] if collision else [i], collateral_ids=[],
+                          collision=collision, cutter_pose=pose)  # fmt: skip
+
+    def back(i: int, collision: bool) -> RetreatOutcome:
+        return RetreatOutcome(header=h, scene_seed=1, cut_index=i, collision=collision,
+                              collision_branch_ids=[7] if collision else [])  # fmt: skip
+
+    summary = TrialSummary(header=h, trial=1, counts={"viable": 4}, attempts=[], perception_s=0)
+    outcomes = [cut(1, False), cut(2, True), cut(3, True), cut(4, False)]
+    retreats = [back(1, True), back(2, True), back(3, False), back(4, False)]
+    scored = score_trial(summary, outcomes, retreats)
+    assert scored["counts"]["collisions"] == 3
+    assert scored["counts"]["captured"] == 2 and scored["counts"]["clean"] == 2
+    assert [o["retreat_collision"] for o in scored["outcomes"]] == [True, True, False, False]
+    assert score_trial(summary, outcomes)["counts"]["collisions"] == 2
