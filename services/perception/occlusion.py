@@ -9,7 +9,10 @@ blade was longer or turned otherwise than it looked, or its stem was hidden).
 For each pixel on a blade's outline (a 4-neighbour is not of the blade) and each of 8
 directions, the pixel `ring_px` further out is a sample when it is not of the blade;
 the sample is *nearer* when its depth is valid and less than the outline pixel's by more
-than `nearer_m`. The fraction of nearer samples is the blade's hidden outline.
+than `nearer_m`, and *unseen* when it lies outside the image or in the invalid run that
+starts a row (the D435's left band, where the right imager does not see: about 85 px
+wide at 0.25 m). The fraction of nearer or unseen samples is the blade's hidden outline:
+a leaf cut off by the frame may go on past it, as one under a neighbour does.
 """
 
 from __future__ import annotations
@@ -64,14 +67,20 @@ def hidden_outline(
     n = len(blades)
     samples = np.zeros(n)
     nearer = np.zeros(n)
+    valid = depth_m > 0
+    # each row's first valid column: what lies left of it is the band (or all of a row
+    # without a valid pixel)
+    band_end = np.where(valid.any(axis=1), np.argmax(valid, axis=1), w)
     row_ok = {d: (rows + d >= 0) & (rows + d < h) for d in (-ring_px, 0, ring_px)}
     col_ok = {d: (cols + d >= 0) & (cols + d < w) for d in (-ring_px, 0, ring_px)}
     for dv, du in _DIRECTIONS * ring_px:
+        inside = row_ok[dv] & col_ok[du]
         q = np.clip(flat + (dv * w + du), 0, h * w - 1)
-        other = row_ok[dv] & col_ok[du] & (label[q] != own)
+        other = ~inside | (label[q] != own)
         zq = depth_flat[q]
+        in_band = inside & (cols + du < band_end[np.clip(rows + dv, 0, h - 1)])
         samples += np.bincount(own, other, n)
-        nearer += np.bincount(own, other & (zq > 0) & (zq < z), n)
+        nearer += np.bincount(own, other & (~inside | in_band | ((zq > 0) & (zq < z))), n)
     for i in np.flatnonzero(sizes):
         out[i] = float(nearer[i] / samples[i]) if samples[i] else 0.0
     return out

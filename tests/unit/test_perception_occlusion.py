@@ -28,9 +28,30 @@ def test_a_blade_before_a_far_wall_is_not_hidden_and_one_under_a_nearer_leaf_is(
 
 
 def test_touching_blades_at_the_same_depth_do_not_hide_each_other():
-    depth = np.full((60, 60), 0.5, np.float32)
-    left, right = _square(depth.shape, 0, 60, 0, 30), _square(depth.shape, 0, 60, 30, 60)
+    depth = np.full((80, 80), 0.6, np.float32)
+    depth[10:70, 10:70] = 0.5
+    left, right = _square(depth.shape, 10, 70, 10, 40), _square(depth.shape, 10, 70, 40, 70)
     assert hidden_outline(depth, [left, right]) == [0.0, 0.0]
+
+
+def test_a_blade_cut_off_by_the_frame_or_the_left_band_is_partly_hidden():
+    """Past the image border, or in the invalid run that starts a row (the D435's left
+    band), the blade may go on: that part of its outline counts as hidden. Invalid pixels
+    elsewhere (holes at a leaf's margin) do not."""
+    depth = np.full((100, 120), 1.2, np.float32)
+    depth[0:30, 50:80] = 0.5  # blade A runs into the top border
+    depth[40:70, 20:50] = 0.5  # blade B runs into the left band ...
+    depth[:, :25] = 0.0  # ... which is invalid on every row
+    depth[80:100, 60:90] = 0.5  # blade C, free, with a hole beside it
+    depth[75:80, 60:90] = 0.0
+    a = _square(depth.shape, 0, 30, 50, 80)
+    b = _square(depth.shape, 40, 70, 25, 50)
+    c = _square(depth.shape, 80, 97, 60, 90)
+    hidden_a, hidden_b, hidden_c = hidden_outline(depth, [a, b, c])
+    # A: its top side (30 of 4 x ~30 outline pixels, their upward samples) is past the border
+    assert 0.15 < hidden_a < 0.35
+    assert 0.15 < hidden_b < 0.35
+    assert hidden_c == 0.0
 
 
 def test_pixels_outside_the_image_are_an_error():
