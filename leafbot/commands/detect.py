@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"leafbot detect: {name}: {exc}", file=sys.stderr)
                 failures += 1
                 continue
-            data = io.result_to_dict(result, frame.depth_m)
+            data = io.result_to_dict(result, frame.depth_m, frame.intrinsics)
             if out is None:
                 print(json.dumps(data, indent=2))
                 continue

@@ -121,15 +121,22 @@ def read_mcap(path: Path) -> Iterator[Frame]:
         raise InputFileError(path, f"not a readable MCAP recording ({exc})") from exc
 
 
-def result_to_dict(result: DetectionResult, depth_m: np.ndarray | None = None) -> dict:
+def result_to_dict(
+    result: DetectionResult,
+    depth_m: np.ndarray | None = None,
+    intrinsics: Sequence[float] | None = None,
+) -> dict:
     """The JSON form of a result (issue 3), in the input's camera frame, metres. Given the
-    depth image, each candidate also says how much of its outline runs along nearer
-    surfaces ("hidden_outline", `occlusion.hidden_outline`; null where not measured)."""
+    depth image (and its intrinsics, for the noise at each depth), each candidate also says
+    how much of its outline is hidden ("hidden_outline", `occlusion.hidden_outline`; null
+    where not measured)."""
     hidden: list[float | None] = [None] * len(result.detections)
     if depth_m is not None:
         # (pixel indices of another image: left unmeasured)
         with contextlib.suppress(ValueError):
-            hidden = hidden_outline(depth_m, [d.pixel_indices for d in result.detections])
+            blades = [d.pixel_indices for d in result.detections]
+            fx = {} if intrinsics is None else {"fx_px": float(intrinsics[0])}
+            hidden = hidden_outline(depth_m, blades, **fx)
     candidates = []
     for d, h in zip(result.detections, hidden, strict=True):
         candidates.append(

@@ -9,7 +9,8 @@ blade was longer or turned otherwise than it looked, or its stem was hidden).
 For each pixel on a blade's outline (a 4-neighbour is not of the blade) and each of 8
 directions, the pixel `ring_px` further out is a sample when it is not of the blade;
 the sample is *nearer* when its depth is valid and less than the outline pixel's by more
-than `nearer_m`, and *unseen* when it lies outside the image or in the invalid run that
+than `nearer_m` (5 mm) plus three times the stereo noise at that depth (6 mm in all at
+0.3 m, 16 mm at 1 m), and *unseen* when it lies outside the image or in the invalid run that
 starts a row (the D435's left band, where the right imager does not see: about 85 px
 wide at 0.25 m). The fraction of nearer or unseen samples is the blade's hidden outline:
 a leaf cut off by the frame may go on past it, as one under a neighbour does.
@@ -21,6 +22,16 @@ from collections.abc import Sequence
 
 import numpy as np
 
+#: The D435's stereo figures (FACTS.md): RMS depth noise ~ z^2 * subpixel / (fx * baseline).
+SUBPIXEL = 0.08
+BASELINE_M = 0.050
+
+
+def stereo_sigma_m(z_m: np.ndarray, fx_px: float) -> np.ndarray:
+    """The RMS depth noise of a stereo depth z (0.24 mm at 0.25 m, 3.8 mm at 1 m)."""
+    return np.square(z_m) * (SUBPIXEL / (fx_px * BASELINE_M))
+
+
 _DIRECTIONS = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)])
 
 
@@ -29,10 +40,14 @@ def hidden_outline(
     blades: Sequence[np.ndarray | None],
     *,
     ring_px: int = 3,
-    nearer_m: float = 0.01,
+    nearer_m: float = 0.005,
+    noise_sigmas: float = 3.0,
+    fx_px: float = 424.0,
 ) -> list[float | None]:
     """Per blade (flat pixel indices into `depth_m`, or None), the fraction of its
-    outline samples that see a nearer surface; None for a blade without pixels."""
+    outline samples that see a nearer surface; None for a blade without pixels. A
+    surface is nearer by more than `nearer_m` plus `noise_sigmas` times the stereo depth
+    noise at the outline pixel's depth (`stereo_sigma_m`, with the camera's `fx_px`)."""
     h, w = depth_m.shape
     label = np.full(h * w, -1, np.int32)
     out: list[float | None] = [None] * len(blades)
@@ -62,7 +77,8 @@ def hidden_outline(
     flat = np.flatnonzero(edge)
     rows, cols = np.divmod(flat, w)
     own = label[flat]
-    z = depth_m.reshape(-1)[flat] - np.float32(nearer_m)
+    z_own = depth_m.reshape(-1)[flat]
+    z = z_own - (nearer_m + noise_sigmas * stereo_sigma_m(z_own, fx_px)).astype(np.float32)
     depth_flat = depth_m.reshape(-1)
     n = len(blades)
     samples = np.zeros(n)

@@ -98,7 +98,9 @@ def process(
         t_hidden = time.perf_counter()
         hidden: list[float | None] = [None] * len(result.detections)
         try:
-            hidden = hidden_outline(depth_m, [d.pixel_indices for d in result.detections])
+            hidden = hidden_outline(
+                depth_m, [d.pixel_indices for d in result.detections], fx_px=intr.fx
+            )
         except ValueError as exc:  # the detections stand without it
             log.warning("frame %d: no hidden outlines: %s", frame.header.seq, exc)
         hidden_ms = (time.perf_counter() - t_hidden) * 1000.0
