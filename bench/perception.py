@@ -87,9 +87,10 @@ def make_scene(seed: int, range_name: str, *, sunlight_factor: float = 1.5) -> S
             stem_m=v.blade_start_m,
             length_m=v.length_m,
             width_m=v.width_m,
-            visible=v.visible_fraction,  # seen fraction of the blade x fraction in the image
+            # seen fraction of the blade x fraction in the image x fraction with a depth
+            visible=v.visible_fraction,
         )
-        for v in leaves_in_view(canopy, frame.leaf_id, cam, quat, k)
+        for v in leaves_in_view(canopy, frame.leaf_id, cam, quat, k, frame.depth_m)
     )
     return Scene(seed, range_name, distance, frame.depth_m, tuple(k), frame.leaf_id, leaves)
 

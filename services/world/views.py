@@ -38,6 +38,7 @@ class ViewLeaf:
     petiole_base_m: np.ndarray
     blade_start_m: np.ndarray
     # the blade's unoccluded fraction, times the fraction of its outline inside the image
+    # (and, given the sensor's depth, times the fraction of its pixels with a valid depth)
     visible_fraction: float
 
     def to_dict(self) -> dict:
@@ -126,9 +127,23 @@ def leaves_in_view(
     cam: np.ndarray,
     quat: np.ndarray,
     k: Intrinsics,
+    depth_m: np.ndarray | None = None,
 ) -> tuple[ViewLeaf, ...]:
-    """Truth, in the camera frame, for every leaf with some of its blade in the frame."""
+    """Truth, in the camera frame, for every leaf with some of its blade in the frame.
+    Given the sensor's depth image, a leaf's pixels without a valid depth (the D435's left
+    band, nearer than its minimum range, dropped edges) do not count as seen: a leaf there
+    is in the picture but not in the point cloud."""
     vis = _visible_fraction(leaf_id_image, canopy, cam, quat, k)
+    if depth_m is not None:
+        ids = np.asarray(leaf_id_image).reshape(-1)
+        valid = np.asarray(depth_m).reshape(-1) > 0
+        seen = ids >= 0
+        n_all = np.bincount(ids[seen], minlength=1)
+        n_valid = np.bincount(ids[seen & valid], minlength=len(n_all))
+        vis = {
+            i: f * (n_valid[i] / n_all[i] if i < len(n_all) and n_all[i] else 0.0)
+            for i, f in vis.items()
+        }
     rot = Rotation.from_quat(quat).as_matrix()
 
     def to_cam(p: np.ndarray) -> np.ndarray:
@@ -182,5 +197,5 @@ def render_view(
     )
     k = intrinsics_d435(width_px)
     frame = renderer.render(cam, quat, k, np.random.default_rng([seed, 7]) if noise else None)
-    leaves = leaves_in_view(canopy, frame.leaf_id, cam, quat, k)
+    leaves = leaves_in_view(canopy, frame.leaf_id, cam, quat, k, frame.depth_m)
     return View(seed, crop, outdoor, d, cam, quat, k, frame.depth_m, frame.leaf_id, leaves)
