@@ -150,7 +150,9 @@ def score_trial(
 ) -> dict:
     """One trial's counts: potential/candidate/viable from the robot, the rest from the world.
     A collision is a retrieval whose chamber touched a branch on the way to the cut or on
-    the way back (`retreats`, by cut index)."""
+    the way back (`retreats`, by cut index). Per outcome, "collision" is the approach's and
+    "retreat_collision" the way back's (None where the world judged no way back: the arm
+    was not home again before the trial's end)."""
     c = summary.counts
     counts = {k: int(c.get(k, 0)) for k in ("potential", "candidate", "viable")}
     # the paper's definitions, for the leaf the robot meant (the world's target_id):
@@ -165,6 +167,7 @@ def score_trial(
     counts["middle"] = sum(1 for o in cut if o.category == "middle")
     counts["collateral"] = sum(1 for o in outcomes if o.collateral_ids)
     back = {r.cut_index for r in retreats if r.collision}
+    judged_back = {r.cut_index for r in retreats}
     counts["collisions"] = sum(1 for o in outcomes if o.collision or o.cut_index in back)
     believed = {"cut": int(c.get("believed_cut", 0)), "attempts": int(c.get("attempts", 0))}
     return {
@@ -195,7 +198,7 @@ def score_trial(
                 "severed_ids": o.severed_ids,
                 "collateral_ids": o.collateral_ids,
                 "collision": o.collision,
-                "retreat_collision": o.cut_index in back,
+                "retreat_collision": o.cut_index in back if o.cut_index in judged_back else None,
                 "cut_distance_from_stem_m": o.cut_distance_from_stem_m,
             }
             for o in outcomes
@@ -328,10 +331,17 @@ class Conductor:
             out, self.outcomes = self.outcomes, []
         return out
 
-    def take_retreats(self) -> list[RetreatOutcome]:
-        with self._lock:
-            out, self.retreats = self.retreats, []
-        return out
+    def take_retreats(self, cut_indices: set[int] = frozenset(), wait_s: float = 0.0):
+        """The ways back judged so far, waiting up to `wait_s` for those of `cut_indices`
+        (the world judges one when the arm is home, which may come after the trial's end)."""
+        deadline = time.monotonic() + wait_s
+        while True:
+            with self._lock:
+                missing = cut_indices - {r.cut_index for r in self.retreats}
+                if not missing or time.monotonic() >= deadline:
+                    out, self.retreats = self.retreats, []
+                    return out
+            time.sleep(0.05)
 
     def wait_alive(self, names: tuple[str, ...], cluster: Cluster, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
@@ -496,7 +506,8 @@ def run_demo(args: argparse.Namespace) -> int:
                 print(f"  trial {i} faulted ({summary.ended_because}); resetting", flush=True)
                 conductor.reset_orchestrator()
             outcomes = conductor.take_outcomes()
-            scored = score_trial(summary, outcomes, conductor.take_retreats())
+            retreats = conductor.take_retreats({o.cut_index for o in outcomes}, wait_s=3.0)
+            scored = score_trial(summary, outcomes, retreats)
             scored["scene_seed"] = scene
             scored["picture"] = _trial_picture(run_dir, i, conductor, outcomes, summary)
             trials.append(scored)

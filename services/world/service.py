@@ -79,6 +79,7 @@ class World:
         self.last_cut_count: int | None = None
         self.sweep: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=2000)
         self.retreat: Retreat | None = None
+        self.was_moving = False
         self.last_pose: Pose | None = None
         self.intended_stem_m: tuple[float, float, float] | None = None
         self.visibility_stale = False
@@ -88,6 +89,11 @@ class World:
         canopy = make_canopy(self.ctx.config, seed, self.model)
         with self.lock:
             self.seed, self.canopy = seed, canopy
+            if self.retreat is not None:
+                log.warning(
+                    "cut %d: new scene before the arm was home again; its way back is not judged",
+                    self.retreat.cut_index,
+                )
             self.removed.clear()
             self.sweep.clear()
             self.retreat = None
@@ -150,9 +156,12 @@ class World:
         pose = (state.tool_pose.position_array(), state.tool_pose.quat_array())
         with self.lock:
             self.last_pose = state.tool_pose
-            if state.moving or not self.sweep:
+            # while moving, and where a motion stopped (the corner between two moves)
+            record = state.moving or self.was_moving
+            self.was_moving = state.moving
+            if record or not self.sweep:
                 self.sweep.append(pose)
-            if self.retreat is not None and state.moving:
+            if self.retreat is not None and record:
                 self.retreat.poses.append(pose)
             if not self.at_home(state):
                 return None
@@ -232,6 +241,13 @@ class World:
             )
             self.cut_index += 1
             self.removed.update(j.severed_ids)
+            if self.retreat is not None:  # (its poses are in this cut's sweep)
+                log.warning(
+                    "cut %d came before the arm was home after cut %d: that way back is "
+                    "judged with this cut's approach",
+                    self.cut_index,
+                    self.retreat.cut_index,
+                )
             self.retreat = Retreat(
                 self.cut_index,
                 frozenset(j.collision_branch_ids),

@@ -282,3 +282,57 @@ def test_the_demo_counts_a_retrieval_with_a_collision_once_on_either_way():
     assert scored["counts"]["captured"] == 2 and scored["counts"]["clean"] == 2
     assert [o["retreat_collision"] for o in scored["outcomes"]] == [True, True, False, False]
     assert score_trial(summary, outcomes)["counts"]["collisions"] == 2
+
+
+def test_home_within_a_tolerance_and_a_way_back_through_the_approachs_branch_is_one_incident():
+    import math
+    import threading
+    from types import SimpleNamespace
+
+    from leafbot import config
+    from leafbot.schemas import ArmState, CutterStatus, Header, Pose
+    from leafbot.services.world.service import HOME_TOLERANCE_RAD, World
+
+    cfg = config.load()
+    world = World(SimpleNamespace(config=cfg, stop=threading.Event()))
+    header = Header(stamp_ns=0, seq=1, frame_id="base", source="t")
+    home = world.model.fk(world.model.home_q, "cutter")
+    branch = world.canopy.branches[0]
+    at_branch = Pose.from_arrays((branch.start_m + branch.end_m) / 2, home.quat_xyzw)
+
+    def arm(joints, moving: bool, pose: Pose = at_branch) -> ArmState:
+        return ArmState(header=header, joints_rad=list(joints), tool_pose=pose, moving=moving)
+
+    q = np.asarray(world.model.home_q)
+    assert world.at_home(arm(q, False))
+    assert world.at_home(arm(q + np.array([2 * math.pi, 0, 0, -2 * math.pi, 0, 0]), False))
+    assert not world.at_home(arm(q + 2 * HOME_TOLERANCE_RAD, False))
+    assert not world.at_home(arm(q, True))  # passing through home is not being home
+
+    def status(count: int) -> CutterStatus:
+        return CutterStatus(header=header, state="ARMED", armed=True, switch_armed=True,
+                            gate_pulse_us=1500, gates_closed=True, cut_count=count)  # fmt: skip
+
+    class Pub:
+        def __init__(self) -> None:
+            self.sent: list = []
+
+        def header(self, frame_id: str = "") -> Header:
+            return header
+
+        def put(self, msg) -> None:
+            self.sent.append(msg)
+
+    pub = Pub()
+    world.on_cutter(status(0), pub)
+    world.on_arm(arm(q, False, Pose.from_arrays(home.position, home.quat_xyzw)), pub)
+    world.on_arm(arm(np.zeros(6), True), pub)  # into the branch, and cut there
+    world.on_arm(arm(np.zeros(6), False), pub)
+    assert world.on_cutter(status(1), pub)
+    (outcome,) = pub.sent
+    assert outcome.collision
+    world.on_arm(arm(np.zeros(6), True), pub)  # back out through it
+    back = world.on_arm(arm(q, False, Pose.from_arrays(home.position, home.quat_xyzw)), pub)
+    assert back is not None and back.cut_index == outcome.cut_index
+    assert not back.collision and branch.branch_id not in back.collision_branch_ids
+    assert world.on_arm(arm(q, False), pub) is None  # judged once
