@@ -10,10 +10,10 @@ For each pixel on a blade's outline (a 4-neighbour is not of the blade) and each
 directions, the pixel `ring_px` further out is a sample when it is not of the blade;
 the sample is *nearer* when its depth is valid and less than the outline pixel's by more
 than `nearer_m` (5 mm) plus three times the stereo noise at that depth (6 mm in all at
-0.3 m, 16 mm at 1 m), and *unseen* when it lies outside the image or in the invalid run that
-starts a row (the D435's left band, where the right imager does not see: about 85 px
-wide at 0.25 m). The fraction of nearer or unseen samples is the blade's hidden outline:
-a leaf cut off by the frame may go on past it, as one under a neighbour does.
+0.3 m, 16 mm at 1 m), and *unseen* when it lies outside the image or in the invalid run
+that starts a row, within the D435's left band (u < fx * baseline / z: about 85 px at
+0.25 m). The fraction of nearer or unseen samples is the blade's hidden outline: a leaf
+cut off by the frame may go on past it, as one under a neighbour does.
 """
 
 from __future__ import annotations
@@ -78,6 +78,9 @@ def hidden_outline(
     rows, cols = np.divmod(flat, w)
     own = label[flat]
     z_own = depth_m.reshape(-1)[flat]
+    # the band is at most fx * baseline / z wide (at the outline's depth): an invalid run
+    # wider than that (sky, out of range) is not the band
+    band_px = fx_px * BASELINE_M / np.maximum(z_own, 1e-3)
     z = z_own - (nearer_m + noise_sigmas * stereo_sigma_m(z_own, fx_px)).astype(np.float32)
     depth_flat = depth_m.reshape(-1)
     n = len(blades)
@@ -94,7 +97,9 @@ def hidden_outline(
         q = np.clip(flat + (dv * w + du), 0, h * w - 1)
         other = ~inside | (label[q] != own)
         zq = depth_flat[q]
-        in_band = inside & (cols + du < band_end[np.clip(rows + dv, 0, h - 1)])
+        in_band = (
+            inside & (cols + du < band_end[np.clip(rows + dv, 0, h - 1)]) & (cols + du < band_px)
+        )
         samples += np.bincount(own, other, n)
         nearer += np.bincount(own, other & (~inside | in_band | ((zq > 0) & (zq < z))), n)
     for i in np.flatnonzero(sizes):

@@ -38,7 +38,8 @@ class ViewLeaf:
     petiole_base_m: np.ndarray
     blade_start_m: np.ndarray
     # the blade's unoccluded fraction, times the fraction of its outline inside the image
-    # (and, given the sensor's depth, times the fraction of its pixels with a valid depth)
+    # (and, given the sensor's depth, times the fraction of its pixels, blade and petiole,
+    # with a valid depth)
     visible_fraction: float
 
     def to_dict(self) -> dict:

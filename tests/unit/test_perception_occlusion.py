@@ -57,3 +57,15 @@ def test_a_blade_cut_off_by_the_frame_or_the_left_band_is_partly_hidden():
 def test_pixels_outside_the_image_are_an_error():
     with pytest.raises(ValueError, match="outside"):
         hidden_outline(np.ones((10, 10), np.float32), [np.array([5, 100])])
+
+
+@pytest.mark.parametrize(("z_m", "hidden"), [(0.3, True), (1.0, False)])
+def test_nearer_means_beyond_the_noise_at_that_depth(z_m: float, hidden: bool):
+    """7 mm in front is a nearer surface at 0.3 m (threshold 5 mm + 3 sigma = 6 mm), and
+    stereo noise at 1 m (threshold 16 mm)."""
+    depth = np.full((80, 100), z_m + 0.3, np.float32)
+    depth[20:60, 20:60] = z_m  # the blade
+    depth[10:70, 60:90] = z_m - 0.007  # a neighbour along its right side
+    (h,) = hidden_outline(depth, [_square(depth.shape, 20, 60, 20, 60)], fx_px=424.0)
+    assert (h > 0.15) is hidden
+    assert h < 0.4
