@@ -132,6 +132,11 @@ def _wait(predicate, timeout_s: float, what: str):
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
+#: A scene whose first view has a viable leaf whatever the frame's noise: 2 in each of 4
+#: noise draws (scene 5 had 0-2 once the hidden-outline filter counted the image border).
+MOTION_SCENE = 15
+
+
 class _Cluster:
     """Every service but the recorder on a loopback router, and a test client of it."""
 
@@ -141,7 +146,7 @@ class _Cluster:
         overrides = [
             f'zenoh.connect=["{self.endpoint}"]',
             "sim.time_scale=2",
-            "world.seed=5",
+            f"world.seed={MOTION_SCENE}",
             f'recorder.out="{tmp_path / "s.mcap"}"',
             *extra,
         ]
@@ -156,12 +161,12 @@ class _Cluster:
         return self.bus.request(keys.ORCHESTRATOR_CMD, cmd, OrchestratorReply, timeout_s=5)
 
     def start_a_trial_into_a_motion(self) -> None:
-        """Start the services, scene 5 and trial 1; return once the arm is moving to a leaf."""
+        """Start the services, the scene and trial 1; return once the arm is moving to a leaf."""
         services = tuple(n for n in START_ORDER if n != "recorder")
         for name in services:
             self.cluster.start(name)
         self.conductor.wait_alive(services, self.cluster, 120)
-        self.conductor.reset_world(5, self.cluster)
+        self.conductor.reset_world(MOTION_SCENE, self.cluster)
         reply = self.command("start", "t1")
         assert reply.accepted, reply.reason
         _wait(
