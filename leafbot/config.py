@@ -92,6 +92,10 @@ class ArmSection(_Section, frozen=True):
     # the nominal one) and validates the quickest retrieval first ("quickest") or the one
     # nearest the nominal approach first ("nearest")
     check_approaches: Annotated[int, msgspec.Meta(ge=1, le=50)] = 24
+    # The way back after a cut: a line this far back from the cut pose, then the joint move
+    # home where the check found it clear of the cloud (0: the paper's way, back along the
+    # approach line to the offset pose, then home)
+    retreat_back_m: Annotated[float, msgspec.Meta(ge=0.0, le=0.3)] = 0.0
     prefer_approach: Literal["quickest", "nearest"] = "quickest"
     # Only approaches that keep the detected blade this far inside the chamber's sides count
     # (room for perception's error; negative lets it stick out that far, -0.2 turns it off)

@@ -126,6 +126,9 @@ class ArmReply(Message, frozen=True, kw_only=True):
     # ... and the joints it validated at that offset pose (the move there included): a
     # `move_joints` to them from where the check was made is the checked move
     offset_joints_rad: list[float] | None = None
+    # ... and, where the way back may be short, the pose a line back from the cut pose
+    # reaches, from which the joint move home is clear (else back to the offset pose)
+    retreat_pose: Pose | None = None
 
 
 # --- cutter -----------------------------------------------------------------------------

@@ -94,6 +94,9 @@ class Planner:
         self.capture_margin_m = 0.010
         # ... for a detected midrib this far off either way in the blade's plane
         self.capture_turn_rad = 0.0
+        # the way back: a line this far back from the cut pose, then the joint move home,
+        # where that move is clear of the cloud (0: back along the line to the offset pose)
+        self.retreat_back_m = 0.0
 
     @classmethod
     def from_config(cls, model: ArmModel, cfg: ArmSection, speed: str | None = None) -> Planner:
@@ -104,6 +107,7 @@ class Planner:
         planner.prefer = cfg.prefer_approach
         planner.capture_margin_m = cfg.capture_margin_m
         planner.capture_turn_rad = float(np.radians(cfg.capture_turn_deg))
+        planner.retreat_back_m = cfg.retreat_back_m
         return planner
 
     def joint_move(self, q: np.ndarray, goal: np.ndarray):
@@ -260,7 +264,10 @@ class Planner:
                     )
                     continue
             approach_s = float(to_offset.duration_s + line.duration_s)
-            return CheckResult(True, "", True, cut_v, off_v, approach_s, variant, hits, off_q)
+            retreat = self._short_retreat(line.goal, cut_v, obstacles_m)
+            return CheckResult(
+                True, "", True, cut_v, off_v, approach_s, variant, hits, off_q, retreat
+            )
         if not candidate:
             # label the leaf a candidate if the cutter can be placed at all, even colliding
             for _, _, _, r, _ in variants[: self.max_candidate_probes]:
@@ -274,6 +281,34 @@ class Planner:
                 f"on every one of {len(variants)} approaches"
             )
         return CheckResult(False, first_reason, candidate, None, None, 0.0, None, -1)
+
+    def _short_retreat(
+        self, cut_q: np.ndarray, cut: Pose, obstacles_m: np.ndarray | None
+    ) -> Pose | None:
+        """The pose `retreat_back_m` back along the approach from the cut pose, if the line
+        there is feasible and the joint move from there home keeps the chamber clear of the
+        cloud (the target leaf, in the chamber by then, is not in it) and the arm clear of
+        itself; else None (the way back is the line to the offset pose)."""
+        if self.retreat_back_m <= 0:
+            return None
+        r = Rotation.from_quat(cut.quat_array()).as_matrix()
+        back = Pose.from_arrays(
+            cut.position_array() - self.retreat_back_m * r[:, 2], cut.quat_array()
+        )
+        try:
+            line = self.linear_move(cut_q, back, "cutter")
+        except PlanningError:
+            return None
+        home = self.joint_move(line.goal, self.model.home_q)
+        ts = np.linspace(0.0, home.duration_s, 12)
+        if any(self.model.self_collision(home.sample(float(t))) for t in ts):
+            return None
+        blocked = (
+            obstacles_m is not None
+            and len(obstacles_m) > 0
+            and self._joint_move_hits(home, obstacles_m, samples=24) > self.max_hits
+        )
+        return None if blocked else back
 
     def capture_room_m(self, local_m: np.ndarray) -> float:
         """How far the points (in a chamber's frame) stay inside its sides and bottom (the
@@ -330,6 +365,7 @@ class CheckResult:
     variant_rad: tuple[float, float, float] | None
     cloud_points_in_path: int = 0
     offset_joints_rad: np.ndarray | None = None
+    retreat_pose: Pose | None = None
 
     def detail(self) -> dict[str, object]:
         d: dict[str, object] = {"candidate": self.candidate}
@@ -699,6 +735,7 @@ def run(ctx: ServiceContext) -> None:
             offset_joints_rad=(
                 None if res.offset_joints_rad is None else [float(v) for v in res.offset_joints_rad]
             ),
+            retreat_pose=res.retreat_pose,
         )
 
     def publish() -> None:

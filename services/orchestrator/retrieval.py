@@ -70,6 +70,8 @@ class Target:
     # there from home included); `planned_from` is the plan the check started from
     offset_joints_rad: tuple[float, ...] | None = None
     planned_from: RetrievalPlan | None = None
+    # ... and the pose a short line back reaches, from which the move home is clear
+    retreat_pose: Pose | None = None
 
     @property
     def selectable(self) -> bool:
@@ -223,7 +225,7 @@ class CandidateQueue:
                         "potential",
                         "",
                     )
-                    prior.offset_joints_rad = prior.planned_from = None
+                    prior.offset_joints_rad = prior.planned_from = prior.retreat_pose = None
                 # else: keep the approach the arm searched for and validated (a leaf already
                 # tried keeps its plan and label: it is not chosen again, and counts as it was)
                 fresh.append(prior)

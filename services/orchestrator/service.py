@@ -441,6 +441,7 @@ class Orchestrator:
                 t.plan = replace(t.plan, cut_pose=reply.cut_pose, offset_pose=reply.offset_pose)
             if reply.offset_joints_rad is not None:
                 t.offset_joints_rad = tuple(reply.offset_joints_rad)
+            t.retreat_pose = reply.retreat_pose
         t.reason = reply.reason
 
     def do_select(self) -> None:
@@ -528,10 +529,25 @@ class Orchestrator:
         t = self._target()
         self._disarm()
         arm_state = self.arm_state.get()
-        # back along the approach line only from on it (past the offset pose); an arm that
-        # never got to the offset pose goes home the way it came
+        # from the cut pose, where the check found the move home clear from a little way
+        # back: that short line, then home
+        short = (
+            t.retreat_pose is not None
+            and arm_state is not None
+            and _near(arm_state.tool_pose, t.plan.cut_pose, 0.01)
+        )
+        if short:
+            ok, why, dur = self.move("move_linear", pose=t.retreat_pose)
+            self._spent("retreat", dur)
+            if not ok:
+                log.warning("short retreat failed (%s): back along the approach", why)
+                short = False
+                arm_state = self.arm_state.get()
+        # else back along the approach line only from on it (past the offset pose); an arm
+        # that never got to the offset pose goes home the way it came
         if (
-            self.run.reached_offset  # type: ignore[union-attr]
+            not short
+            and self.run.reached_offset  # type: ignore[union-attr]
             and arm_state is not None
             and not _near(arm_state.tool_pose, t.plan.offset_pose, 0.01)
         ):

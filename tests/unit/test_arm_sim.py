@@ -212,3 +212,31 @@ def test_a_turn_tolerance_asks_the_blade_to_fit_turned_either_way(model) -> None
     assert planner.check(model.home_q, cut, offset, None, plain).viable
     res = planner.check(model.home_q, cut, offset, None, turned)
     assert not res.viable and "does not fit the chamber" in res.reason
+
+
+def test_check_offers_a_short_way_back_only_where_the_move_home_from_it_is_clear(model) -> None:
+    """With `retreat_back_m`, a viable check also gives the pose that far back along the
+    approach from the cut pose, if the joint move home from there is clear of the cloud."""
+    planner = Planner(model, MAXIMUM, 0.2)
+    home = model.fk(model.home_q, "cutter")
+    z = home.rotation_matrix()[:, 2]
+    cut = Pose.from_arrays(home.position + 0.12 * z, home.quat_xyzw)
+    offset = Pose.from_arrays(home.position, home.quat_xyzw)
+    assert planner.check(model.home_q, cut, offset).retreat_pose is None  # 0: the paper's way
+    planner.retreat_back_m = 0.04
+    res = planner.check(model.home_q, cut, offset)
+    assert res.viable and res.retreat_pose is not None
+    chosen = res.cut_pose
+    z_cut = Rotation.from_quat(chosen.quat_array()).as_matrix()[:, 2]
+    np.testing.assert_allclose(
+        res.retreat_pose.position_array(), chosen.position_array() - 0.04 * z_cut, atol=1e-9
+    )
+    # points where the chamber passes halfway home from there: no short way back
+    q_cut = planner.linear_move(model.home_q, chosen, "cutter").goal
+    q_back = planner.linear_move(q_cut, res.retreat_pose, "cutter").goal
+    move_home = planner.joint_move(q_back, model.home_q)
+    mid = model.fk(move_home.sample(move_home.duration_s / 2), "cutter")
+    inside = mid.position - 0.05 * mid.rotation_matrix()[:, 2]  # in the chamber there
+    cloud = inside + np.random.default_rng(0).uniform(-0.005, 0.005, (50, 3))
+    assert planner._short_retreat(q_cut, chosen, None) is not None
+    assert planner._short_retreat(q_cut, chosen, cloud) is None
