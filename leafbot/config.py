@@ -95,7 +95,7 @@ class ArmSection(_Section, frozen=True):
     # The way back after a cut: a line this far back from the cut pose, then the joint move
     # home where the check found it clear of the cloud (0: the paper's way, back along the
     # approach line to the offset pose, then home)
-    retreat_back_m: Annotated[float, msgspec.Meta(ge=0.0, le=0.3)] = 0.0
+    retreat_back_m: Annotated[float, msgspec.Meta(ge=0.0, le=0.3)] = 0.03
     prefer_approach: Literal["quickest", "nearest"] = "quickest"
     # Only approaches that keep the detected blade this far inside the chamber's sides count
     # (room for perception's error; negative lets it stick out that far, -0.2 turns it off)

@@ -250,3 +250,40 @@ def test_reasons_for_not_viable_are_counted_by_kind() -> None:
     b.checked, b.label, b.reason = True, "viable", ""
     c.checked, c.label, c.reason = True, "potential", "leaf 30 mm long is shorter than 40 mm"
     assert q.not_viable() == {"partly hidden": 1, "too small": 1}
+
+
+@pytest.mark.parametrize("short", [True, False])
+def test_the_way_back_is_the_short_line_and_home_only_where_the_check_found_one(short: bool):
+    """do_retreat from the cut pose: the line to the check's retreat pose, then home; without
+    one, the line back to the offset pose, then home (the paper's way)."""
+    from types import SimpleNamespace
+
+    from leafbot import config
+    from leafbot.schemas import ArmState, Header
+    from leafbot.services.orchestrator.retrieval import Target
+    from leafbot.services.orchestrator.service import Orchestrator, TrialRun
+
+    class Bus:
+        def publisher(self, key):
+            return SimpleNamespace(put=lambda m: None, header=lambda f="": None)
+
+    orch = Orchestrator(SimpleNamespace(config=config.load(environ={}), bus=Bus()))
+    c = leaf(1, (0.5, 0.0, 0.4), stem=(0.45, 0.0, 0.4))
+    plan = plan_retrieval(c)
+    back = Pose.from_arrays(plan.cut_pose.position_array() + [0.03, 0, 0], [0, 0, 0, 1])
+    target = Target(c, plan, label="viable", checked=True, retreat_pose=back if short else None)
+    orch.run = TrialRun(trial=1, queue=CandidateQueue(), target=target, reached_offset=True)
+    h = Header(stamp_ns=0, seq=1, frame_id="base", source="t")
+    orch.arm_state.set(ArmState(header=h, joints_rad=[0.0] * 6, tool_pose=plan.cut_pose,
+                                moving=False))  # fmt: skip
+    moves: list[tuple[str, object]] = []
+
+    def move(kind: str, **fields):
+        moves.append((kind, fields.get("pose")))
+        return True, "", 1.0
+
+    orch.move, orch._disarm, orch.send = move, lambda: None, lambda *a: None
+    orch.do_retreat()
+    first = back if short else plan.offset_pose
+    assert moves == [("move_linear", first), ("home", None)]
+    assert orch.run.attempt_phases_s["retreat"] == 2.0
