@@ -509,7 +509,8 @@ def run_demo(args: argparse.Namespace) -> int:
             retreats = conductor.take_retreats({o.cut_index for o in outcomes}, wait_s=3.0)
             scored = score_trial(summary, outcomes, retreats)
             scored["scene_seed"] = scene
-            scored["picture"] = _trial_picture(run_dir, i, conductor, outcomes, summary)
+            back = {r.cut_index for r in retreats if r.collision}
+            scored["picture"] = _trial_picture(run_dir, i, conductor, outcomes, summary, back)
             trials.append(scored)
             c = scored["counts"]
             print(
@@ -560,7 +561,12 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def _trial_picture(
-    run_dir: Path, trial: int, conductor: Conductor, outcomes: list[CutOutcome], s: TrialSummary
+    run_dir: Path,
+    trial: int,
+    conductor: Conductor,
+    outcomes: list[CutOutcome],
+    s: TrialSummary,
+    retreat_collisions: set[int] = frozenset(),
 ) -> str | None:
     """`trial-NN.png` in the run folder (its name), or None when no frame was answered."""
     from leafbot.trial_picture import draw_trial
@@ -574,7 +580,7 @@ def _trial_picture(
         f"{len(s.attempts)} attempts"
     )
     try:
-        draw_trial(path, frame, candidates, conductor.targets, outcomes, title)
+        draw_trial(path, frame, candidates, conductor.targets, outcomes, title, retreat_collisions)
     except Exception as exc:  # a picture must never cost the run its numbers
         log.warning("trial %d picture: %s", trial, exc)
         return None

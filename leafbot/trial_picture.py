@@ -3,7 +3,7 @@ the leaves the robot went for, and the world's judgement of each cut."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -31,10 +31,12 @@ def draw_trial(
     targets: Sequence[tuple[int, tuple[float, float, float]]],
     outcomes: Sequence[CutOutcome],
     title: str,
+    retreat_collisions: Collection[int] = (),
 ) -> None:
     """Candidates as cyan circles at their stem points (numbered by id), each target the
     robot went for as a red cross with its attempt number, each cut as a ring at the
-    chamber's centre coloured by its outcome, and a legend of the outcomes."""
+    chamber's centre coloured by its outcome, and a legend of the outcomes (with the cuts,
+    by cut index, whose way back touched a branch)."""
     from PIL import Image, ImageDraw
 
     from leafbot.images import depth_rgb, project_px
@@ -61,22 +63,12 @@ def draw_trial(
             draw.line([q[0] - 7, q[1] - 7, q[0] + 7, q[1] + 7], fill=(255, 0, 0), width=3)
             draw.line([q[0] - 7, q[1] + 7, q[0] + 7, q[1] - 7], fill=(255, 0, 0), width=3)
             draw.text((q[0] + 9, q[1] + 2), f"#{attempt}", fill=(255, 60, 60))
-    legend = [title]
-    for i, o in enumerate(outcomes, 1):
+    for o in outcomes:
         colour = OUTCOME_COLOURS[o.category]
         p = _to_camera(np.asarray(o.cutter_pose.position), frame.camera_pose)[0]
         if (q := uv(p)) is not None:
             draw.ellipse([q[0] - 11, q[1] - 11, q[0] + 11, q[1] + 11], outline=colour, width=3)
-        extra = []
-        if not o.captured_ids:
-            extra.append("nothing captured")
-        if o.collateral_ids:
-            extra.append(f"{len(o.collateral_ids)} collateral")
-        if o.collision:
-            extra.append("collision")
-        legend.append(f"cut {i}: {o.category}" + (f" ({', '.join(extra)})" if extra else ""))
-    if not outcomes:
-        legend.append("no cut")
+    legend = [title, *outcome_lines(outcomes, retreat_collisions)]
     box_h = 14 * len(legend) + 6
     draw.rectangle([0, 0, 300, box_h], fill=(0, 0, 0))
     for i, line in enumerate(legend):
@@ -85,3 +77,22 @@ def draw_trial(
             colour = OUTCOME_COLOURS[outcomes[i - 1].category]
         draw.text((4, 3 + 14 * i), line, fill=colour)
     img.save(path)
+
+
+def outcome_lines(
+    outcomes: Sequence[CutOutcome], retreat_collisions: Collection[int] = ()
+) -> list[str]:
+    """The legend's line per cut (or "no cut")."""
+    lines = []
+    for i, o in enumerate(outcomes, 1):
+        extra = []
+        if not o.captured_ids:
+            extra.append("nothing captured")
+        if o.collateral_ids:
+            extra.append(f"{len(o.collateral_ids)} collateral")
+        if o.collision:
+            extra.append("collision")
+        if o.cut_index in retreat_collisions:
+            extra.append("branch on the way back")
+        lines.append(f"cut {i}: {o.category}" + (f" ({', '.join(extra)})" if extra else ""))
+    return lines or ["no cut"]

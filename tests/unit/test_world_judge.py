@@ -336,3 +336,28 @@ def test_home_within_a_tolerance_and_a_way_back_through_the_approachs_branch_is_
     assert back is not None and back.cut_index == outcome.cut_index
     assert not back.collision and branch.branch_id not in back.collision_branch_ids
     assert world.on_arm(arm(q, False), pub) is None  # judged once
+
+
+def test_the_trial_picture_says_which_cut_touched_a_branch_on_the_way_back():
+    from leafbot.schemas import CutOutcome, Header, Pose
+    from leafbot.trial_picture import outcome_lines
+
+    h = Header(stamp_ns=0, seq=1, frame_id="base", source="t")
+    pose = Pose.from_arrays([0.0, 0.0, 0.5], [0.0, 0.0, 0.0, 1.0])
+    cuts = [
+        CutOutcome(
+            header=h,
+            scene_seed=1,
+            cut_index=i,
+            target_id=i,
+            category="clean",
+            captured_ids=[i],
+            severed_ids=[i],
+            collateral_ids=[],
+            collision=False,
+            cutter_pose=pose,
+        )
+        for i in (4, 5)
+    ]
+    assert outcome_lines(cuts, {5}) == ["cut 1: clean", "cut 2: clean (branch on the way back)"]
+    assert outcome_lines([]) == ["no cut"]
