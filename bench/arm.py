@@ -4,8 +4,8 @@ A seeded simulated canopy is rendered from the home pose (the D435i model) and e
 leaf's ideal retrieval (from the world's truth) is checked against the cloud, as the
 orchestrator asks the arm. Baselines measured in the same run: IK from a nearby seed versus
 from home, and the check without a cloud versus with it. Motion times are robot seconds of
-home -> offset -> cut -> offset -> home at both speed presets, next to the paper's 10.6 s
-mean actuation.
+home -> offset -> cut -> back (`arm.retreat_back_m` or to the offset pose) -> home at both
+speed presets, next to the paper's 10.6 s mean actuation.
 """
 
 from __future__ import annotations
@@ -127,7 +127,9 @@ def run(args: argparse.Namespace) -> int:
             # the orchestrator moves to the joints the check validated
             to_offset = p.joint_move(model.home_q, res.offset_joints_rad)
             approach = p.linear_move(to_offset.goal, res.cut_pose, "cutter")
-            back = p.linear_move(approach.goal, res.offset_pose, "cutter")
+            # the way back: the short line where the check found one, else to the offset pose
+            back_to = res.retreat_pose if res.retreat_pose is not None else res.offset_pose
+            back = p.linear_move(approach.goal, back_to, "cutter")
             home_move = p.joint_move(back.goal, model.home_q)
             motion[name].append(sum(t.duration_s for t in (to_offset, approach, back, home_move)))
 
