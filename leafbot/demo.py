@@ -579,8 +579,11 @@ def _trial_picture(
         f"trial {trial}, scene {frame.scene}: {len(candidates.candidates)} candidates, "
         f"{len(s.attempts)} attempts"
     )
+    # the leaves the arm went for (the state names every leaf checked, viable or not)
+    went = {a.attempt for a in s.attempts if a.viable}
+    targets = [t for t in conductor.targets if t[0] in went]
     try:
-        draw_trial(path, frame, candidates, conductor.targets, outcomes, title, retreat_collisions)
+        draw_trial(path, frame, candidates, targets, outcomes, title, retreat_collisions)
     except Exception as exc:  # a picture must never cost the run its numbers
         log.warning("trial %d picture: %s", trial, exc)
         return None
