@@ -206,7 +206,8 @@ def test_killing_the_arm_faults_safely_and_without_resume_the_trial_ends(tmp_pat
     run = _Cluster(tmp_path, "orchestrator.resume_after_fault=false")
     try:
         run.start_and_kill_the_arm()
-        summary = run.conductor.summaries.wait_for(lambda s: s.trial == 1, 5.0)
+        # (the safe stop's requests to the dead arm time out first; a loaded machine is slow)
+        summary = run.conductor.summaries.wait_for(lambda s: s.trial == 1, 15.0)
         assert summary is not None and summary.ended_because == "fault: lost arm"
         # the motion that was under way is in the statistics, marked as interrupted
         assert any(a.reason.startswith("interrupted in ") for a in summary.attempts)
