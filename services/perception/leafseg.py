@@ -994,9 +994,12 @@ class LeafSegDetector:
         g = round(p.merge_gap_m * f.k.fx_px / f.z_ref)
         if g < 1 or m < 3:
             return None
-        big = np.int32(np.iinfo(np.int32).max)
-        hi = _window_extreme(lab, g, np.maximum)
-        lo = _window_extreme(np.where(lab > 0, lab, big), g, np.minimum)
+        # (16-bit labels where they fit: the rank filters move half the bytes)
+        small = m < 65535
+        lab_w = lab.astype(np.uint16) if small else lab
+        big = np.uint16(65535) if small else np.int32(np.iinfo(np.int32).max)
+        hi = _window_extreme(lab_w, g, np.maximum)
+        lo = _window_extreme(np.where(lab_w > 0, lab_w, big).astype(lab_w.dtype), g, np.minimum)
         sel = (lo < hi) & (hi > 0)
         pair = lo[sel].astype(np.int64) * m + hi[sel]
         key = np.unique(pair)
@@ -1186,9 +1189,10 @@ def _ring(lab: np.ndarray, valid: np.ndarray, radius: int) -> tuple[np.ndarray, 
     meet within the window, is left out (a few pixels of a region's ring), which costs
     two rank filters instead of a pass per offset and a sort of all the pairs."""
     big = int(lab.max()) + 1  # stands for "no label" in the minimum
-    hi = _window_extreme(lab, radius, np.maximum)
-    lo = _window_extreme(np.where(lab > 0, lab, big).astype(lab.dtype), radius, np.minimum)
-    own = lab
+    # (16-bit labels where they fit: the rank filters move half the bytes)
+    own = lab.astype(np.uint16) if big < 65536 else lab
+    hi = _window_extreme(own, radius, np.maximum)
+    lo = _window_extreme(np.where(own > 0, own, big).astype(own.dtype), radius, np.minimum)
     first = valid & (hi > 0) & (hi != own)
     second = valid & (lo != big) & (lo != own) & (lo != hi)
     q1 = np.flatnonzero(first)
