@@ -24,7 +24,6 @@ from leafbot.schemas import (
     ArmState,
     CutOutcome,
     CutterStatus,
-    Header,
     LeafTruth,
     OrchestratorState,
     Pose,
@@ -150,9 +149,9 @@ class World:
         d = (d + np.pi) % (2 * np.pi) - np.pi  # continuous joints may be a turn round
         return bool(np.all(np.abs(d) <= HOME_TOLERANCE_RAD))
 
-    def on_arm(self, state: ArmState, pub: TypedPublisher | None = None) -> RetreatOutcome | None:
+    def on_arm(self, state: ArmState, pub: TypedPublisher) -> RetreatOutcome | None:
         """Follow the chamber. At rest at home a retrieval's sweep starts afresh, and a way
-        back under way since a cut ends: its judgement is returned (and put on `pub`)."""
+        back under way since a cut ends: its judgement is put on `pub` and returned."""
         pose = (state.tool_pose.position_array(), state.tool_pose.quat_array())
         with self.lock:
             self.last_pose = state.tool_pose
@@ -171,22 +170,21 @@ class World:
             if done is None:
                 return None
             done.poses.append(pose)
-            hit = chamber_collisions(self.canopy, done.poses)
-            new = sorted(b for b in hit if b not in done.approach_branch_ids)
-            seed = self.seed
+            canopy, seed = self.canopy, self.seed
+        # (outside the lock: 14 ms median for a way back from a cut pose to home, and a
+        # canopy is never changed, only replaced)
+        hit = chamber_collisions(canopy, done.poses)
+        new = sorted(b for b in hit if b not in done.approach_branch_ids)
         if new:
             log.warning("cut %d: the way back touched branches %s", done.cut_index, new)
         outcome = RetreatOutcome(
-            header=pub.header("base")
-            if pub is not None
-            else Header(stamp_ns=0, seq=0, frame_id="base", source="world"),
+            header=pub.header("base"),
             scene_seed=seed,
             cut_index=done.cut_index,
             collision=bool(new),
             collision_branch_ids=new,
         )
-        if pub is not None:
-            pub.put(outcome)
+        pub.put(outcome)
         return outcome
 
     def on_orchestrator(self, state: OrchestratorState) -> None:

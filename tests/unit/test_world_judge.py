@@ -7,6 +7,44 @@ from leafbot.services.world.errors import InvalidParameterError, UnknownLeafErro
 from leafbot.services.world.judge import ideal_cut_pose, judge_cut
 
 
+def _header():
+    from leafbot.schemas import Header
+
+    return Header(stamp_ns=0, seq=1, frame_id="base", source="t")
+
+
+def _world():
+    """The world service's core on the default scene, without a bus."""
+    import threading
+    from types import SimpleNamespace
+
+    from leafbot import config
+    from leafbot.services.world.service import World
+
+    return World(SimpleNamespace(config=config.load(), stop=threading.Event()))
+
+
+class _Pub:
+    """A publisher that keeps what is put on it."""
+
+    def __init__(self) -> None:
+        self.sent: list = []
+
+    def header(self, frame_id: str = ""):
+        return _header()
+
+    def put(self, msg) -> None:
+        self.sent.append(msg)
+
+
+def _cutter(count: int):
+    """An armed cutter's status after `count` cuts."""
+    from leafbot.schemas import CutterStatus
+
+    return CutterStatus(header=_header(), state="ARMED", armed=True, switch_armed=True,
+                        gate_pulse_us=1500, gates_closed=count > 0, cut_count=count)  # fmt: skip
+
+
 def _one_leaf_canopy(branches=()):
     # Leaf in the x-y plane facing +z (the robot), midrib along +x, petiole 20 mm.
     leaf = build_leaf(
@@ -126,15 +164,9 @@ def test_bad_inputs_raise_world_errors():
 def test_a_cut_goes_out_before_the_visibility_render_and_then_updates_it():
     """The world service's cut: the outcome and the removal are published at once (the
     camera stops drawing the cut leaf), the slow visibility render comes after."""
-    import threading
-    from types import SimpleNamespace
+    from leafbot.schemas import ArmState, Pose
 
-    from leafbot import config
-    from leafbot.schemas import ArmState, CutterStatus, Header, Pose
-    from leafbot.services.world.service import World
-
-    cfg = config.load()
-    world = World(SimpleNamespace(config=cfg, stop=threading.Event()))
+    world = _world()
 
     def clean(lf) -> bool:  # a visible leaf whose ideal cut is clean (no branch in the way)
         return (
@@ -145,34 +177,12 @@ def test_a_cut_goes_out_before_the_visibility_render_and_then_updates_it():
 
     leaf = next(lf for lf in world.canopy.leaves if clean(lf))
     p, q = ideal_cut_pose(leaf)
-    header = Header(stamp_ns=0, seq=1, frame_id="base", source="t")
-    world.on_arm(ArmState(header=header, joints_rad=[0.0] * 6, tool_pose=Pose.from_arrays(p, q),
-                          moving=False, phase="idle"))  # fmt: skip
-
-    def status(count: int) -> CutterStatus:
-        return CutterStatus(
-            header=header,
-            state="ARMED",
-            armed=True,
-            switch_armed=True,
-            gate_pulse_us=1500,
-            gates_closed=count > 0,
-            cut_count=count,
-        )
-
-    class Pub:
-        def __init__(self) -> None:
-            self.sent: list = []
-
-        def header(self, frame_id: str = "") -> Header:
-            return header
-
-        def put(self, msg) -> None:
-            self.sent.append(msg)
-
-    pub = Pub()
-    assert not world.on_cutter(status(0), pub)  # the first status only sets the count
-    assert world.on_cutter(status(1), pub)
+    pub = _Pub()
+    world.on_arm(ArmState(header=_header(), joints_rad=[0.0] * 6,
+                          tool_pose=Pose.from_arrays(p, q), moving=False, phase="idle"),
+                 pub)  # fmt: skip
+    assert not world.on_cutter(_cutter(0), pub)  # the first status only sets the count
+    assert world.on_cutter(_cutter(1), pub)
     (outcome,) = pub.sent
     assert leaf.leaf_id in outcome.severed_ids and leaf.leaf_id in world.removed
     # the removal is known at once; the visible fractions are still those before the cut
@@ -186,16 +196,10 @@ def test_a_retreat_through_a_branch_is_judged_on_its_own_not_charged_to_the_next
     """The world's sweep of a cut starts where the arm last rested at home: the way back
     after a cut (here through a branch) goes out on `world/retreat` as that cut's, and the
     next cut, from home, is judged on its own path."""
-    import threading
-    from types import SimpleNamespace
-
-    from leafbot import config
-    from leafbot.schemas import ArmState, CutOutcome, CutterStatus, Header, Pose, RetreatOutcome
+    from leafbot.schemas import ArmState, CutOutcome, Pose, RetreatOutcome
     from leafbot.services.world.judge import chamber_collisions
-    from leafbot.services.world.service import World
 
-    cfg = config.load()
-    world = World(SimpleNamespace(config=cfg, stop=threading.Event()))
+    world = _world()
     home = world.model.fk(world.model.home_q, "cutter")
     home_pose = (home.position, home.quat_xyzw)
 
@@ -213,34 +217,19 @@ def test_a_retreat_through_a_branch_is_judged_on_its_own_not_charged_to_the_next
     branch = world.canopy.branches[0]
     through_branch = ((branch.start_m + branch.end_m) / 2, home.quat_xyzw)
     assert chamber_collisions(world.canopy, [through_branch])
-    header = Header(stamp_ns=0, seq=1, frame_id="base", source="t")
 
     def arm(pose, moving: bool, at_home: bool = False) -> ArmState:
         joints = list(world.model.home_q) if at_home else [0.0] * 6
-        return ArmState(header=header, joints_rad=joints, tool_pose=Pose.from_arrays(*pose),
+        return ArmState(header=_header(), joints_rad=joints, tool_pose=Pose.from_arrays(*pose),
                         moving=moving)  # fmt: skip
 
-    def status(count: int) -> CutterStatus:
-        return CutterStatus(header=header, state="ARMED", armed=True, switch_armed=True,
-                            gate_pulse_us=1500, gates_closed=True, cut_count=count)  # fmt: skip
-
-    class Pub:
-        def __init__(self) -> None:
-            self.sent: list = []
-
-        def header(self, frame_id: str = "") -> Header:
-            return header
-
-        def put(self, msg) -> None:
-            self.sent.append(msg)
-
-    pub = Pub()
-    world.on_cutter(status(0), pub)
+    pub = _Pub()
+    world.on_cutter(_cutter(0), pub)
     assert world.on_arm(arm(home_pose, moving=False, at_home=True), pub) is None
     for lf, count in ((first, 1), (second, 2)):
         world.on_arm(arm(ideal_cut_pose(lf), moving=True), pub)
         world.on_arm(arm(ideal_cut_pose(lf), moving=False), pub)
-        assert world.on_cutter(status(count), pub)
+        assert world.on_cutter(_cutter(count), pub)
         if count == 1:  # the way back through a branch, to rest at home
             world.on_arm(arm(through_branch, moving=True), pub)
             world.on_arm(arm(home_pose, moving=True), pub)
@@ -258,9 +247,9 @@ def test_the_demo_counts_a_retrieval_with_a_collision_once_on_either_way():
     """score_trial: collisions are retrievals whose chamber touched a branch going in
     (`world/outcome`) or coming back (`world/retreat`); one that did both counts once."""
     from leafbot.demo import score_trial
-    from leafbot.schemas import CutOutcome, Header, Pose, RetreatOutcome, TrialSummary
+    from leafbot.schemas import CutOutcome, Pose, RetreatOutcome, TrialSummary
 
-    h = Header(stamp_ns=0, seq=1, frame_id="base", source="t")
+    h = _header()
     pose = Pose.from_arrays([0.0, 0.0, 0.5], [0.0, 0.0, 0.0, 1.0])
 
     def cut(i: int, collision: bool) -> CutOutcome:
@@ -286,22 +275,17 @@ def test_the_demo_counts_a_retrieval_with_a_collision_once_on_either_way():
 
 def test_home_within_a_tolerance_and_a_way_back_through_the_approachs_branch_is_one_incident():
     import math
-    import threading
-    from types import SimpleNamespace
 
-    from leafbot import config
-    from leafbot.schemas import ArmState, CutterStatus, Header, Pose
-    from leafbot.services.world.service import HOME_TOLERANCE_RAD, World
+    from leafbot.schemas import ArmState, Pose
+    from leafbot.services.world.service import HOME_TOLERANCE_RAD
 
-    cfg = config.load()
-    world = World(SimpleNamespace(config=cfg, stop=threading.Event()))
-    header = Header(stamp_ns=0, seq=1, frame_id="base", source="t")
+    world = _world()
     home = world.model.fk(world.model.home_q, "cutter")
     branch = world.canopy.branches[0]
     at_branch = Pose.from_arrays((branch.start_m + branch.end_m) / 2, home.quat_xyzw)
 
     def arm(joints, moving: bool, pose: Pose = at_branch) -> ArmState:
-        return ArmState(header=header, joints_rad=list(joints), tool_pose=pose, moving=moving)
+        return ArmState(header=_header(), joints_rad=list(joints), tool_pose=pose, moving=moving)
 
     q = np.asarray(world.model.home_q)
     assert world.at_home(arm(q, False))
@@ -309,26 +293,12 @@ def test_home_within_a_tolerance_and_a_way_back_through_the_approachs_branch_is_
     assert not world.at_home(arm(q + 2 * HOME_TOLERANCE_RAD, False))
     assert not world.at_home(arm(q, True))  # passing through home is not being home
 
-    def status(count: int) -> CutterStatus:
-        return CutterStatus(header=header, state="ARMED", armed=True, switch_armed=True,
-                            gate_pulse_us=1500, gates_closed=True, cut_count=count)  # fmt: skip
-
-    class Pub:
-        def __init__(self) -> None:
-            self.sent: list = []
-
-        def header(self, frame_id: str = "") -> Header:
-            return header
-
-        def put(self, msg) -> None:
-            self.sent.append(msg)
-
-    pub = Pub()
-    world.on_cutter(status(0), pub)
+    pub = _Pub()
+    world.on_cutter(_cutter(0), pub)
     world.on_arm(arm(q, False, Pose.from_arrays(home.position, home.quat_xyzw)), pub)
     world.on_arm(arm(np.zeros(6), True), pub)  # into the branch, and cut there
     world.on_arm(arm(np.zeros(6), False), pub)
-    assert world.on_cutter(status(1), pub)
+    assert world.on_cutter(_cutter(1), pub)
     (outcome,) = pub.sent
     assert outcome.collision
     world.on_arm(arm(np.zeros(6), True), pub)  # back out through it
@@ -339,10 +309,10 @@ def test_home_within_a_tolerance_and_a_way_back_through_the_approachs_branch_is_
 
 
 def test_the_trial_picture_says_which_cut_touched_a_branch_on_the_way_back():
-    from leafbot.schemas import CutOutcome, Header, Pose
+    from leafbot.schemas import CutOutcome, Pose
     from leafbot.trial_picture import outcome_lines
 
-    h = Header(stamp_ns=0, seq=1, frame_id="base", source="t")
+    h = _header()
     pose = Pose.from_arrays([0.0, 0.0, 0.5], [0.0, 0.0, 0.0, 1.0])
     cuts = [
         CutOutcome(
