@@ -48,7 +48,10 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
    - score: soft shape priors (length, width, aspect ratio, thickness / width) times an
      occlusion term (the fraction of the 2-pixel ring around the region that lies in
      front of its plane: a patch of background seen through a gap is behind all its
-     neighbours) and a cylinder term (the curvature across, of h = a x^2 + b y^2 fitted
+     neighbours), a gate term (the fraction of that ring that lies just beyond the range
+     gate, within one jump threshold of it: the gate cut a surface that runs on there, the
+     ground outdoors; a blade ends at its outline; over `max_gated_ring` scores 0) and a
+     cylinder term (the curvature across, of h = a x^2 + b y^2 fitted
      to the offsets from the plane, less one standard error: branches and twigs, 4-12 mm
      in radius, bend across far more than a blade; over `max_cross_curvature` scores 0);
      regions under `min_score` are dropped;
@@ -227,6 +230,9 @@ class LeafSegParams:
     # lie on the other's plane too (3 sigma + merge_offset_m).
     merge_agree: float = 0.6
     min_score: float = 0.3
+    # Regions whose ring lies more than this fraction just beyond the range gate are
+    # pieces of a surface the gate cut (the score falls to zero from half of it; 1: off).
+    max_gated_ring: float = 0.1
     # Refuse inputs with more valid points than this (CloudTooLargeError).
     max_points: int = 2_000_000
     trace_pixels: bool = True
@@ -357,6 +363,9 @@ class _Frame:
     v0: int = 0  # the crop's origin and width in the input image
     u0: int = 0
     image_width: int = 0
+    # pixels just beyond the range gate (full resolution, cropped), and decimated
+    full_gated: np.ndarray | None = None
+    gated: np.ndarray | None = None
 
     def sigma(self, params: LeafSegParams, z_m: np.ndarray | float) -> np.ndarray | float:
         """Noise of one (decimated) pixel at depth `z_m`."""
@@ -468,7 +477,11 @@ class LeafSegDetector:
         # Range gate: keep the canopy's front, drop what lies far behind it.
         # every 7th pixel, then the valid ones: the same sample size, 7 times less work
         z_near = float(np.percentile(z.reshape(-1)[::7][valid.reshape(-1)[::7]], 1.0))
-        valid &= z <= z_near + p.max_depth_span_m
+        cutoff = z_near + p.max_depth_span_m
+        # just beyond the gate: a surface that runs on past it (the ground) was cut by it
+        band = p.jump_sigmas * p.sigma_m(cutoff, k.fx_px) + p.jump_pixels * cutoff / k.fx_px
+        gated = valid & (z > cutoff) & (z <= cutoff + band)
+        valid &= z <= cutoff
         dropped["background"] = n_valid - int(np.count_nonzero(valid))
         z[~valid] = 0.0
         # Crop to the valid pixels' bounding box (the intrinsics follow).
@@ -477,7 +490,7 @@ class LeafSegDetector:
         v0, v1, u0, u1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
         kc = Intrinsics(k.fx_px, k.fy_px, k.cx_px - u0, k.cy_px - v0, u1 - u0, v1 - v0)
         f = _Frame(kc, z[v0:v1, u0:u1], valid[v0:v1, u0:u1], v0=v0, u0=u0,
-                   image_width=k.width_px)  # fmt: skip
+                   image_width=k.width_px, full_gated=gated[v0:v1, u0:u1])  # fmt: skip
         self._prepare(f)
         clock.lap("prepare")
         if f.z is None or int(np.count_nonzero(f.valid)) < 16:
@@ -507,13 +520,16 @@ class LeafSegDetector:
             d -= 1
         f.d = d
         if d == 1:
-            f.k, f.z, f.valid = k, f.full_z, f.full_valid
+            f.k, f.z, f.valid, f.gated = k, f.full_z, f.full_valid, f.full_gated
             return
         h, w = k.height_px // d, k.width_px // d
         if h < 4 or w < 4:
             f.d = 1
-            f.k, f.z, f.valid = k, f.full_z, f.full_valid
+            f.k, f.z, f.valid, f.gated = k, f.full_z, f.full_valid, f.full_gated
             return
+        if f.full_gated is not None:
+            gf = f.full_gated[: h * d, : w * d]
+            f.gated = np.logical_or.reduce([gf[i::d, j::d] for i in range(d) for j in range(d)])
         zf = f.full_z[: h * d, : w * d]
         blocks = [zf[i::d, j::d] for i in range(d) for j in range(d)]
         total = np.zeros((h, w), np.float32)
@@ -761,6 +777,14 @@ class LeafSegDetector:
         ring_n = np.bincount(ring_l, minlength=m)
         occ = np.bincount(ring_l, zq < plane_z - margin, m) / np.maximum(ring_n, 1)
         score *= np.where(ring_n > 0, _ramps(-occ, -0.95, -0.8), 1.0)
+        # Cut by the range gate: a surface that runs on just beyond it (the ground, a far
+        # tree) is not a blade, which ends at its outline.
+        gate_frac = np.zeros(m)
+        if f.gated is not None and p.max_gated_ring < 1.0 and f.gated.any():
+            gate_l, _ = _ring(lab, f.gated, 2)
+            gate_n = np.bincount(gate_l, minlength=m)
+            gate_frac = gate_n / np.maximum(gate_n + ring_n, 1)
+            score *= _ramps(-gate_frac, -p.max_gated_ring, -0.5 * p.max_gated_ring)
         local = pts - np.take(centre, lp, 0)
         sx = np.einsum("ij,ij->i", local, np.take(xax, lp, 0))
         sy = np.einsum("ij,ij->i", local, np.take(yax, lp, 0))

@@ -73,6 +73,24 @@ def test_same_defaults_work_far_away() -> None:
     assert summary["recall"] >= 0.4 and summary["precision"] >= 0.7, summary
 
 
+def test_the_ground_that_the_range_gate_cuts_is_not_taken_for_leaves() -> None:
+    # Scene 1000 outdoors: the canopy at 1.2 m over ground that runs on past the range
+    # gate; the strip of ground just in front of the gate broke into leaf-sized pieces.
+    from leafbot.services.world.render import LABEL_BACKGROUND
+
+    scene = make_scene(1000, "outdoor")
+    labels = scene.leaf_id.reshape(-1)
+
+    def on_background(params: dict) -> int:
+        result = LeafSegDetector.from_dict(params).detect(scene.depth_m, scene.intrinsics)
+        return sum(
+            np.mean(labels[d.pixel_indices] == LABEL_BACKGROUND) > 0.5 for d in result.detections
+        )
+
+    assert on_background({"max_gated_ring": 1.0}) >= 5  # the cue off
+    assert on_background({}) <= 1
+
+
 def test_unorganised_cloud_gives_leaves(indoor) -> None:
     from leafbot.services.perception.cloud import depth_to_points
 
