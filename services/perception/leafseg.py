@@ -21,9 +21,11 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
    step, never a tilt), where the normals across the window differ by more than
    `normal_edge_deg` (curvature: branches and petioles are cylinders of a few mm), where
    two neighbours' raw depths jump by more than `jump_sigmas` sigma(z) plus
-   `jump_pixels` pixel footprints, and where the window is mostly invalid. The smooth
-   pixels are then opened with a square whose side is `cut_width_m` at z_ref, which cuts
-   the remaining thin bridges (petioles, twigs, overlap slivers).
+   `jump_pixels` pixel footprints (sigma counted at most `max_jump_sigma_px` footprints:
+   far away the noise outgrows the footprint, and a threshold that grew with it let
+   regions grow over the steps between leaves), and where the window is mostly invalid.
+   The smooth pixels are then opened with a square whose side is `cut_width_m` at z_ref,
+   which cuts the remaining thin bridges (petioles, twigs, overlap slivers).
 5. `label`: connected components (4-connected) of the smooth pixels, grown back over the
    edge bands by a watershed on the raw depth jumps.
 6. `fit`, all regions at once (labelled sums with `np.bincount`, batched `eigh`; no
@@ -155,6 +157,10 @@ class LeafSegParams:
     normal_edge_deg: float = 28.0
     jump_sigmas: float = 6.0
     jump_pixels: float = 3.0
+    # The noise in the jump threshold counts at most this many pixel footprints. Far away
+    # (0.5-1.6 m) the noise outgrows the footprint, and a threshold that grows with it let
+    # the watershed grow regions over the steps between leaves a few cm apart.
+    max_jump_sigma_px: float = 1.0
     min_valid_fraction: float = 0.6
     # Thin structures narrower than this are cut.
     cut_width_m: float = 0.004
@@ -289,6 +295,17 @@ class LeafSegParams:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def jump_m(self, sigma_m: np.ndarray | float, pixel_m: np.ndarray | float) -> Any:
+        """The depth step between neighbours that is an edge: `jump_sigmas` times the noise,
+        the noise counted at most `max_jump_sigma_px` pixel footprints, plus `jump_pixels`
+        footprints (a steep blade's own slope)."""
+        if isinstance(sigma_m, np.ndarray) and sigma_m.dtype == np.float32:
+            js, cap = np.float32(self.jump_sigmas), np.float32(self.max_jump_sigma_px)
+            jp = np.float32(self.jump_pixels)
+        else:
+            js, cap, jp = self.jump_sigmas, self.max_jump_sigma_px, self.jump_pixels
+        return js * np.minimum(sigma_m, cap * pixel_m) + jp * pixel_m
 
     def sigma_m(self, z_m: np.ndarray | float, fx_px: float) -> np.ndarray | float:
         """RMS depth noise at `z_m`, quantisation included."""
@@ -479,7 +496,7 @@ class LeafSegDetector:
         z_near = float(np.percentile(z.reshape(-1)[::7][valid.reshape(-1)[::7]], 1.0))
         cutoff = z_near + p.max_depth_span_m
         # just beyond the gate: a surface that runs on past it (the ground) was cut by it
-        band = p.jump_sigmas * p.sigma_m(cutoff, k.fx_px) + p.jump_pixels * cutoff / k.fx_px
+        band = p.jump_m(p.sigma_m(cutoff, k.fx_px), cutoff / k.fx_px)
         gated = valid & (z > cutoff) & (z <= cutoff + band)
         valid &= z <= cutoff
         dropped["background"] = n_valid - int(np.count_nonzero(valid))
@@ -544,7 +561,7 @@ class LeafSegDetector:
             np.minimum(lo, np.where(ok, b, np.inf), out=lo)
         with np.errstate(invalid="ignore", divide="ignore"):
             zd = total / count
-        thr = p.jump_sigmas * p.sigma_m(zd, k.fx_px) + p.jump_pixels * d * zd / k.fx_px
+        thr = p.jump_m(p.sigma_m(zd, k.fx_px), d * zd / k.fx_px)
         valid = (count * 2 >= d * d) & (hi - lo <= thr)
         f.valid = valid
         f.z = np.where(valid, zd, 0.0).astype(np.float32)
@@ -609,9 +626,7 @@ class LeafSegDetector:
             smooth &= dot >= cos_t
         # Raw jumps between neighbours mark the exact edge line.
         z = f.z
-        jump_thr = (
-            np.float32(p.jump_sigmas) * f.sigma(p, z) + np.float32(p.jump_pixels) * z / k.fx_px
-        )
+        jump_thr = p.jump_m(f.sigma(p, z), z / np.float32(k.fx_px))
         jh = np.abs(z[:, 1:] - z[:, :-1]) > jump_thr[:, 1:]
         jv = np.abs(z[1:, :] - z[:-1, :]) > jump_thr[1:, :]
         smooth[:, 1:] &= ~jh
@@ -634,7 +649,7 @@ class LeafSegDetector:
         if n == 0:
             return seeds, 0
         z = f.z
-        thr = np.float32(p.jump_sigmas) * f.sigma(p, z) + np.float32(p.jump_pixels) * z / f.k.fx_px
+        thr = p.jump_m(f.sigma(p, z), z / np.float32(f.k.fx_px))
         jump = np.zeros_like(z)
         dh = np.abs(z[:, 1:] - z[:, :-1])
         dv = np.abs(z[1:, :] - z[:-1, :])

@@ -91,6 +91,31 @@ def test_the_ground_that_the_range_gate_cuts_is_not_taken_for_leaves() -> None:
     assert on_background({}) <= 1
 
 
+def test_the_jump_threshold_counts_the_noise_at_most_one_footprint() -> None:
+    params = LeafSegParams()
+    # near: the noise (0.35 mm at 0.25 m) is under the footprint (0.6 mm), both count
+    assert params.jump_m(0.00035, 0.0006) == pytest.approx(6 * 0.00035 + 3 * 0.0006)
+    # far: 9.5 mm of noise at 1.3 m against a 3 mm footprint
+    assert params.jump_m(0.0095, 0.003) == pytest.approx((6 + 3) * 0.003)
+    sigma = np.array([0.00035, 0.0095], np.float32)
+    pixel = np.array([0.0006, 0.003], np.float32)
+    assert params.jump_m(sigma, pixel).dtype == np.float32
+
+
+def test_far_frames_keep_the_steps_between_leaves() -> None:
+    # 1.2 m: with the noise uncapped in the jump threshold (as before), the watershed grew
+    # regions across the steps between leaves and the thickness prior dropped them
+    scene = make_scene(1000, "outdoor")
+
+    def recall(params: dict) -> float:
+        result = LeafSegDetector.from_dict(params).detect(scene.depth_m, scene.intrinsics)
+        frame = score_frame(result.detections, scene.leaves, leaf_id_image=scene.leaf_id)
+        return Score([frame]).summary()["recall"]
+
+    uncapped, capped = recall({"max_jump_sigma_px": 100.0}), recall({})
+    assert capped >= uncapped + 0.15, (uncapped, capped)
+
+
 def test_unorganised_cloud_gives_leaves(indoor) -> None:
     from leafbot.services.perception.cloud import depth_to_points
 
