@@ -12,6 +12,10 @@ Errors, over the matched visible leaves: position (blade centroid) per axis and
 Euclidean; the angle between normals (the truth normal turned towards the camera);
 the angle between midribs (stem to tip, so a reversed midrib counts 180 deg); the
 distance between stem points.
+
+Recall is also split by the view: the angle between the blade's normal and the line of
+sight to its centre (`VIEW_BINS_DEG`). A blade seen edge-on is all there and shows a few
+pixels wide strip; the figure says how much of the recall that is.
 """
 
 from __future__ import annotations
@@ -22,6 +26,23 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .types import Detection
+
+#: Upper edges of the view-angle bins of `Score.summary`'s recall_by_view (deg).
+VIEW_BINS_DEG = (60.0, 75.0, 90.0)
+
+
+def view_angle_deg(leaf: TruthLeaf) -> float:
+    """The angle between the blade's normal (either side) and the line of sight to it."""
+    ray = np.asarray(leaf.centre_m, dtype=float)
+    norm = float(np.linalg.norm(ray)) * float(np.linalg.norm(leaf.normal))
+    if norm < 1e-12:
+        return 0.0
+    return float(np.degrees(np.arccos(min(1.0, abs(float(ray @ leaf.normal)) / norm))))
+
+
+def _view_bin(leaf: TruthLeaf) -> int:
+    angle = view_angle_deg(leaf)
+    return next((i for i, top in enumerate(VIEW_BINS_DEG) if angle < top), len(VIEW_BINS_DEG) - 1)
 
 
 @dataclass(frozen=True)
@@ -51,6 +72,9 @@ class FrameScore:
     midrib_err_deg: list[float] = field(default_factory=list)
     stem_err_m: list[float] = field(default_factory=list)
     matches: dict[int, int] = field(default_factory=dict)  # detection index -> leaf id
+    # visible leaves and those found, per view-angle bin (VIEW_BINS_DEG)
+    visible_by_view: list[int] = field(default_factory=lambda: [0] * len(VIEW_BINS_DEG))
+    found_by_view: list[int] = field(default_factory=lambda: [0] * len(VIEW_BINS_DEG))
 
 
 def _angle_deg(u: np.ndarray, v: np.ndarray) -> float:
@@ -123,12 +147,16 @@ def score_frame(
     out = FrameScore(detections=len(detections), correct_detections=len(matches))
     out.matches = matches
     out.visible_leaves = sum(1 for leaf in leaves if leaf.visible >= min_visible)
+    for leaf in leaves:
+        if leaf.visible >= min_visible:
+            out.visible_by_view[_view_bin(leaf)] += 1
     for i, leaf_id in matches.items():
         leaf = by_id[leaf_id]
         if leaf.visible < min_visible:
             continue
         d = detections[i]
         out.found_visible += 1
+        out.found_by_view[_view_bin(leaf)] += 1
         out.position_err_m.append(np.abs(np.asarray(d.position_m) - leaf.centre_m))
         normal = leaf.normal if np.dot(leaf.normal, -leaf.centre_m) >= 0 else -leaf.normal
         out.normal_err_deg.append(_angle_deg(d.normal, normal))
@@ -175,4 +203,17 @@ class Score:
             "midrib_median_deg": float(np.median(midrib)) if midrib else float("nan"),
             "stem_median_mm": float(np.median(stem)) if stem else float("nan"),
             "stem_found": len(stem) / found if found else float("nan"),
+            **self._by_view(),
         }
+
+    def _by_view(self) -> dict[str, float]:
+        """recall_view_<lo>_<hi> and visible_view_<lo>_<hi> per view-angle bin."""
+        out: dict[str, float] = {}
+        lo = 0
+        for b, hi in enumerate(VIEW_BINS_DEG):
+            n = sum(f.visible_by_view[b] for f in self.frames)
+            found = sum(f.found_by_view[b] for f in self.frames)
+            out[f"visible_view_{lo:.0f}_{hi:.0f}"] = float(n)
+            out[f"recall_view_{lo:.0f}_{hi:.0f}"] = found / n if n else float("nan")
+            lo = hi
+        return out

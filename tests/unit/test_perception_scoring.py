@@ -65,3 +65,15 @@ def test_empty_inputs() -> None:
     assert np.isnan(s["recall"]) and np.isnan(s["precision"])
     s = Score([score_frame([detection([0, 0, 0.3], stem=False)], [leaf(0, [0, 0, 0.3])])])
     assert s.summary()["recall"] == 1.0 and np.isnan(s.summary()["stem_median_mm"])
+
+
+def test_recall_is_split_by_the_angle_of_view() -> None:
+    # one blade facing the camera, one seen 80 deg off (nearly edge-on); only the first found
+    edge_on = Rotation.from_euler("x", 80, degrees=True).apply([0, 0, -1.0])
+    c = np.array([0.1, 0, 0.3])
+    side = TruthLeaf(1, c, edge_on, np.array([0, -1.0, 0]), c + [0, 0.04, 0], 0.09, 0.05, 1.0)
+    s = Score([score_frame([detection([0.0, 0, 0.3])], [leaf(0, [0, 0, 0.3]), side])]).summary()
+    assert s["recall"] == 0.5
+    assert s["visible_view_0_60"] == 1 and s["recall_view_0_60"] == 1.0
+    assert s["visible_view_75_90"] == 1 and s["recall_view_75_90"] == 0.0
+    assert s["visible_view_60_75"] == 0 and np.isnan(s["recall_view_60_75"])
