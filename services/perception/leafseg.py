@@ -46,7 +46,8 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
      gives the blade centroid, the normal
      (z, towards the camera), the long in-plane axis (x); length and width from the
      outline's second moments (an obovate blade is 4.16 sigma long and 4.08 sigma
-     wide), thickness from the residuals less the depth noise along the normal;
+     wide), thickness from the residuals less the depth noise along the normal and
+     `thickness_sure` standard errors of the residual variance (noise x sqrt(2 / n));
    - score: soft shape priors (length, width, aspect ratio, thickness / width) times an
      occlusion term (the fraction of the 2-pixel ring around the region that lies in
      front of its plane: a patch of background seen through a gap is behind all its
@@ -126,6 +127,7 @@ _MAY_BE_ZERO = (
     "support_min_valid",
     "curvature_axis_z",
     "stem_surface_max",
+    "thickness_sure",
 )
 _EMPTY_STAGES = ("prepare", "smooth", "normals", "edges", "label", "fit")
 
@@ -172,6 +174,7 @@ class LeafSegParams:
     max_width_m: float = 0.10
     max_aspect: float = 5.0
     max_thickness_ratio: float = 0.25  # residual thickness / width
+    thickness_sure: float = 1.0
     # Regions with fewer pixels than this, or smaller than this fraction of the smallest
     # leaf's length x width at their depth, are speckle (dropped before fitting).
     min_pixels: int = 24
@@ -753,7 +756,11 @@ class LeafSegDetector:
         # Thickness from the residuals, less the depth noise (along the normal).
         noise_var = np.bincount(lp, wts * np.square(f.sigma(p, zp)), m) / np.maximum(wsum, 1e-300)
         cos_n = np.abs(zax[:, 2])
-        thickness = 4.0 * np.sqrt(np.maximum(vals[:, 0] - noise_var * cos_n**2, 0.0))
+        # less `thickness_sure` standard errors of that variance (2 / n of it, squared):
+        # far away, where the noise is a blade's own thickness, its estimate is noisy
+        noise_n = noise_var * cos_n**2
+        sure = p.thickness_sure * noise_n * np.sqrt(2.0 / np.maximum(npts, 1))
+        thickness = 4.0 * np.sqrt(np.maximum(vals[:, 0] - noise_n - sure, 0.0))
         ok = (
             (npts >= p.min_pixels // 2)
             & (length >= p.min_length_m * 0.6)

@@ -61,10 +61,6 @@ def test_detections_are_well_formed(indoor, indoor_result) -> None:
     assert set(indoor_result.timing_ms) == stages
 
 
-@pytest.mark.xfail(
-    reason="known shortfall: 0.5-1.6 m frames fragment (noise, grazing ground); see issue 3",
-    strict=False,
-)
 def test_same_defaults_work_far_away() -> None:
     scene = make_scene(7, "outdoor")
     result = LeafSegDetector().detect(scene.depth_m, scene.intrinsics)
@@ -153,6 +149,23 @@ def test_single_flat_leaf_shaped_patch_is_found() -> None:
     d = result.detections[0]
     np.testing.assert_allclose(d.normal, [0, 0, -1], atol=0.02)
     assert d.size_m[0] == pytest.approx(0.118, rel=0.25)
+
+
+def test_far_blades_are_not_taken_for_thick_ones_by_the_noise_of_their_fit() -> None:
+    # 1.2-1.4 m: a blade's residual variance less the noise is mostly the noise of that
+    # estimate; one standard error less keeps a few more blades and no more false ones
+    def counts(params: dict) -> tuple[int, int]:
+        found = false = 0
+        for seed in (1001, 1002, 1005):
+            scene = make_scene(seed, "outdoor")
+            result = LeafSegDetector.from_dict(params).detect(scene.depth_m, scene.intrinsics)
+            f = score_frame(result.detections, scene.leaves, leaf_id_image=scene.leaf_id)
+            found += f.found_visible
+            false += f.detections - f.correct_detections
+        return found, false
+
+    (plain_found, plain_false), (found, false) = counts({"thickness_sure": 0.0}), counts({})
+    assert found >= plain_found + 2 and false <= plain_false
 
 
 def test_bad_inputs_raise_clear_errors() -> None:
