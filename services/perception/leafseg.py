@@ -128,6 +128,7 @@ _MAY_BE_ZERO = (
     "curvature_axis_z",
     "stem_surface_max",
     "thickness_sure",
+    "max_jump_sigma_px",
 )
 _EMPTY_STAGES = ("prepare", "smooth", "normals", "edges", "label", "fit")
 
@@ -161,7 +162,8 @@ class LeafSegParams:
     jump_pixels: float = 3.0
     # The noise in the jump threshold counts at most this many pixel footprints. Far away
     # (0.5-1.6 m) the noise outgrows the footprint, and a threshold that grows with it let
-    # the watershed grow regions over the steps between leaves a few cm apart.
+    # the watershed grow regions over the steps between leaves a few cm apart. 0: the
+    # footprint term alone; a large value (100): the noise uncapped, as before.
     max_jump_sigma_px: float = 1.0
     min_valid_fraction: float = 0.6
     # Thin structures narrower than this are cut.
@@ -241,6 +243,7 @@ class LeafSegParams:
     min_score: float = 0.3
     # Regions whose ring lies more than this fraction just beyond the range gate are
     # pieces of a surface the gate cut (the score falls to zero from half of it; 1: off).
+    # Gated pixels outside the crop (the valid pixels' bounding box) are not counted.
     max_gated_ring: float = 0.1
     # Refuse inputs with more valid points than this (CloudTooLargeError).
     max_points: int = 2_000_000
@@ -272,6 +275,8 @@ class LeafSegParams:
                 raise ParamsError(f"need {low} < {high}")
         if not 0 < self.foreground_percentile <= 100 or self.min_score > 1:
             raise ParamsError("foreground_percentile must be in (0, 100], min_score <= 1")
+        if self.max_gated_ring > 1:
+            raise ParamsError("max_gated_ring must be in (0, 1] (1: off)")
         if not 0 < self.min_valid_fraction <= 1:
             raise ParamsError("min_valid_fraction must be in (0, 1]")
 
@@ -396,8 +401,9 @@ class LeafSegDetector:
     """leafbot's default detector (see the module docs); implements `LeafDetector`.
 
     `score` in [0, 1] is the product of soft shape priors (length, width, aspect ratio,
-    planarity) and an occlusion term. The midrib x points from the stem to the tip;
-    `stem_m` is the stem point (where the petiole meets the blade).
+    planarity), an occlusion term, a gate term and a cylinder term. The midrib x points
+    from the stem to the tip; `stem_m` is the stem point (where the petiole meets the
+    blade).
     """
 
     name = "default"
@@ -499,7 +505,8 @@ class LeafSegDetector:
         z_near = float(np.percentile(z.reshape(-1)[::7][valid.reshape(-1)[::7]], 1.0))
         cutoff = z_near + p.max_depth_span_m
         # just beyond the gate: a surface that runs on past it (the ground) was cut by it
-        band = p.jump_m(p.sigma_m(cutoff, k.fx_px), cutoff / k.fx_px)
+        # (the noise uncapped here: the gate term's tuning does not follow max_jump_sigma_px)
+        band = p.jump_sigmas * p.sigma_m(cutoff, k.fx_px) + p.jump_pixels * cutoff / k.fx_px
         gated = valid & (z > cutoff) & (z <= cutoff + band)
         valid &= z <= cutoff
         dropped["background"] = n_valid - int(np.count_nonzero(valid))
@@ -567,6 +574,8 @@ class LeafSegDetector:
         thr = p.jump_m(p.sigma_m(zd, k.fx_px), d * zd / k.fx_px)
         valid = (count * 2 >= d * d) & (hi - lo <= thr)
         f.valid = valid
+        if f.gated is not None:
+            f.gated &= ~valid  # a block that is valid is not beyond the gate
         f.z = np.where(valid, zd, 0.0).astype(np.float32)
         f.k = Intrinsics(k.fx_px / d, k.fy_px / d, (k.cx_px - (d - 1) / 2) / d,
                          (k.cy_px - (d - 1) / 2) / d, w, h)  # fmt: skip
@@ -801,7 +810,6 @@ class LeafSegDetector:
         score *= np.where(ring_n > 0, _ramps(-occ, -0.95, -0.8), 1.0)
         # Cut by the range gate: a surface that runs on just beyond it (the ground, a far
         # tree) is not a blade, which ends at its outline.
-        gate_frac = np.zeros(m)
         if f.gated is not None and p.max_gated_ring < 1.0 and f.gated.any():
             gate_l, _ = _ring(lab, f.gated, 2)
             gate_n = np.bincount(gate_l, minlength=m)

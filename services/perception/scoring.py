@@ -14,8 +14,8 @@ the angle between midribs (stem to tip, so a reversed midrib counts 180 deg); th
 distance between stem points.
 
 Recall is also split by the view: the angle between the blade's normal and the line of
-sight to its centre (`VIEW_BINS_DEG`). A blade seen edge-on is all there and shows a few
-pixels wide strip; the figure says how much of the recall that is.
+sight to its centre (`VIEW_BINS_DEG`). A blade seen edge-on is all in view but shows as a
+strip a few pixels wide; the split says how much of the recall such blades cost.
 """
 
 from __future__ import annotations
@@ -27,7 +27,8 @@ import numpy as np
 
 from .types import Detection
 
-#: Upper edges of the view-angle bins of `Score.summary`'s recall_by_view (deg).
+#: Upper edges of the view-angle bins (deg) of `Score.summary`'s recall_view_<lo>_<hi>
+#: and visible_view_<lo>_<hi>.
 VIEW_BINS_DEG = (60.0, 75.0, 90.0)
 
 
