@@ -8,13 +8,22 @@ A cut's sweep (what its collision is judged on) is the chamber's path from the l
 the arm was at rest at home; the way back after the cut, until the arm is at rest at home
 again, is judged on its own (`world/retreat`), so a retreat through a branch is not charged
 to the next leaf's approach.
+
+A cut is judged at the chamber's pose when the gates closed: at the first arm state
+stamped at or after the cutter's report. The arm's states and the cutter's come on
+separate subscriptions; one that falls behind must not have a cut judged where the arm
+was a motion earlier (at a time scale of 10 a whole retrieval takes about a second). The
+visibility render (about 1 s) runs on the truth loop, outside the lock, never in a
+callback.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,6 +56,18 @@ log = logging.getLogger("leafbot.world")
 INTENT_TOLERANCE_M = 0.04
 #: The arm is home when at rest with every joint within this of the home configuration.
 HOME_TOLERANCE_RAD = 0.02
+#: A cut waits at most this long (s, wall) for an arm state from after it; then it is
+#: judged at the last pose known (clocks of two hosts may disagree).
+PENDING_CUT_MAX_S = 0.5
+
+
+@dataclass
+class PendingCut:
+    """A cut the cutter reported before the world had the arm's state from that time."""
+
+    stamp_ns: int
+    publisher: TypedPublisher
+    since_s: float  # time.monotonic() when it came
 
 
 @dataclass
@@ -80,12 +101,18 @@ class World:
         self.retreat: Retreat | None = None
         self.was_moving = False
         self.last_pose: Pose | None = None
+        self.last_arm_stamp_ns: int | None = None
+        self.pending_cut: PendingCut | None = None
+        #: called (outside the lock) after every cut's outcome went out
+        self.on_judged: Callable[[CutOutcome], None] | None = None
+        self.version = 0  # counts changes of the scene or its removals (renders check it)
         self.intended_stem_m: tuple[float, float, float] | None = None
         self.visibility_stale = False
         self._update_visibility()
 
     def reset(self, seed: int) -> None:
         canopy = make_canopy(self.ctx.config, seed, self.model)
+        visible = self._render_visibility(canopy, set())  # (about 1 s: outside the lock)
         with self.lock:
             self.seed, self.canopy = seed, canopy
             if self.retreat is not None:
@@ -96,26 +123,29 @@ class World:
             self.removed.clear()
             self.sweep.clear()
             self.retreat = None
+            self.pending_cut = None
+            self.version += 1
             self.visibility_stale = False
-            self._update_visibility()
+            self.visible = visible
         log.info("scene %d: %d leaves, %d branches", seed, len(canopy.leaves), len(canopy.branches))
 
     def _update_visibility(self) -> None:
+        self.visible = self._render_visibility(self.canopy, self.removed)
+
+    def _render_visibility(self, canopy: Canopy, removed: set[int]) -> dict[int, float]:
         """The visible fraction of each leaf from the camera at the home pose."""
         try:
             from .render import DepthRenderer, intrinsics_d435, visible_fraction
         except ImportError as exc:  # open3d missing: truth without visibility
             log.warning("no visibility in truth: %s", exc)
-            return
+            return {}
         cam = self.model.fk(self.model.home_q, "camera")
         intr = intrinsics_d435(self.ctx.config.camera.width)
-        renderer = DepthRenderer(self.canopy)
-        if self.removed:
-            renderer.remove_leaves(sorted(self.removed))
+        renderer = DepthRenderer(canopy)
+        if removed:
+            renderer.remove_leaves(sorted(removed))
         result = renderer.render(cam.position, cam.quat_xyzw, intr, np.random.default_rng(0))
-        self.visible = dict(
-            visible_fraction(result.leaf_id, self.canopy, cam.position, cam.quat_xyzw, intr)
-        )
+        return dict(visible_fraction(result.leaf_id, canopy, cam.position, cam.quat_xyzw, intr))
 
     def truth(self, pub: TypedPublisher) -> WorldTruth:
         with self.lock:
@@ -154,7 +184,31 @@ class World:
         back under way since a cut ends: its judgement is put on `pub` and returned."""
         pose = (state.tool_pose.position_array(), state.tool_pose.quat_array())
         with self.lock:
+            pending = self.pending_cut
+            if pending is not None and (
+                state.header.stamp_ns >= pending.stamp_ns
+                or time.monotonic() - pending.since_s > PENDING_CUT_MAX_S
+            ):
+                if state.header.stamp_ns < pending.stamp_ns:
+                    log.warning(
+                        "cut %d: no arm state from after it within %.1f s; judged at the "
+                        "last pose known",
+                        self.cut_index + 1,
+                        PENDING_CUT_MAX_S,
+                    )
+                # this state is from after the gates closed: the arm, at rest until the
+                # robot hears of the cut, is still at the cut pose
+                self.last_pose = state.tool_pose
+                self.last_arm_stamp_ns = state.header.stamp_ns
+                self.pending_cut = None
+                outcome = self._judge(pending.publisher)
+            else:
+                outcome = None
+        if outcome is not None:
+            self._published(outcome)
+        with self.lock:
             self.last_pose = state.tool_pose
+            self.last_arm_stamp_ns = state.header.stamp_ns
             # while moving, and where a motion stopped (the corner between two moves)
             record = state.moving or self.was_moving
             self.was_moving = state.moving
@@ -209,65 +263,54 @@ class World:
         return best
 
     def refresh_visibility(self) -> bool:
-        """Bring the leaves' visible fractions up to date after a cut; True if they changed."""
+        """Bring the leaves' visible fractions up to date after a cut; True if they changed.
+        The render runs outside the lock: the arm's and the cutter's callbacks go on."""
         with self.lock:
             if not self.visibility_stale:
                 return False
             self.visibility_stale = False
-            self._update_visibility()
-            return True
+            canopy, removed, version = self.canopy, set(self.removed), self.version
+        visible = self._render_visibility(canopy, removed)
+        with self.lock:
+            if self.version != version:  # cut again or a new scene meanwhile: once more
+                self.visibility_stale = self.visibility_stale or self.canopy is canopy
+                return False
+            self.visible = visible
+        return True
 
     def on_cutter(self, status: CutterStatus, pub: TypedPublisher) -> bool:
-        """Judge a cut when the cutter reports one; True if it did."""
+        """Judge a cut when the cutter reports one; True if it was judged now. A cut
+        reported before the world has an arm state from its time is judged when one comes
+        (`on_arm`); either way the outcome goes on `pub` and to `on_judged`."""
+        earlier = outcome = None
         with self.lock:
             first = self.last_cut_count is None
             new_cut = not first and status.cut_count > (self.last_cut_count or 0)
             self.last_cut_count = status.cut_count
-            if not new_cut or self.last_pose is None:
+            if not new_cut:
                 return False
-            pose = self.last_pose
-            sweep = list(self.sweep)
-            self.sweep.clear()
-            present = [i for i in self.canopy.leaf_ids if i not in self.removed]
-            j = judge_cut(
-                self.canopy,
-                present,
-                pose.position_array(),
-                pose.quat_array(),
-                sweep,
-                target_id=self.intended_leaf(present),
-            )
-            self.cut_index += 1
-            self.removed.update(j.severed_ids)
-            if self.retreat is not None:  # (its poses are in this cut's sweep)
+            if self.pending_cut is not None and self.last_pose is not None:
                 log.warning(
-                    "cut %d came before the arm was home after cut %d: that way back is "
-                    "judged with this cut's approach",
-                    self.cut_index,
-                    self.retreat.cut_index,
+                    "cut %d came before cut %d was judged: that one is judged at the last "
+                    "pose known",
+                    self.cut_index + 2,
+                    self.cut_index + 1,
                 )
-            self.retreat = Retreat(
-                self.cut_index,
-                frozenset(j.collision_branch_ids),
-                [(pose.position_array(), pose.quat_array())],
+                earlier = self._judge(self.pending_cut.publisher)
+            self.pending_cut = None
+            behind = (
+                self.last_arm_stamp_ns is None or self.last_arm_stamp_ns < status.header.stamp_ns
             )
-            # the visibility (a render, about 1 s) is brought up to date after the outcome
-            # and the removal have gone out: until then the camera still drew the cut leaves,
-            # which at a time scale of 10 outlasted the retreat and fooled verification
-            self.visibility_stale = self.visibility_stale or bool(j.severed_ids)
-            outcome = CutOutcome(
-                header=pub.header("base"),
-                scene_seed=self.seed,
-                cut_index=self.cut_index,
-                target_id=j.target_id,
-                category=j.category,
-                captured_ids=list(j.captured_ids),
-                severed_ids=list(j.severed_ids),
-                collateral_ids=list(j.collateral_ids),
-                collision=j.collision,
-                cut_distance_from_stem_m=j.cut_distance_from_stem_m,
-                cutter_pose=pose,
-            )
+            if self.last_pose is None or behind:
+                self.pending_cut = PendingCut(status.header.stamp_ns, pub, time.monotonic())
+            else:
+                outcome = self._judge(pub)
+        for o in (earlier, outcome):
+            if o is not None:
+                self._published(o)
+        return outcome is not None
+
+    def _published(self, outcome: CutOutcome) -> None:
         log.info(
             "cut %d: %s (target %s, captured %s, severed %s%s)",
             outcome.cut_index,
@@ -277,8 +320,60 @@ class World:
             outcome.severed_ids,
             ", collision" if outcome.collision else "",
         )
+        if self.on_judged is not None:
+            self.on_judged(outcome)
+
+    def _judge(self, pub: TypedPublisher) -> CutOutcome:
+        """Judge a cut at the last pose and sweep (the lock held); the outcome goes on
+        `pub` (the removal is known to `truth` from now on)."""
+        pose = self.last_pose
+        assert pose is not None
+        sweep = list(self.sweep)
+        self.sweep.clear()
+        present = [i for i in self.canopy.leaf_ids if i not in self.removed]
+        j = judge_cut(
+            self.canopy,
+            present,
+            pose.position_array(),
+            pose.quat_array(),
+            sweep,
+            target_id=self.intended_leaf(present),
+        )
+        self.cut_index += 1
+        self.removed.update(j.severed_ids)
+        if j.severed_ids:
+            self.version += 1
+        if self.retreat is not None:  # (its poses are in this cut's sweep)
+            log.warning(
+                "cut %d came before the arm was home after cut %d: that way back is "
+                "judged with this cut's approach",
+                self.cut_index,
+                self.retreat.cut_index,
+            )
+        self.retreat = Retreat(
+            self.cut_index,
+            frozenset(j.collision_branch_ids),
+            [(pose.position_array(), pose.quat_array())],
+        )
+        # the visibility (a render, about 1 s) is brought up to date after the outcome and
+        # the removal have gone out: until then the camera still drew the cut leaves,
+        # which at a time scale of 10 outlasted the retreat and fooled verification
+        self.visibility_stale = self.visibility_stale or bool(j.severed_ids)
+        outcome = CutOutcome(
+            header=pub.header("base"),
+            scene_seed=self.seed,
+            cut_index=self.cut_index,
+            target_id=j.target_id,
+            category=j.category,
+            captured_ids=list(j.captured_ids),
+            severed_ids=list(j.severed_ids),
+            collateral_ids=list(j.collateral_ids),
+            collision=j.collision,
+            cut_distance_from_stem_m=j.cut_distance_from_stem_m,
+            cutter_pose=pose,
+        )
         pub.put(outcome)
-        return True
+        return outcome
 
 
 def run(ctx: ServiceContext) -> None:
@@ -304,17 +399,17 @@ def run(ctx: ServiceContext) -> None:
 
     retreat_pub = ctx.bus.publisher(keys.WORLD_RETREAT)
 
+    # the camera drops the severed leaves from its next frame
+    world.on_judged = lambda outcome: publish_truth()
     ctx.bus.subscribe(keys.ARM_STATE, ArmState, lambda s: world.on_arm(s, retreat_pub))
     ctx.bus.subscribe(keys.ORCHESTRATOR_STATE, OrchestratorState, world.on_orchestrator)
-
-    def on_cutter(status: CutterStatus) -> None:
-        if world.on_cutter(status, outcome_pub):
-            publish_truth()  # the camera drops the severed leaves from its next frame
-            if world.refresh_visibility():
-                publish_truth()
-
-    ctx.bus.subscribe(keys.CUTTER_STATUS, CutterStatus, on_cutter)
+    ctx.bus.subscribe(keys.CUTTER_STATUS, CutterStatus, lambda s: world.on_cutter(s, outcome_pub))
     ctx.bus.serve(keys.WORLD_CMD, WorldCommand, handle)
     ctx.bus.declare_alive()
     log.info("world ready: scene %d, %d leaves", world.seed, len(world.canopy.leaves))
-    RateLoop(ctx.config.world.truth_rate_hz, ctx.stop).run(publish_truth)
+
+    def tick() -> None:
+        world.refresh_visibility()  # after a cut: the render, here and not in a callback
+        publish_truth()
+
+    RateLoop(ctx.config.world.truth_rate_hz, ctx.stop).run(tick)

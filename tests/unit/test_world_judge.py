@@ -161,21 +161,23 @@ def test_bad_inputs_raise_world_errors():
         ideal_cut_pose(canopy.leaves[0], petiole_margin_m=-0.01)
 
 
+def _clean_leaf(world):
+    """A visible leaf of the world's scene whose ideal cut is clean."""
+    return next(
+        lf
+        for lf in world.canopy.leaves
+        if world.visible.get(lf.leaf_id, 0.0) > 0.5
+        and judge_cut(world.canopy, world.canopy.leaf_ids, *ideal_cut_pose(lf)).category == "clean"
+    )
+
+
 def test_a_cut_goes_out_before_the_visibility_render_and_then_updates_it():
     """The world service's cut: the outcome and the removal are published at once (the
     camera stops drawing the cut leaf), the slow visibility render comes after."""
     from leafbot.schemas import ArmState, Pose
 
     world = _world()
-
-    def clean(lf) -> bool:  # a visible leaf whose ideal cut is clean (no branch in the way)
-        return (
-            world.visible.get(lf.leaf_id, 0.0) > 0.5
-            and judge_cut(world.canopy, world.canopy.leaf_ids, *ideal_cut_pose(lf)).category
-            == "clean"
-        )
-
-    leaf = next(lf for lf in world.canopy.leaves if clean(lf))
+    leaf = _clean_leaf(world)
     p, q = ideal_cut_pose(leaf)
     pub = _Pub()
     world.on_arm(ArmState(header=_header(), joints_rad=[0.0] * 6,
@@ -190,6 +192,87 @@ def test_a_cut_goes_out_before_the_visibility_render_and_then_updates_it():
     assert world.refresh_visibility()
     assert world.visible.get(leaf.leaf_id, 0.0) == 0.0
     assert not world.refresh_visibility()  # nothing left to do
+
+
+def test_a_cut_is_judged_at_the_arm_pose_from_after_the_gates_closed():
+    """The cutter's report can overtake the arm's states (separate subscriptions, a callback
+    thread behind): the cut waits for an arm state stamped at or after it, and is judged
+    there, not a motion earlier (at a time scale of 10 a retrieval takes about 1 s)."""
+    from leafbot.schemas import ArmState, CutterStatus, Header, Pose
+
+    world = _world()
+    leaf = _clean_leaf(world)
+    cut_pose = Pose.from_arrays(*ideal_cut_pose(leaf))
+    p, q = ideal_cut_pose(leaf)
+    r = Rotation.from_quat(q).as_matrix()
+    offset_pose = Pose.from_arrays(p - 0.15 * r[:, 2], q)  # 15 cm back along the approach
+
+    def arm(pose, stamp_ns):
+        head = Header(stamp_ns=stamp_ns, seq=1, frame_id="base", source="t")
+        return ArmState(header=head, joints_rad=[0.0] * 6, tool_pose=pose, moving=False,
+                        phase="idle")  # fmt: skip
+
+    def cutter(count, stamp_ns):
+        c = _cutter(count)
+        return CutterStatus(**{**{f: getattr(c, f) for f in c.__struct_fields__},
+                               "header": Header(stamp_ns=stamp_ns, seq=1, frame_id="base",
+                                                source="t")})  # fmt: skip
+
+    pub = _Pub()
+    judged = []
+    world.on_judged = judged.append
+    world.on_cutter(cutter(0, 50), pub)
+    world.on_arm(arm(offset_pose, 100), pub)  # the last state the world has handled
+    assert not world.on_cutter(cutter(1, 200), pub)  # gates closed at 200: wait
+    assert pub.sent == [] and world.pending_cut is not None
+    world.on_arm(arm(cut_pose, 150), pub)  # the approach's end, still before the cut
+    assert pub.sent == []
+    world.on_arm(arm(cut_pose, 210), pub)  # after it: judged here
+    (outcome,) = pub.sent
+    assert judged == [outcome] and world.pending_cut is None
+    assert outcome.category == "clean" and leaf.leaf_id in outcome.captured_ids
+    # at the offset pose, where the world would have judged it before, it severs nothing
+    stale = judge_cut(world.canopy, [leaf.leaf_id], offset_pose.position_array(), q)
+    assert leaf.leaf_id not in stale.severed_ids
+
+    # a cut that no later arm state follows within PENDING_CUT_MAX_S is judged at the last
+    # pose known (with a warning), not lost
+    world.on_cutter(cutter(2, 10**12), pub)
+    assert len(pub.sent) == 1 and world.pending_cut is not None
+    world.pending_cut.since_s -= 1.0
+    world.on_arm(arm(cut_pose, 300), pub)
+    assert len(pub.sent) == 2 and world.pending_cut is None
+
+
+def test_the_visibility_render_holds_no_lock():
+    """After a cut the render (about 1 s) runs without the lock: the arm's and the cutter's
+    callbacks are not held up behind it."""
+    import threading
+
+    world = _world()
+    leaf = _clean_leaf(world)
+    world.removed.add(leaf.leaf_id)
+    world.visibility_stale = True
+    render = world._render_visibility
+    free = []
+
+    def take_and_give_back() -> None:
+        if world.lock.acquire(timeout=1.0):
+            world.lock.release()
+            free.append(True)
+        else:
+            free.append(False)
+
+    def probe(canopy, removed):
+        t = threading.Thread(target=take_and_give_back)  # another callback's thread
+        t.start()
+        t.join()
+        return render(canopy, removed)
+
+    world._render_visibility = probe
+    assert world.refresh_visibility()
+    assert free == [True]
+    assert world.visible.get(leaf.leaf_id, 0.0) == 0.0
 
 
 def test_a_retreat_through_a_branch_is_judged_on_its_own_not_charged_to_the_next_cut():
