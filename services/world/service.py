@@ -310,6 +310,27 @@ class World:
                 self._published(o)
         return outcome is not None
 
+    def flush_pending(self) -> bool:
+        """Judge a cut that has waited more than `PENDING_CUT_MAX_S` for an arm state (the
+        arm fell silent) at the last pose known; True if it did. The truth loop calls it."""
+        with self.lock:
+            pending = self.pending_cut
+            if (
+                pending is None
+                or self.last_pose is None
+                or time.monotonic() - pending.since_s <= PENDING_CUT_MAX_S
+            ):
+                return False
+            log.warning(
+                "cut %d: no arm state from after it within %.1f s; judged at the last pose known",
+                self.cut_index + 1,
+                PENDING_CUT_MAX_S,
+            )
+            self.pending_cut = None
+            outcome = self._judge(pending.publisher)
+        self._published(outcome)
+        return True
+
     def _published(self, outcome: CutOutcome) -> None:
         log.info(
             "cut %d: %s (target %s, captured %s, severed %s%s)",
@@ -409,6 +430,7 @@ def run(ctx: ServiceContext) -> None:
     log.info("world ready: scene %d, %d leaves", world.seed, len(world.canopy.leaves))
 
     def tick() -> None:
+        world.flush_pending()
         world.refresh_visibility()  # after a cut: the render, here and not in a callback
         publish_truth()
 

@@ -242,6 +242,11 @@ def test_a_cut_is_judged_at_the_arm_pose_from_after_the_gates_closed():
     world.pending_cut.since_s -= 1.0
     world.on_arm(arm(cut_pose, 300), pub)
     assert len(pub.sent) == 2 and world.pending_cut is None
+    # nor when the arm falls silent: the truth loop judges it
+    world.on_cutter(cutter(3, 10**12), pub)
+    assert not world.flush_pending()  # not yet
+    world.pending_cut.since_s -= 1.0
+    assert world.flush_pending() and len(pub.sent) == 3 and world.pending_cut is None
 
 
 def test_the_visibility_render_holds_no_lock():
