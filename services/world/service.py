@@ -9,8 +9,9 @@ the arm was at rest at home; the way back after the cut, until the arm is at res
 again, is judged on its own (`world/retreat`), so a retreat through a branch is not charged
 to the next leaf's approach.
 
-A cut is judged at the chamber's pose when the gates closed: at the first arm state
-stamped at or after the cutter's report. The arm's states and the cutter's come on
+A cut is judged at the chamber's pose when the gates closed: at the last arm state
+stamped before the cutter's report, once one stamped after it has come (so that none
+from before is still on its way). The arm's states and the cutter's come on
 separate subscriptions; one that falls behind must not have a cut judged where the arm
 was a motion earlier (at a time scale of 10 a whole retrieval takes about a second). The
 visibility render (about 1 s) runs on the truth loop, outside the lock, never in a
@@ -196,10 +197,10 @@ class World:
                         self.cut_index + 1,
                         PENDING_CUT_MAX_S,
                     )
-                # this state is from after the gates closed: the arm, at rest until the
-                # robot hears of the cut, is still at the cut pose
-                self.last_pose = state.tool_pose
-                self.last_arm_stamp_ns = state.header.stamp_ns
+                # this state is from after the gates closed, so the world has every state
+                # from before: the last of them is where the arm was when they closed (this
+                # one may already be on the way back: at a time scale of 10 the states of
+                # 25 Hz are 0.4 robot seconds apart)
                 self.pending_cut = None
                 outcome = self._judge(pending.publisher)
             else:

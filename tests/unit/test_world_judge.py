@@ -196,8 +196,9 @@ def test_a_cut_goes_out_before_the_visibility_render_and_then_updates_it():
 
 def test_a_cut_is_judged_at_the_arm_pose_from_after_the_gates_closed():
     """The cutter's report can overtake the arm's states (separate subscriptions, a callback
-    thread behind): the cut waits for an arm state stamped at or after it, and is judged
-    there, not a motion earlier (at a time scale of 10 a retrieval takes about 1 s)."""
+    thread behind): the cut waits for an arm state stamped at or after it, and is judged at
+    the last one from before it, not a motion earlier (at a time scale of 10 a retrieval
+    takes about 1 s) nor on the way back."""
     from leafbot.schemas import ArmState, CutterStatus, Header, Pose
 
     world = _world()
@@ -227,7 +228,8 @@ def test_a_cut_is_judged_at_the_arm_pose_from_after_the_gates_closed():
     assert pub.sent == [] and world.pending_cut is not None
     world.on_arm(arm(cut_pose, 150), pub)  # the approach's end, still before the cut
     assert pub.sent == []
-    world.on_arm(arm(cut_pose, 210), pub)  # after it: judged here
+    # after the cut, and already on the way back: judged at the state before it
+    world.on_arm(arm(offset_pose, 210), pub)
     (outcome,) = pub.sent
     assert judged == [outcome] and world.pending_cut is None
     assert outcome.category == "clean" and leaf.leaf_id in outcome.captured_ids
