@@ -10,8 +10,9 @@ again, is judged on its own (`world/retreat`), so a retreat through a branch is 
 to the next leaf's approach.
 
 A cut is judged at the chamber's pose when the gates closed: at the last arm state
-stamped before the cutter's report, once one stamped after it has come (so that none
-from before is still on its way). The arm's states and the cutter's come on
+stamped at or before the cutter's report, once one stamped after it has come (so that
+none from before is still on its way; a report that comes late is judged at once, at
+that earlier state). The arm's states and the cutter's come on
 separate subscriptions; one that falls behind must not have a cut judged where the arm
 was a motion earlier (at a time scale of 10 a whole retrieval takes about a second). The
 visibility render (about 1 s) runs on the truth loop, outside the lock, never in a
@@ -71,6 +72,18 @@ class PendingCut:
     since_s: float  # time.monotonic() when it came
 
 
+@dataclass(frozen=True)
+class ArmSample:
+    """One arm state as the world took it: its stamp, when it came, the chamber's pose, and
+    how far the sweep then reached (`epoch` counts the sweep's restarts at home)."""
+
+    stamp_ns: int
+    received_s: float
+    pose: Pose
+    epoch: int
+    n_sweep: int
+
+
 @dataclass
 class Retreat:
     """The way back after a cut: the chamber's poses from the cut pose on, and the branches
@@ -102,11 +115,13 @@ class World:
         self.retreat: Retreat | None = None
         self.was_moving = False
         self.last_pose: Pose | None = None
-        self.last_arm_stamp_ns: int | None = None
+        self.samples: deque[ArmSample] = deque(maxlen=250)  # the last 10 s at 25 Hz
+        self.sweep_epoch = 0
         self.pending_cut: PendingCut | None = None
         #: called (outside the lock) after every cut's outcome went out
         self.on_judged: Callable[[CutOutcome], None] | None = None
         self.version = 0  # counts changes of the scene or its removals (renders check it)
+        self.visible_version = 0  # the version `visible` was rendered from
         self.intended_stem_m: tuple[float, float, float] | None = None
         self.visibility_stale = False
         self._update_visibility()
@@ -114,7 +129,12 @@ class World:
     def reset(self, seed: int) -> None:
         canopy = make_canopy(self.ctx.config, seed, self.model)
         visible = self._render_visibility(canopy, set())  # (about 1 s: outside the lock)
+        earlier = None
         with self.lock:
+            if self.pending_cut is not None and self.samples:
+                log.warning("new scene before cut %d was judged: judged now", self.cut_index + 1)
+                earlier = self._judge_pending(self.pending_cut, timed_out=True)
+            self.pending_cut = None
             self.seed, self.canopy = seed, canopy
             if self.retreat is not None:
                 log.warning(
@@ -123,11 +143,14 @@ class World:
                 )
             self.removed.clear()
             self.sweep.clear()
+            self.sweep_epoch += 1
+            self.samples.clear()
             self.retreat = None
-            self.pending_cut = None
             self.version += 1
             self.visibility_stale = False
-            self.visible = visible
+            self.visible, self.visible_version = visible, self.version
+        if earlier is not None:
+            self._published(earlier)
         log.info("scene %d: %d leaves, %d branches", seed, len(canopy.leaves), len(canopy.branches))
 
     def _update_visibility(self) -> None:
@@ -181,35 +204,15 @@ class World:
         return bool(np.all(np.abs(d) <= HOME_TOLERANCE_RAD))
 
     def on_arm(self, state: ArmState, pub: TypedPublisher) -> RetreatOutcome | None:
-        """Follow the chamber. At rest at home a retrieval's sweep starts afresh, and a way
-        back under way since a cut ends: its judgement is put on `pub` and returned."""
+        """Follow the chamber. A cut waiting for an arm state from after it is judged now
+        (`_judge_pending`). At rest at home a retrieval's sweep starts afresh, and a way back
+        under way since a cut ends: its judgement is put on `pub` and returned."""
         pose = (state.tool_pose.position_array(), state.tool_pose.quat_array())
-        with self.lock:
-            pending = self.pending_cut
-            if pending is not None and (
-                state.header.stamp_ns >= pending.stamp_ns
-                or time.monotonic() - pending.since_s > PENDING_CUT_MAX_S
-            ):
-                if state.header.stamp_ns < pending.stamp_ns:
-                    log.warning(
-                        "cut %d: no arm state from after it within %.1f s; judged at the "
-                        "last pose known",
-                        self.cut_index + 1,
-                        PENDING_CUT_MAX_S,
-                    )
-                # this state is from after the gates closed, so the world has every state
-                # from before: the last of them is where the arm was when they closed (this
-                # one may already be on the way back: at a time scale of 10 the states of
-                # 25 Hz are 0.4 robot seconds apart)
-                self.pending_cut = None
-                outcome = self._judge(pending.publisher)
-            else:
-                outcome = None
-        if outcome is not None:
-            self._published(outcome)
+        now = time.monotonic()
+        judged: CutOutcome | None = None
+        done: Retreat | None = None
         with self.lock:
             self.last_pose = state.tool_pose
-            self.last_arm_stamp_ns = state.header.stamp_ns
             # while moving, and where a motion stopped (the corner between two moves)
             record = state.moving or self.was_moving
             self.was_moving = state.moving
@@ -217,15 +220,33 @@ class World:
                 self.sweep.append(pose)
             if self.retreat is not None and record:
                 self.retreat.poses.append(pose)
-            if not self.at_home(state):
-                return None
-            self.sweep.clear()
-            self.sweep.append(pose)
-            done, self.retreat = self.retreat, None
-            if done is None:
-                return None
-            done.poses.append(pose)
+            self.samples.append(
+                ArmSample(
+                    state.header.stamp_ns, now, state.tool_pose, self.sweep_epoch, len(self.sweep)
+                )
+            )
+            pending = self.pending_cut
+            if pending is not None and (
+                state.header.stamp_ns >= pending.stamp_ns
+                or now - pending.since_s > PENDING_CUT_MAX_S
+            ):
+                self.pending_cut = None
+                judged = self._judge_pending(
+                    pending, timed_out=state.header.stamp_ns < pending.stamp_ns
+                )
+            at_home = self.at_home(state)
+            if at_home:
+                self.sweep.clear()
+                self.sweep_epoch += 1
+                self.sweep.append(pose)
+                done, self.retreat = self.retreat, None
+                if done is not None:
+                    done.poses.append(pose)
             canopy, seed = self.canopy, self.seed
+        if judged is not None:
+            self._published(judged)
+        if done is None:
+            return None
         # (outside the lock: 14 ms median for a way back from a cut pose to home, and a
         # canopy is never changed, only replaced)
         hit = chamber_collisions(canopy, done.poses)
@@ -265,24 +286,31 @@ class World:
 
     def refresh_visibility(self) -> bool:
         """Bring the leaves' visible fractions up to date after a cut; True if they changed.
-        The render runs outside the lock: the arm's and the cutter's callbacks go on."""
+        The render runs outside the lock: the arm's and the cutter's callbacks go on. A cut
+        during the render leaves it in place and asks for another."""
         with self.lock:
             if not self.visibility_stale:
                 return False
             self.visibility_stale = False
             canopy, removed, version = self.canopy, set(self.removed), self.version
-        visible = self._render_visibility(canopy, removed)
+        try:
+            visible = self._render_visibility(canopy, removed)
+        except Exception:
+            with self.lock:
+                self.visibility_stale = True  # try again on the next tick
+            raise
         with self.lock:
-            if self.version != version:  # cut again or a new scene meanwhile: once more
-                self.visibility_stale = self.visibility_stale or self.canopy is canopy
-                return False
-            self.visible = visible
+            if self.canopy is not canopy or version <= self.visible_version:
+                return False  # a new scene (its render came with it), or an older render
+            self.visible, self.visible_version = visible, version
+            if self.version != version:  # cut again meanwhile: once more
+                self.visibility_stale = True
         return True
 
     def on_cutter(self, status: CutterStatus, pub: TypedPublisher) -> bool:
         """Judge a cut when the cutter reports one; True if it was judged now. A cut
-        reported before the world has an arm state from its time is judged when one comes
-        (`on_arm`); either way the outcome goes on `pub` and to `on_judged`."""
+        reported before the world has an arm state from its time waits for one (`on_arm`,
+        `flush_pending`); either way the outcome goes on `pub` and to `on_judged`."""
         earlier = outcome = None
         with self.lock:
             first = self.last_cut_count is None
@@ -290,22 +318,22 @@ class World:
             self.last_cut_count = status.cut_count
             if not new_cut:
                 return False
-            if self.pending_cut is not None and self.last_pose is not None:
-                log.warning(
-                    "cut %d came before cut %d was judged: that one is judged at the last "
-                    "pose known",
-                    self.cut_index + 2,
-                    self.cut_index + 1,
-                )
-                earlier = self._judge(self.pending_cut.publisher)
-            self.pending_cut = None
-            behind = (
-                self.last_arm_stamp_ns is None or self.last_arm_stamp_ns < status.header.stamp_ns
-            )
-            if self.last_pose is None or behind:
-                self.pending_cut = PendingCut(status.header.stamp_ns, pub, time.monotonic())
+            if self.pending_cut is not None:
+                if self.samples:
+                    log.warning(
+                        "cut %d came before cut %d was judged: that one is judged now",
+                        self.cut_index + 2,
+                        self.cut_index + 1,
+                    )
+                    earlier = self._judge_pending(self.pending_cut, timed_out=True)
+                else:
+                    log.warning("cut %d: no arm state came at all; not judged", self.cut_index + 1)
+                self.pending_cut = None
+            cut = PendingCut(status.header.stamp_ns, pub, time.monotonic())
+            if self.samples and self.samples[-1].stamp_ns >= cut.stamp_ns:
+                outcome = self._judge_pending(cut, timed_out=False)  # a late report
             else:
-                outcome = self._judge(pub)
+                self.pending_cut = cut
         for o in (earlier, outcome):
             if o is not None:
                 self._published(o)
@@ -313,22 +341,18 @@ class World:
 
     def flush_pending(self) -> bool:
         """Judge a cut that has waited more than `PENDING_CUT_MAX_S` for an arm state (the
-        arm fell silent) at the last pose known; True if it did. The truth loop calls it."""
+        arm fell silent) where the arm was when the report came; True if it did. The truth
+        loop calls it."""
         with self.lock:
             pending = self.pending_cut
             if (
                 pending is None
-                or self.last_pose is None
+                or not self.samples
                 or time.monotonic() - pending.since_s <= PENDING_CUT_MAX_S
             ):
                 return False
-            log.warning(
-                "cut %d: no arm state from after it within %.1f s; judged at the last pose known",
-                self.cut_index + 1,
-                PENDING_CUT_MAX_S,
-            )
             self.pending_cut = None
-            outcome = self._judge(pending.publisher)
+            outcome = self._judge_pending(pending, timed_out=True)
         self._published(outcome)
         return True
 
@@ -343,15 +367,43 @@ class World:
             ", collision" if outcome.collision else "",
         )
         if self.on_judged is not None:
-            self.on_judged(outcome)
+            try:
+                self.on_judged(outcome)
+            except Exception:  # the outcome went out; the world goes on
+                log.exception("cut %d: after its outcome", outcome.cut_index)
 
-    def _judge(self, pub: TypedPublisher) -> CutOutcome:
-        """Judge a cut at the last pose and sweep (the lock held); the outcome goes on
-        `pub` (the removal is known to `truth` from now on)."""
-        pose = self.last_pose
-        assert pose is not None
+    def _judge_pending(self, cut: PendingCut, *, timed_out: bool) -> CutOutcome:
+        """Judge `cut` at the last arm state stamped at or before it, or (`timed_out`: no
+        state from after it came; the arm's clock may differ) at the last one received
+        before its report; the lock held, some sample there."""
+        if timed_out:
+            log.warning(
+                "cut %d: no arm state from after it within %.1f s; judged where the arm was "
+                "when the cutter's report came",
+                self.cut_index + 1,
+                PENDING_CUT_MAX_S,
+            )
+            before = [x for x in self.samples if x.received_s <= cut.since_s]
+        else:
+            before = [x for x in self.samples if x.stamp_ns <= cut.stamp_ns]
+        sample = before[-1] if before else self.samples[0]
         sweep = list(self.sweep)
-        self.sweep.clear()
+        if sample.epoch == self.sweep_epoch:
+            up_to, after = sweep[: sample.n_sweep], sweep[sample.n_sweep :]
+        else:  # the arm has been home since: the way there is gone
+            up_to, after = [], sweep
+        return self._judge(cut.publisher, sample.pose, up_to, after)
+
+    def _judge(
+        self,
+        pub: TypedPublisher,
+        pose: Pose,
+        sweep: list[tuple[np.ndarray, np.ndarray]],
+        after: list[tuple[np.ndarray, np.ndarray]],
+    ) -> CutOutcome:
+        """Judge a cut at `pose` after `sweep` (the lock held); `after` are the chamber's
+        poses since, the start of the way back. The outcome goes on `pub` (the removal is
+        known to `truth` from now on)."""
         present = [i for i in self.canopy.leaf_ids if i not in self.removed]
         j = judge_cut(
             self.canopy,
@@ -365,6 +417,8 @@ class World:
         self.removed.update(j.severed_ids)
         if j.severed_ids:
             self.version += 1
+        self.sweep.clear()
+        self.sweep.extend(after)
         if self.retreat is not None:  # (its poses are in this cut's sweep)
             log.warning(
                 "cut %d came before the arm was home after cut %d: that way back is "
@@ -375,7 +429,7 @@ class World:
         self.retreat = Retreat(
             self.cut_index,
             frozenset(j.collision_branch_ids),
-            [(pose.position_array(), pose.quat_array())],
+            [(pose.position_array(), pose.quat_array()), *after],
         )
         # the visibility (a render, about 1 s) is brought up to date after the outcome and
         # the removal have gone out: until then the camera still drew the cut leaves,
@@ -431,8 +485,11 @@ def run(ctx: ServiceContext) -> None:
     log.info("world ready: scene %d, %d leaves", world.seed, len(world.canopy.leaves))
 
     def tick() -> None:
-        world.flush_pending()
-        world.refresh_visibility()  # after a cut: the render, here and not in a callback
-        publish_truth()
+        # (each step on its own: one that fails must not stop the truth or the others)
+        for step in (world.flush_pending, world.refresh_visibility, publish_truth):
+            try:
+                step()  # refresh_visibility: after a cut the render, here, not in a callback
+            except Exception:
+                log.exception("world: %s failed", getattr(step, "__name__", step))
 
     RateLoop(ctx.config.world.truth_rate_hz, ctx.stop).run(tick)

@@ -194,6 +194,96 @@ def test_a_cut_goes_out_before_the_visibility_render_and_then_updates_it():
     assert not world.refresh_visibility()  # nothing left to do
 
 
+def _arm_at(pose, stamp_ns: int, moving: bool = False, joints=None):
+    from leafbot.schemas import ArmState, Header
+
+    head = Header(stamp_ns=stamp_ns, seq=1, frame_id="base", source="t")
+    joints = [0.0] * 6 if joints is None else [float(v) for v in joints]
+    return ArmState(header=head, joints_rad=joints, tool_pose=pose, moving=moving,
+                    phase="idle")  # fmt: skip
+
+
+def _home(world, stamp_ns: int, pub) -> None:
+    """The arm at rest at home (a retrieval's sweep starts there)."""
+    from leafbot.schemas import Pose
+
+    q = world.model.home_q
+    fk = world.model.fk(q, "cutter")
+    world.on_arm(_arm_at(Pose.from_arrays(fk.position, fk.quat_xyzw), stamp_ns, joints=q), pub)
+
+
+def _cutter_at(count: int, stamp_ns: int):
+    from leafbot.schemas import CutterStatus, Header
+
+    c = _cutter(count)
+    head = Header(stamp_ns=stamp_ns, seq=1, frame_id="base", source="t")
+    return CutterStatus(**{**{f: getattr(c, f) for f in c.__struct_fields__}, "header": head})
+
+
+def _poses(leaf):
+    """The leaf's ideal cut pose, and poses 15 cm and 2 cm back along its approach."""
+    from leafbot.schemas import Pose
+
+    p, q = ideal_cut_pose(leaf)
+    z = Rotation.from_quat(q).as_matrix()[:, 2]
+    return (Pose.from_arrays(p, q), Pose.from_arrays(p - 0.15 * z, q),
+            Pose.from_arrays(p - 0.02 * z, q))  # fmt: skip
+
+
+def test_a_cut_is_judged_where_the_arm_was_in_whatever_order_the_reports_come(monkeypatch):
+    from leafbot.services.world import service
+
+    world = _world()
+    leaves = [lf for lf in world.canopy.leaves if world.visible.get(lf.leaf_id, 0.0) > 0.5]
+    clean = [
+        lf
+        for lf in leaves
+        if judge_cut(world.canopy, world.canopy.leaf_ids, *ideal_cut_pose(lf)).category == "clean"
+    ]
+    from leafbot.schemas import CutOutcome
+
+    pub = _Pub()
+
+    def cuts() -> list:
+        return [o for o in pub.sent if isinstance(o, CutOutcome)]
+
+    world.on_cutter(_cutter_at(0, 1), pub)
+    # 1. the cutter's report before any arm state: judged at the first one that comes
+    cut, _, back = _poses(clean[0])
+    assert not world.on_cutter(_cutter_at(1, 100), pub)
+    world.on_arm(_arm_at(cut, 150), pub)
+    assert [o.category for o in cuts()] == ["clean"]
+    # 2. a report that comes late, the arm already on the way back: judged at the state
+    #    from before it, not at the newest one (2 cm back: a near miss)
+    _home(world, 160, pub)
+    cut, _, back = _poses(clean[1])
+    world.on_arm(_arm_at(cut, 200), pub)
+    world.on_arm(_arm_at(back, 260, moving=True), pub)
+    assert world.on_cutter(_cutter_at(2, 230), pub)
+    assert cuts()[-1].category == "clean" and clean[1].leaf_id in cuts()[-1].captured_ids
+    # 3. no state from after it within PENDING_CUT_MAX_S (the arm's clock behind): judged
+    #    where the arm was when the report came, not where it went since
+    _home(world, 270, pub)
+    cut, _, back = _poses(clean[2])
+    world.on_arm(_arm_at(cut, 300), pub)
+    assert not world.on_cutter(_cutter_at(3, 10**12), pub)
+    monkeypatch.setattr(service, "PENDING_CUT_MAX_S", 0.0)  # it has waited long enough
+    world.on_arm(_arm_at(back, 400, moving=True), pub)
+    assert len(cuts()) == 3 and cuts()[-1].category == "clean"
+
+    # 4. a hook that fails loses neither the outcome nor the arm state that judged it
+    def boom(outcome):
+        raise RuntimeError("hook")
+
+    world.on_judged = boom
+    _home(world, 450, pub)
+    cut, _, _ = _poses(clean[3])
+    world.on_arm(_arm_at(cut, 500), pub)
+    world.on_cutter(_cutter_at(4, 550), pub)
+    world.on_arm(_arm_at(cut, 600), pub)
+    assert len(cuts()) == 4 and world.samples[-1].stamp_ns == 600
+
+
 def test_a_cut_is_judged_at_the_arm_pose_from_after_the_gates_closed():
     """The cutter's report can overtake the arm's states (separate subscriptions, a callback
     thread behind): the cut waits for an arm state stamped at or after it, and is judged at
@@ -258,7 +348,8 @@ def test_the_visibility_render_holds_no_lock():
 
     world = _world()
     leaf = _clean_leaf(world)
-    world.removed.add(leaf.leaf_id)
+    world.removed.add(leaf.leaf_id)  # as a cut does
+    world.version += 1
     world.visibility_stale = True
     render = world._render_visibility
     free = []
@@ -280,6 +371,34 @@ def test_the_visibility_render_holds_no_lock():
     assert world.refresh_visibility()
     assert free == [True]
     assert world.visible.get(leaf.leaf_id, 0.0) == 0.0
+
+    # a cut while it renders: that render stands (it is newer than what was there), and
+    # another one follows for the second cut; a render that fails is tried again
+    other = next(lf for lf in world.canopy.leaves
+                 if world.visible.get(lf.leaf_id, 0.0) > 0.5 and lf is not leaf)  # fmt: skip
+
+    def cut_meanwhile(canopy, removed):
+        with world.lock:
+            world.removed.add(other.leaf_id)
+            world.version += 1
+        return render(canopy, removed)
+
+    world.visibility_stale = True
+    world.version += 1
+    world._render_visibility = cut_meanwhile
+    assert world.refresh_visibility() and world.visibility_stale
+    assert world.visible.get(other.leaf_id, 0.0) > 0.5  # (rendered before that cut)
+
+    def fails(canopy, removed):
+        raise RuntimeError("render")
+
+    world._render_visibility = fails
+    with pytest.raises(RuntimeError):
+        world.refresh_visibility()
+    assert world.visibility_stale
+    world._render_visibility = render
+    assert world.refresh_visibility() and not world.visibility_stale
+    assert world.visible.get(other.leaf_id, 0.0) == 0.0
 
 
 def test_a_retreat_through_a_branch_is_judged_on_its_own_not_charged_to_the_next_cut():
