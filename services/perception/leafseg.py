@@ -220,12 +220,14 @@ class LeafSegParams:
     stem_extension: float = 0.13
     # The stem point is put on the blade's own surface (see `_stem_height`), carried on
     # from the pixels within 0.1 and stem_surface_span x length of the stem end; the
-    # offset from the plane is clipped to stem_surface_max x length (0: on the plane). Off
-    # by default: at 0.08 the stem's error along the normal fell (seeds 0-99 indoor, median
-    # 2.7 -> 0.9 mm) but bench capture (seeds 41-80) fell from 49 viable, 28 captured to
-    # 46 and 24.
+    # offset from the plane is clipped to stem_surface_max x length (0: on the plane). At
+    # 0.08 the stem's error along the normal fell (seeds 0-99 indoor, median 2.7 -> 0.9 mm);
+    # on stop 13's code bench capture (seeds 41-80) then fell from 49 viable, 28 captured to
+    # 46 and 24, so it stayed off. On stop 15's code, at 0.04: bench perception seeds
+    # 1000-1009 indoor stem median 10.5 -> 9.9 mm (outdoor 17.9 -> 18.1), bench capture
+    # seeds 11-40 34 / 23 -> 37 / 27, 41-80 65 / 50 -> 65 / 49 (0.08: 37 / 27, 64 / 48).
     stem_surface_span: float = 0.3
-    stem_surface_max: float = 0.0
+    stem_surface_max: float = 0.04
     stem_surface_prior: float = 0.02
     # Branches and twigs (radius 4-12 mm) are cylinders: a region that bends across its
     # width with a radius under 1 / max_cross_curvature is not a blade (avocado blades,

@@ -421,8 +421,8 @@ def test_stem_point_lies_on_the_bent_blade() -> None:
     """The plane through a bent blade's centroid passes ~3 mm off its base; the stem
     point carried on along the blade's own surface lies on it."""
     depth, _, stem = _bent_blade_depth(0.05)
-    for params, lo, hi in ((LeafSegParams(), 2.0, 6.0),  # the default: on the plane
-                           (LeafSegParams(stem_surface_max=0.08), 0.0, 1.0)):  # fmt: skip
+    for params, lo, hi in ((LeafSegParams(stem_surface_max=0.0), 2.0, 6.0),  # on the plane
+                           (LeafSegParams(), 0.0, 1.0)):  # the default  # fmt: skip
         (d,) = LeafSegDetector(params).detect(depth, K).detections
         assert lo <= abs((d.stem_m - stem) @ d.normal) * 1e3 <= hi
 
