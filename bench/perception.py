@@ -161,7 +161,7 @@ _COLUMNS = (
 
 
 def format_table(results: dict[tuple[str, str], dict[str, float]]) -> str:
-    from leafbot.services.perception.scoring import VIEW_BINS_DEG
+    from leafbot.services.perception.scoring import view_bins
 
     header = f"{'method':<8} {'range':<8} {'leaves':>6} " + " ".join(
         f"{h:>10}" for _, h, _ in _COLUMNS
@@ -174,12 +174,11 @@ def format_table(results: dict[tuple[str, str], dict[str, float]]) -> str:
             cells.append(f"{'-' if math.isnan(value) else fmt.format(value):>10}")
         lines.append(f"{method:<8} {range_name:<8} {int(s['visible']):>6} " + " ".join(cells))
     for (method, range_name), s in results.items():
-        bins, lo = [], 0.0
-        for hi in VIEW_BINS_DEG:
-            n = int(s.get(f"visible_view_{lo:.0f}_{hi:.0f}", 0))
-            r = s.get(f"recall_view_{lo:.0f}_{hi:.0f}", float("nan"))
+        bins = []
+        for lo, hi, name in view_bins():
+            n = int(s.get(f"visible_view_{name}", 0))
+            r = s.get(f"recall_view_{name}", float("nan"))
             bins.append(f"{lo:.0f}-{hi:.0f} deg {'-' if math.isnan(r) else f'{r:.3f}'} ({n})")
-            lo = hi
         lines.append(f"recall by view ({method}, {range_name}; blade normal to line of sight, "
                      f"leaves): " + ", ".join(bins))  # fmt: skip
     ranges = sorted({r for _, r in results}, key=list(RANGES_M).index)

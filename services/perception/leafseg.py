@@ -310,12 +310,9 @@ class LeafSegParams:
         """The depth step between neighbours that is an edge: `jump_sigmas` times the noise,
         the noise counted at most `max_jump_sigma_px` pixel footprints, plus `jump_pixels`
         footprints (a steep blade's own slope)."""
-        if isinstance(sigma_m, np.ndarray) and sigma_m.dtype == np.float32:
-            js, cap = np.float32(self.jump_sigmas), np.float32(self.max_jump_sigma_px)
-            jp = np.float32(self.jump_pixels)
-        else:
-            js, cap, jp = self.jump_sigmas, self.max_jump_sigma_px, self.jump_pixels
-        return js * np.minimum(sigma_m, cap * pixel_m) + jp * pixel_m
+        # (Python floats keep a float32 array float32)
+        cap = self.max_jump_sigma_px * pixel_m
+        return self.jump_sigmas * np.minimum(sigma_m, cap) + self.jump_pixels * pixel_m
 
     def sigma_m(self, z_m: np.ndarray | float, fx_px: float) -> np.ndarray | float:
         """RMS depth noise at `z_m`, quantisation included."""
@@ -792,8 +789,11 @@ class LeafSegDetector:
                 -p.max_thickness_ratio,
             )
         )
-        # The ring: valid pixels of other regions or of none within 2 px of a region.
-        ring_l, ring_q = _ring(lab, f.valid, 2)
+        # The ring: valid pixels of other regions or of none within 2 px of a region; and
+        # the pixels just beyond the range gate within 2 px (the gate term, below).
+        gate_on = f.gated is not None and p.max_gated_ring < 1.0 and bool(f.gated.any())
+        rings = _ring(lab, 2, f.valid, *((f.gated,) if gate_on else ()))
+        ring_l, ring_q = rings[0]
         zq = f.z.reshape(-1)[ring_q].astype(np.float64)
         rq, cq = np.divmod(ring_q, w)
         rays = np.stack([(cq - k.cx_px) / k.fx_px, (rq - k.cy_px) / k.fy_px, np.ones(len(rq))], 1)
@@ -812,8 +812,8 @@ class LeafSegDetector:
         score *= np.where(ring_n > 0, _ramps(-occ, -0.95, -0.8), 1.0)
         # Cut by the range gate: a surface that runs on just beyond it (the ground, a far
         # tree) is not a blade, which ends at its outline.
-        if f.gated is not None and p.max_gated_ring < 1.0 and f.gated.any():
-            gate_l, _ = _ring(lab, f.gated, 2)
+        if gate_on:
+            gate_l, _ = rings[1]
             gate_n = np.bincount(gate_l, minlength=m)
             gate_frac = gate_n / np.maximum(gate_n + ring_n, 1)
             score *= _ramps(-gate_frac, -p.max_gated_ring, -0.5 * p.max_gated_ring)
@@ -1238,23 +1238,27 @@ def _window_extreme(a: np.ndarray, radius: int, op: np.ufunc) -> np.ndarray:
     return out
 
 
-def _ring(lab: np.ndarray, valid: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
-    """(label, flat pixel) pairs: valid pixels not of the label within `radius` pixels
-    (Chebyshev) of one of its pixels, each pair once. Per pixel, the highest and the lowest
-    label in its window stand for the labels near it: a third one, where three regions
-    meet within the window, is left out (a few pixels of a region's ring), which costs
-    two rank filters instead of a pass per offset and a sort of all the pairs."""
+def _ring(lab: np.ndarray, radius: int, *masks: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per mask, (label, flat pixel) pairs: pixels of the mask not of the label within
+    `radius` pixels (Chebyshev) of one of its pixels, each pair once. Per pixel, the
+    highest and the lowest label in its window stand for the labels near it: a third one,
+    where three regions meet within the window, is left out (a few pixels of a region's
+    ring), which costs two rank filters (shared by the masks) instead of a pass per offset
+    and a sort of all the pairs."""
     big = int(lab.max()) + 1  # stands for "no label" in the minimum
     # (16-bit labels where they fit: the rank filters move half the bytes)
     own = lab.astype(np.uint16) if big < 65536 else lab
     hi = _window_extreme(own, radius, np.maximum)
     lo = _window_extreme(np.where(own > 0, own, big).astype(own.dtype), radius, np.minimum)
-    first = valid & (hi > 0) & (hi != own)
-    second = valid & (lo != big) & (lo != own) & (lo != hi)
-    q1 = np.flatnonzero(first)
-    q2 = np.flatnonzero(second)
-    labels = np.concatenate([hi.reshape(-1)[q1], lo.reshape(-1)[q2]]).astype(np.int64)
-    return labels, np.concatenate([q1, q2])
+    near_hi = (hi > 0) & (hi != own)
+    near_lo = (lo != big) & (lo != own) & (lo != hi)
+    out = []
+    for mask in masks:
+        q1 = np.flatnonzero(mask & near_hi)
+        q2 = np.flatnonzero(mask & near_lo)
+        labels = np.concatenate([hi.reshape(-1)[q1], lo.reshape(-1)[q2]]).astype(np.int64)
+        out.append((labels, np.concatenate([q1, q2])))
+    return out
 
 
 def _cross_curvature(

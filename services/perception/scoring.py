@@ -20,6 +20,7 @@ strip a few pixels wide; the split says how much of the recall such blades cost.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -39,6 +40,13 @@ def view_angle_deg(leaf: TruthLeaf) -> float:
     if norm < 1e-12:
         return 0.0
     return float(np.degrees(np.arccos(min(1.0, abs(float(ray @ leaf.normal)) / norm))))
+
+
+def view_bins() -> list[tuple[float, float, str]]:
+    """(lo, hi, key suffix) per view-angle bin: `Score.summary` has recall_view_<suffix>
+    and visible_view_<suffix>."""
+    edges = (0.0, *VIEW_BINS_DEG)
+    return [(lo, hi, f"{lo:.0f}_{hi:.0f}") for lo, hi in itertools.pairwise(edges)]
 
 
 def _view_bin(leaf: TruthLeaf) -> int:
@@ -210,11 +218,9 @@ class Score:
     def _by_view(self) -> dict[str, float]:
         """recall_view_<lo>_<hi> and visible_view_<lo>_<hi> per view-angle bin."""
         out: dict[str, float] = {}
-        lo = 0
-        for b, hi in enumerate(VIEW_BINS_DEG):
+        for b, (_, _, name) in enumerate(view_bins()):
             n = sum(f.visible_by_view[b] for f in self.frames)
             found = sum(f.found_by_view[b] for f in self.frames)
-            out[f"visible_view_{lo:.0f}_{hi:.0f}"] = float(n)
-            out[f"recall_view_{lo:.0f}_{hi:.0f}"] = found / n if n else float("nan")
-            lo = hi
+            out[f"visible_view_{name}"] = float(n)
+            out[f"recall_view_{name}"] = found / n if n else float("nan")
         return out

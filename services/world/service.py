@@ -114,7 +114,6 @@ class World:
         self.sweep: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=2000)
         self.retreat: Retreat | None = None
         self.was_moving = False
-        self.last_pose: Pose | None = None
         self.samples: deque[ArmSample] = deque(maxlen=250)  # the last 10 s at 25 Hz
         self.sweep_epoch = 0
         self.pending_cut: PendingCut | None = None
@@ -124,7 +123,7 @@ class World:
         self.visible_version = 0  # the version `visible` was rendered from
         self.intended_stem_m: tuple[float, float, float] | None = None
         self.visibility_stale = False
-        self._update_visibility()
+        self.visible = self._render_visibility(self.canopy, set())
 
     def reset(self, seed: int) -> None:
         canopy = make_canopy(self.ctx.config, seed, self.model)
@@ -152,9 +151,6 @@ class World:
         if earlier is not None:
             self._published(earlier)
         log.info("scene %d: %d leaves, %d branches", seed, len(canopy.leaves), len(canopy.branches))
-
-    def _update_visibility(self) -> None:
-        self.visible = self._render_visibility(self.canopy, self.removed)
 
     def _render_visibility(self, canopy: Canopy, removed: set[int]) -> dict[int, float]:
         """The visible fraction of each leaf from the camera at the home pose."""
@@ -212,7 +208,6 @@ class World:
         judged: CutOutcome | None = None
         done: Retreat | None = None
         with self.lock:
-            self.last_pose = state.tool_pose
             # while moving, and where a motion stopped (the corner between two moves)
             record = state.moving or self.was_moving
             self.was_moving = state.moving
