@@ -16,7 +16,8 @@ Each `--set` (repeatable, `key=value`) is run against the defaults on the same s
 (the baseline); it prints viable, captured (and the rate), cut clean, collisions, and why
 the others failed: a collision, the blade not in the chamber past its side ("width"),
 through its slot ("slot") or out of its opening ("base out": the cut pose lies inside the
-blade), or a reversed midrib ("flip").
+blade), or a reversed midrib ("flip"); and the mean robot seconds of a viable leaf's moves,
+as the orchestrator makes them: out to the offset pose, in along the line, back home.
 """
 
 from __future__ import annotations
@@ -36,6 +37,8 @@ if TYPE_CHECKING:
     from leafbot.services.perception.types import LeafDetector
 
 FAILURES = ("collision", "flip", "width", "slot", "base out", "deep")
+# mean robot seconds per viable leaf: the joint move out, the line in, the way back home
+MOVES = ("out_s", "in_s", "back_s")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -143,6 +146,17 @@ def judge_view(s: Setup, canopy, frame) -> Counter:
                 pose = model.fk(q, "cutter")
                 sweep.append((pose.position, pose.quat_xyzw))
         # the leaf the robot was after: the one whose stem (or centre) is nearest its stem
+        # the robot time of the retrieval's moves, as the orchestrator makes them: out to
+        # the offset pose, the line on to the cut pose, and back (the short line and home
+        # where the check found that clear, else back along the line and home)
+        if res.retreat_pose is not None:
+            back = planner.linear_move(line.goal, res.retreat_pose, "cutter")
+        else:
+            back = planner.linear_move(line.goal, res.offset_pose, "cutter")
+        home = planner.joint_move(back.goal, model.home_q)
+        out["out_s"] += to_offset.duration_s
+        out["in_s"] += line.duration_s
+        out["back_s"] += back.duration_s + home.duration_s
         aim = c.pose_base.position_array() if c.stem_base is None else np.asarray(c.stem_base)
         target = min(canopy.leaves, key=lambda leaf: np.linalg.norm(leaf.blade_start_m - aim))
         cut = res.cut_pose
@@ -202,13 +216,15 @@ def run(args: argparse.Namespace) -> int:
     )
     wn = max(len(name) for name in totals) + 2
     head = f"{'':{wn}}{'viable':>7}{'captured':>9}{'rate':>7}{'clean':>6}{'hidden':>7}"
-    print(head + "".join(f"{f:>10}" for f in FAILURES))
+    print(head + "".join(f"{f:>10}" for f in FAILURES) + "".join(f"{k:>8}" for k in MOVES))
     ref = totals["defaults"]
     for name, t in totals.items():
         rate = t["captured"] / t["viable"] if t["viable"] else float("nan")
         line = (
             f"{name:{wn}}{t['viable']:7d}{t['captured']:9d}{rate:7.2f}{t['clean']:6d}"
-            f"{t['partly hidden']:7d}" + "".join(f"{t[f]:10d}" for f in FAILURES)
+            f"{t['partly hidden']:7d}"
+            + "".join(f"{t[f]:10d}" for f in FAILURES)
+            + "".join(f"{t[k] / t['viable'] if t['viable'] else float('nan'):8.2f}" for k in MOVES)
         )
         if name != "defaults" and ref["viable"] and ref["captured"]:
             base_rate = ref["captured"] / ref["viable"]

@@ -23,7 +23,7 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -73,6 +73,42 @@ def _die_with_parent() -> None:
         libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     except OSError:
         pass
+
+
+class CtrlC:
+    """The demo's Ctrl-C: the e-stop goes out at once, from a thread of its own, whatever
+    the main thread is doing, and KeyboardInterrupt then unwinds the main thread. Python
+    prints and drops an exception raised inside a finalizer; should that happen to this
+    one, the demo's waits see `pressed` (`check`) and raise it again."""
+
+    def __init__(self) -> None:
+        self.pressed = threading.Event()
+        self.estop: Callable[[], None] | None = None
+        self._lock = threading.Lock()
+        self._sender: threading.Thread | None = None
+
+    def handle(self, signum: int, frame: object) -> None:
+        self.pressed.set()
+        self.send_estop()
+        raise KeyboardInterrupt
+
+    def send_estop(self) -> None:
+        """Start the e-stop (once); later calls leave the first one be."""
+        with self._lock:
+            if self._sender is not None or self.estop is None:
+                return
+            self._sender = threading.Thread(target=self.estop, name="estop", daemon=True)
+            self._sender.start()
+
+    def wait_sent(self, timeout_s: float) -> None:
+        """Wait for the e-stop's request to be answered (or to time out)."""
+        sender = self._sender
+        if sender is not None:
+            sender.join(timeout_s)
+
+    def check(self) -> None:
+        if self.pressed.is_set():
+            raise KeyboardInterrupt
 
 
 @dataclass
@@ -264,8 +300,9 @@ def build_summary(trials: list[dict], config: Config) -> dict:
 class Conductor:
     """Talks to the running system on the demo's behalf."""
 
-    def __init__(self, bus: Bus) -> None:
+    def __init__(self, bus: Bus, ctrl_c: CtrlC | None = None) -> None:
         self.bus = bus
+        self.ctrl_c = ctrl_c or CtrlC()
         self.alive: set[str] = set()
         self.outcomes: list[CutOutcome] = []
         self.retreats: list[RetreatOutcome] = []
@@ -336,6 +373,7 @@ class Conductor:
         (the world judges one when the arm is home, which may come after the trial's end)."""
         deadline = time.monotonic() + wait_s
         while True:
+            self.ctrl_c.check()
             with self._lock:
                 missing = cut_indices - {r.cut_index for r in self.retreats}
                 if not missing or time.monotonic() >= deadline:
@@ -346,6 +384,7 @@ class Conductor:
     def wait_alive(self, names: tuple[str, ...], cluster: Cluster, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
         while True:
+            self.ctrl_c.check()
             cluster.check_running()
             with self._lock:
                 missing = [n for n in names if n not in self.alive]
@@ -367,6 +406,7 @@ class Conductor:
             raise DemoError(f"world refused scene {scene_seed}: {reply.reason}")
         deadline = time.monotonic() + timeout_s
         while self.frames.wait_for(lambda f: f.scene == str(scene_seed), 0.5) is None:
+            self.ctrl_c.check()
             cluster.check_running()
             if time.monotonic() > deadline:
                 raise DemoError(f"the camera did not show scene {scene_seed} in {timeout_s:.0f} s")
@@ -399,6 +439,7 @@ class Conductor:
         deadline = time.monotonic() + timeout_s
         done = False
         while True:
+            self.ctrl_c.check()
             s = self.summaries.wait_for(lambda s: s.trial == trial, 0.5)
             done |= self._print_events(trial)
             if s is not None:
@@ -489,9 +530,12 @@ def run_demo(args: argparse.Namespace) -> int:
     bus = None
     interrupted = False
     trials: list[dict] = []
+    ctrl_c = CtrlC()
+    signal.signal(signal.SIGINT, ctrl_c.handle)
     try:
         bus = Bus.open(ZenohSettings(mode="client", connect=(endpoint,)), cfg.robot, "demo")
-        conductor = Conductor(bus)
+        conductor = Conductor(bus, ctrl_c)
+        ctrl_c.estop = conductor.estop
         names = [n for n in START_ORDER if not (args.no_record and n == "recorder")]
         for name in names:
             cluster.start(name)
@@ -522,8 +566,8 @@ def run_demo(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         interrupted = True
         print("\ninterrupted: e-stop, then stopping every service", flush=True)
-        if bus is not None:
-            conductor.estop()
+        ctrl_c.send_estop()  # sent already by the handler, unless the bus was not open yet
+        ctrl_c.wait_sent(2.0)
     except DemoError as exc:
         print(f"leafbot demo: {exc}", file=sys.stderr, flush=True)
         if bus is not None:

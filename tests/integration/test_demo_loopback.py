@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -297,7 +298,7 @@ def test_ctrl_c_of_the_demo_stops_the_arm_and_disarms_then_stops_every_service(
             "--trials",
             "3",
             "--seed",
-            "5",
+            str(MOTION_SCENE),  # a viable leaf in trial 1 whatever the noise
             "--time-scale",
             "2",
             "--out",
@@ -330,7 +331,18 @@ def test_ctrl_c_of_the_demo_stops_the_arm_and_disarms_then_stops_every_service(
         _wait(lambda: arm and cutter and arm[-1].moving and cutter[-1].armed, 240, "an approach")
         t0 = time.monotonic()
         os.killpg(proc.pid, signal.SIGINT)
-        _wait(lambda: not arm[-1].moving and not cutter[-1].armed, 2, "the arm still, disarmed")
+        try:
+            _wait(lambda: not arm[-1].moving and not cutter[-1].armed, 2, "the arm still, disarmed")
+        except AssertionError as exc:
+            # one arm publishes its states in order; a second (a process some earlier test
+            # left, on a reused port) shows as sequence numbers that go back
+            back = sum(1 for a, b in itertools.pairwise(arm) if b.header.seq < a.header.seq)
+            proc.kill()
+            rest, _ = proc.communicate(timeout=10)
+            raise AssertionError(
+                f"{exc}; arm states going back in sequence: {back} of {len(arm)}; the demo "
+                f"said:\n" + ("".join(lines) + rest)[-3000:]
+            ) from None
         stopped_s = time.monotonic() - t0
         print(f"Ctrl-C to the arm still and the cutter disarmed: {stopped_s:.3f} s")
         rest, _ = proc.communicate(timeout=120)
