@@ -5,7 +5,7 @@ import subprocess
 import sys
 
 from leafbot import config
-from leafbot.bench.capture import FAILURES, judge_view, scene_frames, setup
+from leafbot.bench.capture import FAILURES, MOVES, judge_view, scene_frames, setup
 
 
 def test_every_viable_leaf_is_captured_or_has_a_reason() -> None:
@@ -24,6 +24,28 @@ def test_every_viable_leaf_is_captured_or_has_a_reason() -> None:
         for _, canopy, frame in scene_frames(strict, range(41, 43))
     )
     assert viable <= total["viable"]
+
+
+def test_the_moves_robot_seconds_follow_the_speeds_and_the_way_back() -> None:
+    def moves(overrides: list[str]) -> dict[str, float]:
+        s = setup(config.load(overrides=overrides))
+        total: dict[str, float] = {}
+        for _, canopy, frame in scene_frames(s, range(41, 43)):
+            for k, v in judge_view(s, canopy, frame).items():
+                total[k] = total.get(k, 0) + v
+        assert total.get("viable", 0) > 0
+        return {k: total[k] / total["viable"] for k in MOVES}
+
+    base = moves([])
+    # a joint move out of at least a few degrees, a line of at least the leaf's length at
+    # 0.2 m/s, and a way back home that is longer than the line
+    assert 0.5 < base["out_s"] < 10.0
+    assert 0.3 < base["in_s"] < 3.0
+    assert base["back_s"] > base["in_s"]
+    # back along the whole approach line (the paper's way) takes longer than 3 cm of it
+    assert moves(["arm.retreat_back_m=0.0"])["back_s"] > base["back_s"]
+    slow = moves(["arm.speed=driver_default"])
+    assert slow["out_s"] > 2.0 * base["out_s"]
 
 
 def test_the_command_compares_a_setting_with_the_defaults() -> None:
