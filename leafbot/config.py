@@ -123,7 +123,7 @@ class OrchestratorSection(_Section, frozen=True):
     # the trial ends once the robot believes this many leaves cut; 0: when no viable leaf
     # is left, as the paper's trials did (its rates are of every viable leaf, all attempted)
     leaves_per_trial: Annotated[int, msgspec.Meta(ge=0)] = 0
-    min_leaf_length_m: NonNegative = 0.04
+    min_leaf_length_m: NonNegative = 0.05
     max_leaf_length_m: Positive = 0.175
     petiole_margin_m: NonNegative = 0.008
     # a leaf whose outline runs along nearer surfaces more than this (a fraction) is not
