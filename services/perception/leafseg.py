@@ -396,6 +396,14 @@ class _Frame:
         return params.sigma_m(z_m, self.full_k.fx_px) / self.d
 
 
+def _valid_sample(z: np.ndarray, valid: np.ndarray, step: int = 7) -> np.ndarray:
+    """The depths of every `step`-th pixel that is valid: nearly the same percentiles as all
+    of them, for `step` times less work. All the valid pixels where that leaves fewer than
+    16 (a sparse frame, whose few valid pixels can all miss the stride)."""
+    sample = z.reshape(-1)[::step][valid.reshape(-1)[::step]]
+    return sample if sample.size >= 16 else z[valid]
+
+
 class LeafSegDetector:
     """leafbot's default detector (see the module docs); implements `LeafDetector`.
 
@@ -500,8 +508,7 @@ class LeafSegDetector:
         if n_valid < 64:
             return self._empty(clock, n_valid)
         # Range gate: keep the canopy's front, drop what lies far behind it.
-        # every 7th pixel, then the valid ones: the same sample size, 7 times less work
-        z_near = float(np.percentile(z.reshape(-1)[::7][valid.reshape(-1)[::7]], 1.0))
+        z_near = float(np.percentile(_valid_sample(z, valid), 1.0))
         cutoff = z_near + p.max_depth_span_m
         # just beyond the gate: a surface that runs on past it (the ground) was cut by it
         # (the noise uncapped here: the gate term's tuning does not follow max_jump_sigma_px)
@@ -539,7 +546,7 @@ class LeafSegDetector:
         """Foreground depth; decimate by `d` (block means of consistent valid pixels)."""
         p = self.params
         k = f.full_k
-        sample = f.full_z.reshape(-1)[::7][f.full_valid.reshape(-1)[::7]]
+        sample = _valid_sample(f.full_z, f.full_valid)
         f.z_ref = float(np.percentile(sample, p.foreground_percentile))
         d = p.decimation if f.image_width >= 400 else 1
         while d > 1 and d * f.z_ref / k.fx_px > p.max_pixel_m:

@@ -114,6 +114,9 @@ def process(
     except (PerceptionError, ValueError) as exc:  # a bad frame: an empty result, keep serving
         error = str(exc)
         log.warning("frame %d: %s", frame.header.seq, exc)
+    except Exception as exc:  # a detector's own defect: said, with its traceback; keep serving
+        error = f"detector failed: {type(exc).__name__}: {exc}"
+        log.exception("frame %d: the %s detector failed", frame.header.seq, detector.name)
     timing["total"] = (time.perf_counter() - t0) * 1000.0
     return LeafCandidates(
         header=header,

@@ -123,6 +123,17 @@ def test_unorganised_cloud_gives_leaves(indoor) -> None:
         assert d.pixel_indices is not None and d.pixel_indices.max() < len(points)
 
 
+def _off_stride() -> np.ndarray:
+    """A sparse frame whose valid pixels all miss the every-7th-pixel sample the detector
+    takes its depth percentiles from (a demo's perception crashed on such a frame)."""
+    depth = np.zeros((480, 848), np.float32)
+    flat = depth.reshape(-1)
+    idx = np.arange(flat.size)
+    rows, cols = np.divmod(idx, 848)
+    flat[(idx % 7 == 3) & (rows >= 200) & (rows < 260) & (cols >= 300) & (cols < 500)] = 0.3
+    return depth
+
+
 @pytest.mark.parametrize(
     "depth",
     [
@@ -130,8 +141,9 @@ def test_unorganised_cloud_gives_leaves(indoor) -> None:
         np.full((480, 848), np.nan, np.float32),
         np.full((480, 848), np.inf, np.float32),
         np.full((480, 848), 0.4, np.float32),  # one flat wall filling the view
+        _off_stride(),
     ],
-    ids=["zeros", "nan", "inf", "flat"],
+    ids=["zeros", "nan", "inf", "flat", "off-stride"],
 )
 def test_degenerate_images_give_empty_or_valid_results(depth) -> None:
     result = LeafSegDetector().detect(depth, K)

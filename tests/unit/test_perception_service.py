@@ -31,3 +31,31 @@ def test_no_mask_when_a_detector_does_not_trace_pixels() -> None:
     assert blade_mask_bits([detection([0]), detection(None)], (4, 10)) is None
     empty = blade_mask_bits([], (4, 10))
     assert empty is not None and not empty.to_mask((4, 10)).any()
+
+
+class _Broken:
+    """A detector with a defect: it raises what no bad frame should make it raise."""
+
+    name = "broken"
+
+    def detect(self, depth_m, intrinsics):
+        raise IndexError("index -1 is out of bounds for axis 0 with size 0")
+
+
+def test_a_detector_that_raises_costs_one_frame_not_the_service(caplog) -> None:
+    from leafbot.schemas import DepthFrame, Header, Intrinsics, NDArray, Pose
+    from leafbot.services.perception.service import process
+
+    frame = DepthFrame(
+        header=Header(stamp_ns=5, seq=7, frame_id="camera", source="test"),
+        depth=NDArray.from_numpy(np.full((48, 64), 300, np.uint16)),
+        intrinsics=Intrinsics(fx=40.0, fy=40.0, cx=32.0, cy=24.0, width=64, height=48),
+        camera_pose=Pose.from_arrays(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0])),
+    )
+    header = Header(stamp_ns=6, seq=1, frame_id="camera", source="perception")
+    with caplog.at_level("ERROR"):
+        out = process(_Broken(), frame, header, 0)  # type: ignore[arg-type]
+    assert out.candidates == [] and out.frame_seq == 7
+    assert out.error.startswith("detector failed: IndexError")
+    assert "total" in out.timing_ms
+    assert any("frame 7" in r.getMessage() and r.exc_info for r in caplog.records)
