@@ -95,17 +95,53 @@ def service_context(name: str, config: Config) -> Iterator[ServiceContext]:
 
 
 class RateLoop:
-    """Calls `tick()` at `rate_hz` real time until `stop` is set; overruns do not accumulate."""
+    """Calls `tick()` at `rate_hz` real time until `stop` is set; overruns do not accumulate.
 
-    def __init__(self, rate_hz: float, stop: threading.Event) -> None:
+    A tick that raises costs that tick, not the service: the failure is logged with its
+    traceback (the first of a run of failures, then every 100th) and counted in `failures`,
+    and the loop goes on. Ticks that have failed without a break for `give_up_s` end the
+    loop with the last failure: a service that cannot do its step at all had better go
+    (its liveliness with it, which the orchestrator acts on) than stay alive and silent.
+    SystemExit and KeyboardInterrupt end it at once."""
+
+    def __init__(self, rate_hz: float, stop: threading.Event, give_up_s: float = 5.0) -> None:
+        self.rate_hz = rate_hz
         self.period_s = 1.0 / rate_hz
         self.stop = stop
+        self.give_up_s = give_up_s
         self.overruns = 0
+        self.failures = 0
 
     def run(self, tick: Callable[[], None]) -> None:
         next_t = time.monotonic()
+        in_a_row = 0
+        failing_since = 0.0
         while not self.stop.is_set():
-            tick()
+            try:
+                tick()
+            except Exception:
+                in_a_row += 1
+                self.failures += 1
+                if in_a_row == 1:
+                    failing_since = time.monotonic()
+                elif time.monotonic() - failing_since > self.give_up_s:
+                    log.error(
+                        "every step of the %g Hz loop failed for %.1f s (%d in a row): giving up",
+                        self.rate_hz,
+                        time.monotonic() - failing_since,
+                        in_a_row,
+                    )
+                    raise
+                if in_a_row == 1 or in_a_row % 100 == 0:
+                    log.exception(
+                        "a step of the %g Hz loop failed (%d in a row); going on",
+                        self.rate_hz,
+                        in_a_row,
+                    )
+            else:
+                if in_a_row:
+                    log.info("the %g Hz loop works again after %d failures", self.rate_hz, in_a_row)
+                in_a_row = 0
             next_t += self.period_s
             delay = next_t - time.monotonic()
             if delay < 0:
