@@ -45,7 +45,7 @@ from leafbot.schemas import (
     WorldReply,
     keys,
 )
-from leafbot.services.bus import Bus, Latest, ZenohSettings
+from leafbot.services.bus import Bus, BusError, Latest, ZenohSettings
 from leafbot.services.orchestrator import stats
 
 log = logging.getLogger("leafbot.demo")
@@ -79,26 +79,32 @@ class CtrlC:
     """The demo's Ctrl-C: the e-stop goes out at once, from a thread of its own, whatever
     the main thread is doing, and KeyboardInterrupt then unwinds the main thread. Python
     prints and drops an exception raised inside a finalizer; should that happen to this
-    one, the demo's waits see `pressed` (`check`) and raise it again."""
+    one, the demo's waits see `pressed` (`check`) and raise it again. A second Ctrl-C
+    does nothing: it must not cut the e-stop or the orderly stop short.
+
+    Only the main thread calls `handle` and `send_estop` (Python runs signal handlers
+    there), so they take no lock: a handler that ran while the main thread held one would
+    wait for itself."""
 
     def __init__(self) -> None:
         self.pressed = threading.Event()
         self.estop: Callable[[], None] | None = None
-        self._lock = threading.Lock()
         self._sender: threading.Thread | None = None
 
     def handle(self, signum: int, frame: object) -> None:
+        if self.pressed.is_set():
+            return  # a second Ctrl-C: the first one's e-stop and stop are under way
         self.pressed.set()
         self.send_estop()
         raise KeyboardInterrupt
 
     def send_estop(self) -> None:
         """Start the e-stop (once); later calls leave the first one be."""
-        with self._lock:
-            if self._sender is not None or self.estop is None:
-                return
-            self._sender = threading.Thread(target=self.estop, name="estop", daemon=True)
-            self._sender.start()
+        if self._sender is not None or self.estop is None:
+            return
+        sender = threading.Thread(target=self.estop, name="estop", daemon=True)
+        self._sender = sender
+        sender.start()
 
     def wait_sent(self, timeout_s: float) -> None:
         """Wait for the e-stop's request to be answered (or to time out)."""
@@ -527,11 +533,26 @@ def run_demo(args: argparse.Namespace) -> int:
     # named once it listens: a client may connect to it as soon as it reads this line
     print(f"  router {endpoint}; run folder {run_dir}", flush=True)
     cluster = Cluster(overrides, run_dir / "logs")
+    ctrl_c = CtrlC()
+    previous_handler = signal.signal(signal.SIGINT, ctrl_c.handle)
+    try:
+        return _run(args, cfg, endpoint, run_dir, router, cluster, ctrl_c)
+    finally:
+        signal.signal(signal.SIGINT, previous_handler)
+
+
+def _run(
+    args: argparse.Namespace,
+    cfg: Config,
+    endpoint: str,
+    run_dir: Path,
+    router,
+    cluster: Cluster,
+    ctrl_c: CtrlC,
+) -> int:
     bus = None
     interrupted = False
     trials: list[dict] = []
-    ctrl_c = CtrlC()
-    signal.signal(signal.SIGINT, ctrl_c.handle)
     try:
         bus = Bus.open(ZenohSettings(mode="client", connect=(endpoint,)), cfg.robot, "demo")
         conductor = Conductor(bus, ctrl_c)
@@ -568,14 +589,14 @@ def run_demo(args: argparse.Namespace) -> int:
         print("\ninterrupted: e-stop, then stopping every service", flush=True)
         ctrl_c.send_estop()  # sent already by the handler, unless the bus was not open yet
         ctrl_c.wait_sent(2.0)
-    except DemoError as exc:
+    except (DemoError, BusError) as exc:  # a service died or would not answer
         print(f"leafbot demo: {exc}", file=sys.stderr, flush=True)
         if bus is not None:
             conductor.estop()
-        _finish(cluster, bus, router)
+        _finish(cluster, bus, router, ctrl_c)
         _write(run_dir, trials, cfg, interrupted=True)
         return 1
-    _finish(cluster, bus, router)
+    _finish(cluster, bus, router, ctrl_c)
     summary = _write(run_dir, trials, cfg, interrupted)
     print()
     print(stats.format_tables(summary["counts"], summary["times_s"], len(trials)))
@@ -634,15 +655,18 @@ def _trial_picture(
     return path.name
 
 
-def _finish(cluster: Cluster, bus: Bus | None, router) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the cleanup
+def _finish(cluster: Cluster, bus: Bus | None, router, ctrl_c: CtrlC | None = None) -> None:
+    # a Ctrl-C now must not cut the cleanup
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
+        if ctrl_c is not None:
+            ctrl_c.wait_sent(2.0)  # an e-stop on its way: answered before anything stops
         cluster.stop_all()
     finally:
         if bus is not None:
             bus.close()
         router.close()
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGINT, handler)
 
 
 def _write(run_dir: Path, trials: list[dict], cfg: Config, interrupted: bool) -> dict:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import signal
 import sys
 import threading
@@ -94,54 +95,87 @@ def service_context(name: str, config: Config) -> Iterator[ServiceContext]:
         bus.close()
 
 
+#: A failing loop logs one traceback, and one "works again", at most this often.
+LOOP_LOG_EVERY_S = 5.0
+
+
 class RateLoop:
     """Calls `tick()` at `rate_hz` real time until `stop` is set; overruns do not accumulate.
 
-    A tick that raises costs that tick, not the service: the failure is logged with its
-    traceback (the first of a run of failures, then every 100th) and counted in `failures`,
-    and the loop goes on. Ticks that have failed without a break for `give_up_s` end the
-    loop with the last failure: a service that cannot do its step at all had better go
+    A tick that raises costs that tick, not the service: the failure is counted in
+    `failures` and logged with its traceback (at most one every `LOOP_LOG_EVERY_S`, with
+    the count since the last), and the loop goes on. `on_failure(exc)` (a safety action:
+    disarm, stop) runs at the first failure after a good tick. When at least
+    `give_up_fraction` of the ticks in a window of `give_up_s` failed, the loop raises the
+    last failure and the service ends: a service that cannot do its step had better go
     (its liveliness with it, which the orchestrator acts on) than stay alive and silent.
     SystemExit and KeyboardInterrupt end it at once."""
 
-    def __init__(self, rate_hz: float, stop: threading.Event, give_up_s: float = 5.0) -> None:
+    def __init__(
+        self,
+        rate_hz: float,
+        stop: threading.Event,
+        give_up_s: float = 5.0,
+        on_failure: Callable[[Exception], None] | None = None,
+        give_up_fraction: float = 0.9,
+    ) -> None:
         self.rate_hz = rate_hz
         self.period_s = 1.0 / rate_hz
         self.stop = stop
         self.give_up_s = give_up_s
+        self.give_up_fraction = give_up_fraction
+        self.on_failure = on_failure
         self.overruns = 0
         self.failures = 0
 
     def run(self, tick: Callable[[], None]) -> None:
         next_t = time.monotonic()
+        window = [next_t, 0, 0]  # start, ticks, failures
         in_a_row = 0
-        failing_since = 0.0
+        unlogged = 0
+        logged_failure = logged_recovery = -math.inf
+        last_exc: Exception | None = None
         while not self.stop.is_set():
+            window[1] += 1
             try:
                 tick()
-            except Exception:
-                in_a_row += 1
+            except Exception as exc:
+                last_exc = exc
                 self.failures += 1
-                if in_a_row == 1:
-                    failing_since = time.monotonic()
-                elif time.monotonic() - failing_since > self.give_up_s:
-                    log.error(
-                        "every step of the %g Hz loop failed for %.1f s (%d in a row): giving up",
-                        self.rate_hz,
-                        time.monotonic() - failing_since,
-                        in_a_row,
-                    )
-                    raise
-                if in_a_row == 1 or in_a_row % 100 == 0:
+                window[2] += 1
+                in_a_row += 1
+                unlogged += 1
+                if in_a_row == 1 and self.on_failure is not None:
+                    try:
+                        self.on_failure(exc)
+                    except Exception:
+                        log.exception("the %g Hz loop's failure action failed too", self.rate_hz)
+                now = time.monotonic()
+                if now - logged_failure >= LOOP_LOG_EVERY_S:
                     log.exception(
-                        "a step of the %g Hz loop failed (%d in a row); going on",
+                        "a step of the %g Hz loop failed (%d since the last report); going on",
                         self.rate_hz,
-                        in_a_row,
+                        unlogged,
                     )
+                    logged_failure, unlogged = now, 0
             else:
-                if in_a_row:
+                now = time.monotonic()
+                if in_a_row and now - logged_recovery >= LOOP_LOG_EVERY_S:
                     log.info("the %g Hz loop works again after %d failures", self.rate_hz, in_a_row)
+                    logged_recovery = now
                 in_a_row = 0
+            if now - window[0] >= self.give_up_s:
+                start, ticks, failed = window
+                if failed and failed >= self.give_up_fraction * ticks and last_exc is not None:
+                    log.error(
+                        "%d of the %g Hz loop's %d steps in %.1f s failed: giving up",
+                        failed,
+                        self.rate_hz,
+                        ticks,
+                        now - start,
+                    )
+                    raise last_exc
+                window[:] = [now, 0, 0]
             next_t += self.period_s
             delay = next_t - time.monotonic()
             if delay < 0:

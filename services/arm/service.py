@@ -761,4 +761,12 @@ def run(ctx: ServiceContext) -> None:
     ctx.bus.subscribe(keys.PERCEPTION_CANDIDATES, LeafCandidates, cloud.set_leaves)
     ctx.bus.declare_alive()
     log.info("arm ready (sim %s, speed %s)", cfg.variant, cfg.speed)
-    RateLoop(cfg.state_rate_hz, ctx.stop).run(publish)
+
+    def on_state_failure(exc: Exception) -> None:
+        # nobody sees a moving arm whose states do not go out: stop it
+        with lock:
+            if sim.moving:
+                log.warning("the arm's state loop failed (%s): stopping the arm", exc)
+                sim.stop(clock.robot_s())
+
+    RateLoop(cfg.state_rate_hz, ctx.stop, give_up_s=1.0, on_failure=on_state_failure).run(publish)

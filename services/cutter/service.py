@@ -159,9 +159,15 @@ def run(ctx: ServiceContext) -> None:
     ctx.bus.watch_alive(on_alive)
     ctx.bus.declare_alive()
     log.info("cutter ready (backend %s)", ctx.config.cutter.backend)
+
+    def on_tick_failure(exc: Exception) -> None:
+        log.warning("the cutter's loop failed (%s): disarming", exc)
+        backend.command("disarm")
+
     try:
-        # poll fast (100 Hz) so a cut's end is seen promptly; publish at the status rate
-        RateLoop(100.0, ctx.stop).run(tick)
+        # poll fast (100 Hz) so a cut's end is seen promptly; publish at the status rate. A
+        # loop that fails disarms at once, and ends the service after 1 s of failures.
+        RateLoop(100.0, ctx.stop, give_up_s=1.0, on_failure=on_tick_failure).run(tick)
     finally:
         backend.close()
         publish(force=True)

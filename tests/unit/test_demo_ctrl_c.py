@@ -28,8 +28,7 @@ def test_the_handler_sends_the_estop_from_a_thread_once_and_raises() -> None:
     with pytest.raises(KeyboardInterrupt):
         ctrl_c.handle(signal.SIGINT, None)
     assert time.monotonic() - t0 < 1.0
-    with pytest.raises(KeyboardInterrupt):
-        ctrl_c.handle(signal.SIGINT, None)  # a second Ctrl-C: no second e-stop
+    ctrl_c.handle(signal.SIGINT, None)  # a second Ctrl-C: no second e-stop, and no raise
     release.set()
     ctrl_c.wait_sent(2.0)
     assert sent == ["estop"]
@@ -65,3 +64,19 @@ def test_without_a_bus_there_is_nothing_to_send() -> None:
         ctrl_c.handle(signal.SIGINT, None)
     ctrl_c.wait_sent(0.1)  # no sender: returns at once
     assert ctrl_c.pressed.is_set()
+
+
+def test_the_demos_waits_raise_a_swallowed_interrupt_again() -> None:
+    from leafbot.demo import Conductor
+
+    class Bus:  # what Conductor subscribes with, and nothing more
+        def watch_alive(self, callback) -> None: ...
+        def subscribe(self, key, kind, callback) -> None: ...
+
+    ctrl_c = CtrlC()
+    conductor = Conductor(Bus(), ctrl_c)  # type: ignore[arg-type]
+    assert conductor.take_retreats(wait_s=0.0) == []
+    with contextlib.suppress(KeyboardInterrupt):
+        ctrl_c.handle(signal.SIGINT, None)
+    with pytest.raises(KeyboardInterrupt):
+        conductor.take_retreats({1}, wait_s=5.0)  # would wait 5 s for a way back

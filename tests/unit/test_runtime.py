@@ -1,4 +1,5 @@
-"""The services' rate loop: a step that raises costs that step, not the service."""
+"""The services' rate loop: a step that raises costs that step, not the service; a loop
+whose steps keep failing ends; failures are logged, but not once per tick."""
 
 from __future__ import annotations
 
@@ -10,24 +11,61 @@ import pytest
 from leafbot.runtime import RateLoop
 
 
+def _records(caplog, text: str) -> list[logging.LogRecord]:
+    return [r for r in caplog.records if text in r.getMessage()]
+
+
 def test_a_failing_step_is_logged_and_the_loop_goes_on(caplog) -> None:
     stop = threading.Event()
     calls: list[int] = []
+    actions: list[str] = []
 
     def tick() -> None:
         calls.append(len(calls))
-        if len(calls) in (2, 3):
+        if len(calls) in (2, 3, 5):
             raise IndexError("a defect in one step")
         if len(calls) == 6:
             stop.set()
 
-    loop = RateLoop(1000.0, stop)
+    loop = RateLoop(1000.0, stop, on_failure=lambda exc: actions.append(str(exc)))
     with caplog.at_level(logging.INFO, logger="leafbot"):
         loop.run(tick)
-    assert len(calls) == 6 and loop.failures == 2
-    failed = [r for r in caplog.records if "failed" in r.getMessage()]
-    assert len(failed) == 1 and failed[0].exc_info is not None  # the first of the run, traced
-    assert any("works again after 2 failures" in r.getMessage() for r in caplog.records)
+    assert len(calls) == 6 and loop.failures == 3
+    # the safety action at the first failure of each run of them
+    assert actions == ["a defect in one step"] * 2
+    failed = _records(caplog, "failed")
+    assert len(failed) == 1 and failed[0].exc_info is not None  # one traceback per 5 s
+    assert len(_records(caplog, "works again after 2 failures")) == 1
+
+
+def test_intermittent_failures_neither_flood_the_log_nor_end_the_loop(caplog) -> None:
+    stop = threading.Event()
+    n = [0]
+
+    def tick() -> None:
+        n[0] += 1
+        if n[0] % 2:
+            raise RuntimeError("every other step")
+
+    timer = threading.Timer(0.5, stop.set)
+    timer.start()
+    loop = RateLoop(500.0, stop, give_up_s=0.1)
+    with caplog.at_level(logging.INFO, logger="leafbot"):
+        loop.run(tick)  # half of the steps fail: under the give-up fraction
+    timer.join()
+    assert loop.failures >= 2
+    assert len(caplog.records) <= 2  # one traceback and one "works again" in 0.5 s
+
+
+def test_a_step_that_keeps_failing_ends_the_loop(caplog) -> None:
+    def tick() -> None:
+        raise RuntimeError("the device is gone for good")
+
+    loop = RateLoop(200.0, threading.Event(), give_up_s=0.2)
+    with caplog.at_level(logging.ERROR, logger="leafbot"), pytest.raises(RuntimeError):
+        loop.run(tick)
+    assert loop.failures >= 2
+    assert len(_records(caplog, "giving up")) == 1
 
 
 def test_system_exit_still_ends_the_loop() -> None:
@@ -36,14 +74,3 @@ def test_system_exit_still_ends_the_loop() -> None:
 
     with pytest.raises(SystemExit):
         RateLoop(1000.0, threading.Event()).run(tick)
-
-
-def test_a_step_that_always_fails_ends_the_loop_after_give_up_s(caplog) -> None:
-    def tick() -> None:
-        raise RuntimeError("the device is gone for good")
-
-    loop = RateLoop(200.0, threading.Event(), give_up_s=0.2)
-    with caplog.at_level(logging.ERROR, logger="leafbot"), pytest.raises(RuntimeError):
-        loop.run(tick)
-    assert loop.failures > 10
-    assert any("giving up" in r.getMessage() for r in caplog.records)
