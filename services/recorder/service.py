@@ -4,6 +4,11 @@ Samples are queued by the Zenoh callback and written by one writer thread, so a 
 never blocks the network; nothing is dropped (the queue is unbounded and its depth is
 logged). On stop the file is finished (summary and index); a SIGKILL leaves it readable up
 to its last complete chunk. Retrieval attempts are written as metadata records.
+
+A write that fails (a full disk, a pulled drive) ends the recording: the recorder says
+which file and why, stops queuing (what arrives after is counted as dropped, so memory
+does not grow), finishes what it can of the file, and exits with code 1, so that its
+liveliness goes and a supervisor sees it.
 """
 
 from __future__ import annotations
@@ -32,6 +37,8 @@ class Recorder:
         self._excluded = KeyFilter(exclude) if exclude else None
         self.queue: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
         self.received = 0
+        self.dropped = 0  # after a failed write
+        self.failed: Exception | None = None
         self.attempt_starts: dict[tuple[int, int], dict[str, str]] = {}
         self._thread = threading.Thread(target=self._drain, name="mcap-writer", daemon=True)
         self._thread.start()
@@ -44,6 +51,9 @@ class Recorder:
         if self._excluded is not None and self._excluded(key):
             return
         self.received += 1
+        if self.failed is not None:
+            self.dropped += 1
+            return
         self.queue.put((key, payload, time.time_ns()))
 
     def _drain(self) -> None:
@@ -52,13 +62,29 @@ class Recorder:
             item = self.queue.get()
             if item is None:
                 return
+            if self.failed is not None:
+                self.dropped += 1
+                continue
             key, payload, t_ns = item
-            self.writer.write(key, payload, t_ns)
-            if key.endswith("/" + keys.ORCHESTRATOR_EVENTS):
-                self._attempt_metadata(payload)
-            if time.monotonic() - last_flush > 0.5:
-                self.writer.flush()
-                last_flush = time.monotonic()
+            try:
+                self.writer.write(key, payload, t_ns)
+                if key.endswith("/" + keys.ORCHESTRATOR_EVENTS):
+                    self._attempt_metadata(payload)
+                if time.monotonic() - last_flush > 0.5:
+                    self.writer.flush()
+                    last_flush = time.monotonic()
+            except Exception as exc:
+                self.dropped += 1
+                self.failed = exc
+                where = self.writer.paths[-1] if self.writer.paths else "the recording"
+                log.error(
+                    "writing %s failed (%s: %s) after %d messages: the recording ends here",
+                    where,
+                    type(exc).__name__,
+                    exc,
+                    self.writer.messages,
+                    exc_info=True,
+                )
 
     def _attempt_metadata(self, payload: bytes) -> None:
         """One metadata record per retrieval attempt (candidate, outcome, start, end)."""
@@ -83,12 +109,17 @@ class Recorder:
     def close(self) -> None:
         self.queue.put(None)
         self._thread.join(timeout=30)
-        for entry in self.attempt_starts.values():  # attempts the recording cut short
-            entry["end_ns"] = str(time.time_ns())
-            entry["outcome"] = "unfinished (recording stopped)"
-            self.writer.add_metadata("attempt", entry)
-        self.attempt_starts.clear()
-        self.writer.close()
+        try:
+            for entry in self.attempt_starts.values():  # attempts the recording cut short
+                entry["end_ns"] = str(time.time_ns())
+                entry["outcome"] = "unfinished (recording stopped)"
+                self.writer.add_metadata("attempt", entry)
+            self.attempt_starts.clear()
+            self.writer.close()
+        except Exception as exc:
+            if self.failed is None:
+                self.failed = exc
+            log.error("finishing the recording failed: %s: %s", type(exc).__name__, exc)
 
 
 def run(ctx: ServiceContext) -> None:
@@ -112,15 +143,21 @@ def run(ctx: ServiceContext) -> None:
     ctx.bus.declare_alive()
     log.info("recording %s to %s", ", ".join(cfg.keys), out)
     try:
-        while not ctx.stop.wait(5.0):
-            log.debug("received %d, written %d", rec.received, writer.messages)
+        n = 0
+        while not ctx.stop.wait(1.0) and rec.failed is None:
+            n += 1
+            if n % 5 == 0:
+                log.debug("received %d, written %d", rec.received, writer.messages)
     finally:
         ctx.bus.close()  # stop the callbacks before the writer closes
         rec.close()
         log.info(
-            "received %d, wrote %d messages (%.1f MB) to %s",
+            "received %d, wrote %d messages (%.1f MB) to %s%s",
             rec.received,
             writer.messages,
             writer.bytes / 1e6,
             ", ".join(str(p) for p in writer.paths),
+            f"; dropped {rec.dropped} after a failed write" if rec.failed is not None else "",
         )
+    if rec.failed is not None:
+        raise SystemExit(1)

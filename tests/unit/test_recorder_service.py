@@ -1,0 +1,53 @@
+"""The recorder's writer thread: a write that fails (a full disk) ends the recording with a
+clear error; what arrives after is counted, not queued without end."""
+
+from __future__ import annotations
+
+import errno
+import logging
+import time
+from pathlib import Path
+
+from leafbot.services.recorder.service import Recorder
+
+
+class FullDisk:
+    """A session writer whose disk fills up at its third message."""
+
+    def __init__(self) -> None:
+        self.paths = [Path("/media/usb/session.mcap")]
+        self.messages = 0
+        self.closed = False
+
+    def write(self, key: str, payload: bytes, t_ns: int) -> None:
+        if self.messages == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        self.messages += 1
+
+    def flush(self) -> None: ...
+
+    def add_metadata(self, name: str, entry: dict[str, str]) -> None: ...
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_a_full_disk_ends_the_recording_with_a_clear_error(caplog) -> None:
+    writer = FullDisk()
+    rec = Recorder(writer, [])  # type: ignore[arg-type]
+    with caplog.at_level(logging.ERROR, logger="leafbot.recorder"):
+        for _ in range(5):
+            rec.on_payload("leafbot/r1/arm/state", b"x")
+        deadline = time.monotonic() + 5.0
+        while rec.failed is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        for _ in range(5):  # after the failure: counted, not queued
+            rec.on_payload("leafbot/r1/arm/state", b"x")
+        rec.close()
+    assert isinstance(rec.failed, OSError) and rec.failed.errno == errno.ENOSPC
+    assert writer.messages == 2 and writer.closed
+    # the failed message, the 2 queued behind it, and the 5 that came after
+    assert rec.received == 10 and rec.dropped == 8
+    said = [r for r in caplog.records if "failed" in r.getMessage()]
+    assert said and "/media/usb/session.mcap" in said[0].getMessage()
+    assert "No space left on device" in said[0].getMessage()
