@@ -726,6 +726,11 @@ class Orchestrator:
                 self._fault_maybe_lost(str(why), why.request_failed)
                 return
             except Exception as exc:  # a bug must still leave the robot safe
+                if self._estopped and self.machine.state_id == "estop":
+                    # an e-stop came during the step, and the step's own transition lost
+                    # the race (TransitionNotAllowed): the e-stop has made the robot safe
+                    log.info("step %s ended by the e-stop (%r)", state, exc)
+                    return
                 log.exception("step %s failed", state)
                 self._safe_stop()
                 self._interrupted(state, repr(exc))

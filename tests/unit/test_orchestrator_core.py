@@ -287,3 +287,36 @@ def test_the_way_back_is_the_short_line_and_home_only_where_the_check_found_one(
     first = back if short else plan.offset_pose
     assert moves == [("move_linear", first), ("home", None)]
     assert orch.run.attempt_phases_s["retreat"] == 2.0
+
+
+def test_an_estop_during_a_step_is_not_called_an_internal_error():
+    """An e-stop that lands while a step waits on a request (a viability check takes
+    seconds) leaves the step's own transition no state to go from: that is the e-stop, not
+    a bug, and the trial must not end as "internal error"."""
+    import threading
+    from types import SimpleNamespace
+
+    from leafbot import config
+    from leafbot.services.orchestrator.service import Orchestrator, TrialRun
+
+    published: list[object] = []
+
+    class Bus:
+        def publisher(self, key):
+            return SimpleNamespace(put=published.append, header=lambda f="": None)
+
+    ctx = SimpleNamespace(config=config.load(environ={}), bus=Bus(), stop=threading.Event())
+    orch = Orchestrator(ctx)
+    orch._safe_stop = lambda: None  # no arm or cutter here
+    orch.run = TrialRun(trial=1, queue=CandidateQueue())
+    orch.machine.current_state_value = "check"
+
+    def check_with_an_estop_meanwhile(self) -> None:
+        self.emergency_stop("e-stop command")  # from the command handler's thread
+        self.send("checked", "viable")  # the step goes on as if nothing happened
+
+    orch.ACTIONS = {**Orchestrator.ACTIONS, "check": check_with_an_estop_meanwhile}
+    orch._run_until_rest()
+    assert orch.machine.state_id == "estop"
+    assert "internal error" not in orch.run.ended_because
+    assert not any("internal error" in str(getattr(m, "ended_because", "")) for m in published)
