@@ -204,6 +204,17 @@ class World:
         (`_judge_pending`). At rest at home a retrieval's sweep starts afresh, and a way back
         under way since a cut ends: its judgement is put on `pub` and returned."""
         pose = (state.tool_pose.position_array(), state.tool_pose.quat_array())
+        if not (
+            np.all(np.isfinite(pose[0]))
+            and np.all(np.isfinite(pose[1]))
+            and abs(float(np.linalg.norm(pose[1])) - 1.0) <= 1e-3
+        ):
+            # in the sweep it would fail every judgement until the arm is home again
+            log.warning(
+                "arm state %d ignored: its tool pose is not finite with a unit quaternion",
+                state.header.seq,
+            )
+            return None
         now = time.monotonic()
         judged: CutOutcome | None = None
         done: Retreat | None = None

@@ -540,3 +540,33 @@ def test_the_trial_picture_says_which_cut_touched_a_branch_on_the_way_back():
     ]
     assert outcome_lines(cuts, {5}) == ["cut 1: clean", "cut 2: clean (branch on the way back)"]
     assert outcome_lines([]) == ["no cut"]
+
+
+def test_an_arm_state_with_a_broken_pose_is_ignored_not_swept(caplog):
+    """A tool pose that is not finite (or not a unit quaternion) stays out of the sweep,
+    where it would fail every judgement until the arm is home: the cut after it is judged."""
+    from leafbot.schemas import CutOutcome, Pose
+
+    world = _world()
+    leaves = [lf for lf in world.canopy.leaves if world.visible.get(lf.leaf_id, 0.0) > 0.5]
+    leaf = next(
+        lf
+        for lf in leaves
+        if judge_cut(world.canopy, world.canopy.leaf_ids, *ideal_cut_pose(lf)).category == "clean"
+    )
+    pub = _Pub()
+    world.on_cutter(_cutter_at(0, 1), pub)
+    _home(world, 10, pub)
+    cut, offset, _ = _poses(leaf)
+    world.on_arm(_arm_at(offset, 20, moving=True), pub)
+    broken = Pose.from_arrays(np.array([np.nan, 0.0, 0.5]), cut.quat_array())
+    n = len(world.sweep)
+    with caplog.at_level("WARNING", logger="leafbot.world"):
+        assert world.on_arm(_arm_at(broken, 25, moving=True), pub) is None
+    assert len(world.sweep) == n
+    assert any("ignored" in r.getMessage() for r in caplog.records)
+    world.on_arm(_arm_at(cut, 30), pub)
+    world.on_cutter(_cutter_at(1, 35), pub)  # judged at the next arm state (from after it)
+    world.on_arm(_arm_at(cut, 40), pub)
+    outcomes = [o for o in pub.sent if isinstance(o, CutOutcome)]
+    assert outcomes and outcomes[-1].category == "clean"
