@@ -227,13 +227,14 @@ class Bus:
                 return
             try:
                 reply = handler(request)
+                data = encode(reply)  # a reply that does not encode is the handler's fault too
             except Exception as exc:
                 self.stats.handler_errors[full] += 1
                 self.stats.last_error = f"{full}: {exc!r}"
                 log.exception("%s: handler for %s failed", self.service, full)
                 query.reply_err(f"{self.service} failed to handle the request: {exc!r}")
                 return
-            query.reply(full, encode(reply), encoding=ENCODING)
+            query.reply(full, data, encoding=ENCODING)
 
         queryable = self.session.declare_queryable(full, on_query)
         self._entities.append(queryable)

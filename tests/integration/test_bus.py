@@ -62,6 +62,8 @@ def test_a_request_gets_its_reply_an_error_or_a_timeout(router: str) -> None:
         def handle(cmd: CutterCommand) -> CutterReply:
             if cmd.kind == "cut":
                 raise RuntimeError("not armed")
+            if cmd.kind == "open":
+                return object()  # type: ignore[return-value]  # a reply that does not encode
             return CutterReply(header=server.header(), command_id=cmd.command_id, accepted=True)
 
         server.serve(keys.CUTTER_CMD, CutterCommand, handle)
@@ -76,6 +78,13 @@ def test_a_request_gets_its_reply_an_error_or_a_timeout(router: str) -> None:
             client.request(
                 keys.CUTTER_CMD,
                 CutterCommand(header=client.header(), command_id="c2", kind="cut"),
+                CutterReply,
+            )
+        # a reply that does not encode: an error at once, not a wait for the timeout
+        with pytest.raises(RequestError, match="failed to handle the request"):
+            client.request(
+                keys.CUTTER_CMD,
+                CutterCommand(header=client.header(), command_id="c4", kind="open"),
                 CutterReply,
             )
         with pytest.raises(RequestTimeout):
