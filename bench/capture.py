@@ -145,7 +145,6 @@ def judge_view(s: Setup, canopy, frame) -> Counter:
             for q in traj.sampled(dt)[1]:
                 pose = model.fk(q, "cutter")
                 sweep.append((pose.position, pose.quat_xyzw))
-        # the leaf the robot was after: the one whose stem (or centre) is nearest its stem
         # the robot time of the retrieval's moves, as the orchestrator makes them: out to
         # the offset pose, the line on to the cut pose, and back (the short line and home
         # where the check found that clear, else back along the line and home)
@@ -157,6 +156,7 @@ def judge_view(s: Setup, canopy, frame) -> Counter:
         out["out_s"] += to_offset.duration_s
         out["in_s"] += line.duration_s
         out["back_s"] += back.duration_s + home.duration_s
+        # the leaf the robot was after: the one whose stem (or centre) is nearest its stem
         aim = c.pose_base.position_array() if c.stem_base is None else np.asarray(c.stem_base)
         target = min(canopy.leaves, key=lambda leaf: np.linalg.norm(leaf.blade_start_m - aim))
         cut = res.cut_pose

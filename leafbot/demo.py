@@ -587,12 +587,11 @@ def _run(
     except KeyboardInterrupt:
         interrupted = True
         print("\ninterrupted: e-stop, then stopping every service", flush=True)
-        ctrl_c.send_estop()  # sent already by the handler, unless the bus was not open yet
-        ctrl_c.wait_sent(2.0)
+        ctrl_c.send_estop()  # sent already by the handler; `_finish` waits for its answer
     except (DemoError, BusError) as exc:  # a service died or would not answer
         print(f"leafbot demo: {exc}", file=sys.stderr, flush=True)
-        if bus is not None:
-            conductor.estop()
+        if ctrl_c.estop is not None:  # (set once the conductor is there)
+            ctrl_c.estop()
         _finish(cluster, bus, router, ctrl_c)
         _write(run_dir, trials, cfg, interrupted=True)
         return 1
@@ -655,12 +654,11 @@ def _trial_picture(
     return path.name
 
 
-def _finish(cluster: Cluster, bus: Bus | None, router, ctrl_c: CtrlC | None = None) -> None:
+def _finish(cluster: Cluster, bus: Bus | None, router, ctrl_c: CtrlC) -> None:
     # a Ctrl-C now must not cut the cleanup
     handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        if ctrl_c is not None:
-            ctrl_c.wait_sent(2.0)  # an e-stop on its way: answered before anything stops
+        ctrl_c.wait_sent(2.0)  # an e-stop on its way: answered before anything stops
         cluster.stop_all()
     finally:
         if bus is not None:

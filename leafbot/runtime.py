@@ -130,19 +130,19 @@ class RateLoop:
 
     def run(self, tick: Callable[[], None]) -> None:
         next_t = time.monotonic()
-        window = [next_t, 0, 0]  # start, ticks, failures
-        in_a_row = 0
-        unlogged = 0
+        window_start, window_ticks, window_failed = next_t, 0, 0
+        in_a_row = unlogged = 0
         logged_failure = logged_recovery = -math.inf
-        last_exc: Exception | None = None
+        failure: Exception | None = None  # the last one
         while not self.stop.is_set():
-            window[1] += 1
+            now = time.monotonic()
+            window_ticks += 1
             try:
                 tick()
             except Exception as exc:
-                last_exc = exc
+                failure = exc
                 self.failures += 1
-                window[2] += 1
+                window_failed += 1
                 in_a_row += 1
                 unlogged += 1
                 if in_a_row == 1 and self.on_failure is not None:
@@ -150,7 +150,6 @@ class RateLoop:
                         self.on_failure(exc)
                     except Exception:
                         log.exception("the %g Hz loop's failure action failed too", self.rate_hz)
-                now = time.monotonic()
                 if now - logged_failure >= LOOP_LOG_EVERY_S:
                     log.exception(
                         "a step of the %g Hz loop failed (%d since the last report); going on",
@@ -159,23 +158,21 @@ class RateLoop:
                     )
                     logged_failure, unlogged = now, 0
             else:
-                now = time.monotonic()
                 if in_a_row and now - logged_recovery >= LOOP_LOG_EVERY_S:
                     log.info("the %g Hz loop works again after %d failures", self.rate_hz, in_a_row)
                     logged_recovery = now
                 in_a_row = 0
-            if now - window[0] >= self.give_up_s:
-                start, ticks, failed = window
-                if failed and failed >= self.give_up_fraction * ticks and last_exc is not None:
+            if now - window_start >= self.give_up_s:
+                if failure is not None and window_failed >= self.give_up_fraction * window_ticks:
                     log.error(
                         "%d of the %g Hz loop's %d steps in %.1f s failed: giving up",
-                        failed,
+                        window_failed,
                         self.rate_hz,
-                        ticks,
-                        now - start,
+                        window_ticks,
+                        now - window_start,
                     )
-                    raise last_exc
-                window[:] = [now, 0, 0]
+                    raise failure
+                window_start, window_ticks, window_failed = now, 0, 0
             next_t += self.period_s
             delay = next_t - time.monotonic()
             if delay < 0:

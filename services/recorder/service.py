@@ -143,11 +143,8 @@ def run(ctx: ServiceContext) -> None:
     ctx.bus.declare_alive()
     log.info("recording %s to %s", ", ".join(cfg.keys), out)
     try:
-        n = 0
         while not ctx.stop.wait(1.0) and rec.failed is None:
-            n += 1
-            if n % 5 == 0:
-                log.debug("received %d, written %d", rec.received, writer.messages)
+            log.debug("received %d, written %d", rec.received, writer.messages)
     finally:
         ctx.bus.close()  # stop the callbacks before the writer closes
         rec.close()

@@ -75,9 +75,11 @@ class CutJudgement:
     collision_branch_ids: tuple[int, ...]
 
 
-def _pose(
+def checked_pose(
     name: str, position: Sequence[float], quat: Sequence[float]
 ) -> tuple[np.ndarray, Rotation]:
+    """(position, rotation) of a pose; InvalidParameterError naming `name` unless the
+    position is 3 finite numbers and the quaternion 4 of norm 1 (to 1e-3)."""
     try:
         p = np.asarray(position, dtype=float)
         q = np.asarray(quat, dtype=float)
@@ -161,7 +163,7 @@ def chamber_collisions(
     """Branches that the chamber box touches anywhere along the poses (interpolated in
     steps of `rules.sweep_step_m` / `sweep_step_rad`). A branch is a capsule sampled every
     `rules.branch_sample_step_m` along its axis."""
-    parsed = [_pose("swept_cutter_poses", p, q) for p, q in poses]
+    parsed = [checked_pose("swept_cutter_poses", p, q) for p, q in poses]
     if not parsed or not canopy.branches:
         return ()
     positions, rotations = _interpolated_poses(parsed, rules)
@@ -192,7 +194,7 @@ def judge_cut(
     chamber: Chamber = CHAMBER,
     rules: CutRules = RULES,
 ) -> CutJudgement:
-    p, r = _pose("cutter pose", cutter_position_m, cutter_quat_xyzw)
+    p, r = checked_pose("cutter pose", cutter_position_m, cutter_quat_xyzw)
     present = sorted({int(i) for i in present_leaf_ids})
     known = set(canopy.leaf_ids)
     unknown = tuple(i for i in present if i not in known)

@@ -47,8 +47,8 @@ from leafbot.schemas import (
 from leafbot.services.bus import TypedPublisher
 
 from .canopy import Canopy
-from .errors import WorldError
-from .judge import chamber_collisions, judge_cut
+from .errors import InvalidParameterError, WorldError
+from .judge import chamber_collisions, checked_pose, judge_cut
 from .layout import arm_model, make_canopy
 
 log = logging.getLogger("leafbot.world")
@@ -204,16 +204,11 @@ class World:
         (`_judge_pending`). At rest at home a retrieval's sweep starts afresh, and a way back
         under way since a cut ends: its judgement is put on `pub` and returned."""
         pose = (state.tool_pose.position_array(), state.tool_pose.quat_array())
-        if not (
-            np.all(np.isfinite(pose[0]))
-            and np.all(np.isfinite(pose[1]))
-            and abs(float(np.linalg.norm(pose[1])) - 1.0) <= 1e-3
-        ):
+        try:
+            checked_pose("tool pose", *pose)
+        except InvalidParameterError as exc:
             # in the sweep it would fail every judgement until the arm is home again
-            log.warning(
-                "arm state %d ignored: its tool pose is not finite with a unit quaternion",
-                state.header.seq,
-            )
+            log.warning("arm state %d ignored: %s", state.header.seq, exc)
             return None
         now = time.monotonic()
         judged: CutOutcome | None = None

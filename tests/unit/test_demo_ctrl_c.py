@@ -24,10 +24,10 @@ def test_the_handler_sends_the_estop_from_a_thread_once_and_raises() -> None:
         release.wait(2.0)  # a slow reply must not hold the main thread
 
     ctrl_c.estop = estop
-    t0 = time.monotonic()
     with pytest.raises(KeyboardInterrupt):
         ctrl_c.handle(signal.SIGINT, None)
-    assert time.monotonic() - t0 < 1.0
+    # back on the main thread while the e-stop still waits for its (slow) reply
+    assert ctrl_c._sender is not None and ctrl_c._sender.is_alive() and not release.is_set()
     ctrl_c.handle(signal.SIGINT, None)  # a second Ctrl-C: no second e-stop, and no raise
     release.set()
     ctrl_c.wait_sent(2.0)
