@@ -33,9 +33,20 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
    - speckle: regions under `min_pixels`, or under `min_area_fraction` of the smallest
      leaf's length x width at their depth, are dropped before anything else;
    - split: a region bigger or longer than the largest leaf is split by a
-     distance-transform watershed (one marker per core wider than `split_core_m`);
-   - plane: unweighted PCA, then the points within 3 sigma(z) + 2 mm of that plane are
-     refitted with weights z^2 (the area a pixel covers);
+     distance-transform watershed (one marker per core wider than `split_core_m`; on
+     every other row and column where the region's box is large);
+   - plane split: touching leaves at different angles, too near in depth for an edge
+     (outdoors a step of a few mm is noise), are one region whose interior normals fall
+     in two groups. Such a region (2-means of its interior normals, all regions at once;
+     groups at least `plane_split_deg` apart, the smaller 15 % of it or more, not
+     suspiciously clean, see `_split_planes_all`) is cut between the groups, and each
+     part may be cut again. The parts share a `region` id: their seam is no seen edge,
+     and perception counts it in their hidden outline. Recall on the tuning scenes
+     (seeds 0-19) indoors 0.810 -> 0.843, outdoors 0.573 -> 0.617, precision 0.912 ->
+     0.901 and 0.848 -> 0.855. A blade cupped past ~30 deg at its margins would be
+     split too (the world's go to 25 deg);
+   - plane: unweighted PCA (on every other pixel), then the points within 3 sigma(z) +
+     2 mm of that plane are refitted with weights z^2 (the area a pixel covers);
    - merge: fragments of one blade (cut in two by an occluding petiole or twig, or by a
      crease) join: regions within `merge_gap_m` of each other in the image whose planes
      agree (normals within `merge_angle_deg`, centroids within `merge_offset_m` + sigma
@@ -129,6 +140,9 @@ _MAY_BE_ZERO = (
     "stem_surface_max",
     "thickness_sure",
     "max_jump_sigma_px",
+    "plane_split_deg",
+    "plane_split_depth",
+    "plane_split_clean",
 )
 _EMPTY_STAGES = ("prepare", "smooth", "normals", "edges", "label", "fit")
 
@@ -182,6 +196,22 @@ class LeafSegParams:
     min_pixels: int = 24
     min_area_fraction: float = 0.15
     split_core_m: float = 0.008
+    # Two touching leaves at different angles, too near in depth for an edge (see
+    # `_split_planes_all`): a region whose interior normals fall in two groups at least
+    # plane_split_deg apart is split in two, and each part may be split again, to
+    # plane_split_depth levels (0: off). The interior: the pixels whose square of side
+    # about plane_split_interior x the smoothing window lies in their region. A split
+    # whose two groups fit the normals more than 1 / plane_split_clean times better than
+    # a linear field of them is not taken: on the tuning scenes such splits cut one leaf
+    # (its pieces both mostly one leaf), where those of two leaves fit 1.2-2.5 times
+    # better. Seeds 0-19 (recall / precision), before the 15 % floor on the smaller
+    # group: indoor 0.810 / 0.912 -> 0.851 / 0.900, outdoor 0.573 / 0.848 -> 0.606 /
+    # 0.855 (at 20 deg 0.861 / 0.895 and 0.612 / 0.853; 30 deg 0.847 / 0.901 and 0.596 /
+    # 0.852).
+    plane_split_deg: float = 25.0
+    plane_split_depth: int = 2
+    plane_split_interior: float = 0.5
+    plane_split_clean: float = 0.2
     grow_sigmas: float = 4.0
     # Stem-end vote (see the module docs): weights of its cues. Fitted by logistic
     # regression on the tuning scenes (seeds 0-99, both ranges pooled; 2-fold by seed).
@@ -390,6 +420,8 @@ class _Frame:
     # pixels just beyond the range gate (full resolution, cropped), and decimated
     full_gated: np.ndarray | None = None
     gated: np.ndarray | None = None
+    # (region, flat image indices) of the split regions' parts in no detection (`_fit`)
+    blade_parts: list[tuple[int, np.ndarray]] = dataclasses.field(default_factory=list)
 
     def sigma(self, params: LeafSegParams, z_m: np.ndarray | float) -> np.ndarray | float:
         """Noise of one (decimated) pixel at depth `z_m`."""
@@ -540,7 +572,7 @@ class LeafSegDetector:
         clock.lap("fit")
         detections.sort(key=lambda det: -det.score)
         return DetectionResult(detections, clock.total(), n_valid, dropped, int(n_regions),
-                               rejected)  # fmt: skip
+                               rejected, f.blade_parts)  # fmt: skip
 
     def _prepare(self, f: _Frame) -> None:
         """Foreground depth; decimate by `d` (block means of consistent valid pixels)."""
@@ -723,6 +755,9 @@ class LeafSegDetector:
             for part in parts[1:]:
                 n += 1
                 crop[part] = n
+        group = np.zeros(n + 1, np.int64)
+        if p.plane_split_deg > 0 and p.plane_split_depth > 0:
+            n, group = self._split_planes_all(f, lab, n, slices, min_px[ids])
         # Per-pixel points of every region.
         idx = np.flatnonzero(lab.reshape(-1) > 0)
         lp = lab.reshape(-1)[idx].astype(np.int64)
@@ -734,7 +769,14 @@ class LeafSegDetector:
         pts[:, 2] = zp
         m = n + 1
         # Pass 1: plane by unweighted PCA; keep the points near it.
-        _, centre, cov = _moments(lp, pts, np.ones(len(lp)), m)
+        # (every other pixel: the plane only picks the inliers; all pixels where that
+        # leaves a region fewer than 12)
+        cnt1, centre, cov = _moments(lp[::2], pts[::2], np.ones((len(lp) + 1) // 2), m)
+        few = np.flatnonzero(cnt1 < 12)
+        if len(few):
+            sel1 = np.isin(lp, few)
+            _, c_few, v_few = _moments(lp[sel1], pts[sel1], np.ones(int(sel1.sum())), m)
+            centre[few], cov[few] = c_few[few], v_few[few]
         _, vecs = _eigh(cov)
         normal = vecs[:, :, 0]
         # (np.take: a row gather ~8 times quicker than fancy indexing)
@@ -749,6 +791,10 @@ class LeafSegDetector:
         root = self._merge(f, lab, wsum, centre, cov, vecs[:, :, 0])
         if root is not None:
             lp, lab = root[lp], root[lab]
+            # a union with a split region's part is a part of that region
+            joined = np.zeros(m, np.int64)
+            np.maximum.at(joined, root, group)
+            group = joined
             # The union's moments from its parts' (they add as raw sums).
             raw1 = np.zeros((m, 3))
             raw2 = np.zeros((m, 3, 3))
@@ -925,7 +971,16 @@ class LeafSegDetector:
         length = length + extend
         frames = np.stack([xax, yax, zax], axis=2)
         quats = Rotation.from_matrix(frames[good]).as_quat()
-        pixels = self._full_pixels(f, lp, idx, good, m) if p.trace_pixels else None
+        # The parts of a split region that did not pass as leaves, where another part did:
+        # blade all the same (the whole passed before the split), not obstacles
+        passed = np.zeros(m, bool)
+        passed[group[good]] = True
+        leftover = ~good & (group > 0) & passed[group]
+        leftover[0] = False
+        keep = good | leftover
+        pixels = self._full_pixels(f, lp, idx, keep, m) if p.trace_pixels else None
+        if pixels is not None:
+            f.blade_parts = [(int(group[i]), pixels[i]) for i in np.flatnonzero(leftover)]
         gi = np.flatnonzero(good)
         detections = Detection.checked_batch(
             position_m=centre[gi],
@@ -935,6 +990,7 @@ class LeafSegDetector:
             points=npts[gi],
             score=score[gi],
             stem_confidence=end_p[gi],
+            region=group[gi],
             pixel_indices=None if pixels is None else [pixels[i] for i in gi],
         )
         return detections, rejected
@@ -1152,6 +1208,125 @@ class LeafSegDetector:
                 return root
             root = nxt
 
+    def _split_planes_all(
+        self, f: _Frame, lab: np.ndarray, n: int, slices: list, min_px: np.ndarray
+    ) -> tuple[int, np.ndarray]:
+        """Two touching leaves at different angles, too near in depth for an edge: split
+        the regions whose interior normals fall in two groups at least `plane_split_deg`
+        apart, in place in `lab`; returns the new number of regions and, per label, the
+        label of the region it was split from (0: not split). Each part is tried
+        again, to `plane_split_depth` levels. Regions 1..len(slices) are tried (the
+        big-region split's parts share their parent's box; only the first is tried).
+
+        Only the interior pixels' normals count: near the outline the window's normals mix
+        in what lies beyond. They are taken on every other row and column (the window's
+        normals vary slowly: a quarter of the work). The groups: 2-means of the normals,
+        all regions at once, started from the main direction of their spread
+        (`_two_groups`). A region is split where the groups' mean normals lie far enough
+        apart, each group has `min_px` / 4 sampled pixels and the two groups do not fit
+        the normals too cleanly against a linear field of them (`plane_split_clean`). Its
+        pixels join the group of the nearest sampled pixel, and the first group keeps its
+        largest connected piece; both parts must have 2 `min_px` pixels."""
+        p = self.params
+        sub = lab[::2, ::2]  # a view: it follows the splits
+        r = max(1, round(f.window * p.plane_split_interior / 2))
+        interior = (_window_extreme(sub, r, np.maximum) == _window_extreme(sub, r, np.minimum)) & (
+            sub > 0
+        )
+        sel = np.flatnonzero(interior.reshape(-1))
+        ls = sub.reshape(-1)[sel].astype(np.int64)
+        vv, uu = np.divmod(sel, sub.shape[1])
+        nrm = np.stack([c[::2, ::2].reshape(-1)[sel] for c in f.n], 1).astype(np.float64)
+        # Only regions whose normals spread at least as two such groups would (the smaller
+        # a quarter of the region) are tried: the resultant of their unit normals is small.
+        m = n + 1
+        cnt = np.bincount(ls, minlength=m).astype(np.float64)
+        resultant = np.sqrt(
+            sum(np.square(np.bincount(ls, nrm[:, j], m)) for j in range(3))
+        ) / np.maximum(cnt, 1.0)
+        q = 0.25
+        limit = math.sqrt(
+            1.0 - 2.0 * q * (1.0 - q) * (1.0 - math.cos(math.radians(p.plane_split_deg)))
+        )
+        # per label, the region (index into slices and min_px) whose box it lies in
+        owner = np.zeros(n + 1, np.int64)
+        owner[1 : len(slices) + 1] = np.arange(len(slices))
+        todo = np.flatnonzero(resultant[1 : len(slices) + 1] < limit) + 1
+        group = np.zeros(n + 1, np.int64)  # per label: the region it was split from, or 0
+        cos_max = math.cos(math.radians(p.plane_split_deg))
+        for _ in range(p.plane_split_depth):
+            m = n + 1
+            want = np.zeros(m, bool)
+            want[todo] = True
+            on = want[ls]
+            if not on.any():
+                break
+            a, b, cos_ab, n_a, n_b, clean = _two_groups(ls[on], nrm[on], uu[on], vv[on], m)
+            ok = want & (cos_ab <= cos_max) & (np.minimum(n_a, n_b) * 4 >= min_px[owner])
+            # the smaller group is 15 % of the region or more: a thin strip of turned
+            # normals along an occluder's edge is the window's ramp across the step
+            ok &= np.minimum(n_a, n_b) >= 0.15 * (n_a + n_b)
+            if p.plane_split_clean > 0:
+                ok &= clean * p.plane_split_clean <= 1.0
+            todo = []
+            for label in np.flatnonzero(ok):
+                o = owner[label]
+                mine = np.flatnonzero(ls == label)
+                first = nrm[mine] @ (a[label] - b[label]) > 0
+                part = self._plane_pieces(
+                    lab, slices[o], label, vv[mine], uu[mine], first, r, 2.0 * float(min_px[o])
+                )
+                if part is None:
+                    continue
+                vs, us, piece = part
+                n += 1
+                lab[vs, us][piece] = n
+                owner = np.append(owner, o)
+                group[label] = group[label] or label
+                group = np.append(group, group[label])
+                todo += [label, n]
+            ls = sub.reshape(-1)[sel].astype(np.int64)  # the split regions' new labels
+        return n, group
+
+    @staticmethod
+    def _plane_pieces(
+        lab: np.ndarray,
+        box: tuple[slice, slice],
+        label: int,
+        vv: np.ndarray,
+        uu: np.ndarray,
+        first: np.ndarray,
+        radius: int,
+        min_piece: float,
+    ) -> tuple[slice, slice, np.ndarray] | None:
+        """The first part of a split: the pixels of `label` whose nearest sampled pixel
+        (at rows 2 `vv`, columns 2 `uu`) is in the first group, as their largest
+        connected piece, in the label's box (its samples' box grown by the sampling's
+        margin, within the region's `box`). (rows, columns, mask of the piece) or None if
+        it or the rest is smaller than `min_piece`."""
+        bv, bu = box
+        v0 = max(bv.start, 2 * (int(vv.min()) - radius)) & ~1  # even: on the sample grid
+        u0 = max(bu.start, 2 * (int(uu.min()) - radius)) & ~1
+        v1 = min(bv.stop, 2 * (int(vv.max()) + radius) + 2)
+        u1 = min(bu.stop, 2 * (int(uu.max()) + radius) + 2)
+        vs, us = slice(v0, v1), slice(u0, u1)
+        mask = lab[vs, us] == label
+        groups = np.zeros(((v1 - v0 + 1) // 2, (u1 - u0 + 1) // 2), np.int8)
+        groups[vv - v0 // 2, uu - u0 // 2] = np.where(first, 1, 2)
+        near = ndimage.distance_transform_edt(
+            groups == 0, return_distances=False, return_indices=True
+        )
+        nearest = groups[near[0], near[1]]
+        nearest = np.repeat(np.repeat(nearest, 2, axis=0), 2, axis=1)[: v1 - v0, : u1 - u0]
+        comp, k = ndimage.label(mask & (nearest == 1))
+        if k == 0:
+            return None
+        sizes = np.bincount(comp.reshape(-1))[1:]
+        best = int(np.argmax(sizes))
+        if sizes[best] < min_piece or np.count_nonzero(mask) - sizes[best] < min_piece:
+            return None
+        return vs, us, comp == best + 1
+
     def _split(self, f: _Frame, mask: np.ndarray, vs: slice, us: slice) -> list[np.ndarray]:
         """Split a region too big or too long for one leaf (a watershed on its distance
         transform, one marker per wide core)."""
@@ -1169,7 +1344,12 @@ class LeafSegDetector:
         markers = cores.astype(np.int16)
         markers[~mask] = -1
         ridge = (1000.0 * (1.0 - dist / max(top, 1e-9))).astype(np.uint16)
-        ws = ndimage.watershed_ift(ridge, markers)
+        if mask.size > 10000:
+            # on every other row and column (a quarter of the work; the cores are wide)
+            ws = ndimage.watershed_ift(ridge[::2, ::2], markers[::2, ::2])
+            ws = np.repeat(np.repeat(ws, 2, axis=0), 2, axis=1)[: mask.shape[0], : mask.shape[1]]
+        else:
+            ws = ndimage.watershed_ift(ridge, markers)
         return [(ws == i) & mask for i in range(1, n_cores + 1)]
 
     def _full_pixels(
@@ -1200,6 +1380,61 @@ class LeafSegDetector:
             flat = (rr + f.v0) * iw + (cc + f.u0)
         bounds = np.searchsorted(lp, np.arange(m + 1))
         return {int(i): flat[bounds[i] : bounds[i + 1]] for i in np.flatnonzero(good)}
+
+
+def _two_groups(
+    labels: np.ndarray, nrm: np.ndarray, uu: np.ndarray, vv: np.ndarray, m: int, rounds: int = 2
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per label, 2-means of the unit normals `nrm` at image pixels (`uu`, `vv`), started
+    from the sign of their offsets along the main direction of their spread. Returns the
+    groups' mean normals a and b (unit; a normal n is in a where n . (a - b) > 0), the
+    cosine between them, the groups' sizes, and how much better the two groups fit the
+    normals than a linear field of them over the image does (the sum of squared
+    residuals of the field / that of the groups; large: two clean groups)."""
+    cnt = np.bincount(labels, minlength=m).astype(np.float64)
+    inv = 1.0 / np.maximum(cnt, 1.0)
+    mean = np.stack([np.bincount(labels, nrm[:, j], m) for j in range(3)], 1) * inv[:, None]
+    cov = np.empty((m, 3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            raw = np.bincount(labels, nrm[:, i] * nrm[:, j], m) * inv
+            cov[:, i, j] = cov[:, j, i] = raw - mean[:, i] * mean[:, j]
+    _, vecs = _eigh(cov)
+    side = (
+        np.einsum("ij,ij->i", nrm - np.take(mean, labels, 0), np.take(vecs[:, :, 2], labels, 0)) > 0
+    )
+    a = b = mean
+    n_a = n_b = cnt
+    for _ in range(rounds):
+        n_a = np.bincount(labels, side, m).astype(np.float64)
+        n_b = cnt - n_a
+        sa = np.stack([np.bincount(labels, nrm[:, j] * side, m) for j in range(3)], 1)
+        sb = np.stack([np.bincount(labels, nrm[:, j], m) for j in range(3)], 1) - sa
+        a = sa / np.maximum(np.linalg.norm(sa, axis=1), 1e-12)[:, None]
+        b = sb / np.maximum(np.linalg.norm(sb, axis=1), 1e-12)[:, None]
+        side = np.einsum("ij,ij->i", nrm, np.take(a - b, labels, 0)) > 0
+    n_a = np.bincount(labels, side, m).astype(np.float64)
+    n_b = cnt - n_a
+    cos_ab = np.where((n_a > 0) & (n_b > 0), np.einsum("ij,ij->i", a, b), 1.0)
+    # the groups' residuals: sum |n - a|^2 over group a, and of b
+    near = np.where(side[:, None], np.take(a, labels, 0), np.take(b, labels, 0))
+    sse_two = np.bincount(labels, np.square(nrm - near).sum(axis=1), m)
+    # the linear field n = c0 + c1 u + c2 v (about each label's mean u, v)
+    u = uu - np.take(np.bincount(labels, uu, m) * inv, labels)
+    v = vv - np.take(np.bincount(labels, vv, m) * inv, labels)
+    suu, suv, svv = (np.bincount(labels, x, m) for x in (u * u, u * v, v * v))
+    det = suu * svv - suv * suv
+    ok = det > 1e-9
+    sse_field = np.bincount(labels, np.square(nrm - np.take(mean, labels, 0)).sum(axis=1), m)
+    sse_field = sse_field.astype(np.float64)
+    for j in range(3):
+        su = np.bincount(labels, u * nrm[:, j], m)
+        sv = np.bincount(labels, v * nrm[:, j], m)
+        # the variance the field explains: [su sv] S^-1 [su sv]^T
+        explained = np.where(ok, (svv * su * su - 2 * suv * su * sv + suu * sv * sv), 0.0)
+        sse_field -= explained / np.where(ok, det, 1.0)
+    clean = np.maximum(sse_field, 0.0) / np.maximum(sse_two, 1e-12)
+    return a, b, cos_ab, n_a, n_b, clean
 
 
 def _moments(

@@ -13,7 +13,10 @@ than `nearer_m` (5 mm) plus three times the stereo noise at that depth (6 mm in 
 0.3 m, 16 mm at 1 m), and *unseen* when it lies outside the image or in the invalid run
 that starts a row, within the D435's left band (u < fx * baseline / z: about 85 px at
 0.25 m). The fraction of nearer or unseen samples is the blade's hidden outline: a leaf
-cut off by the frame may go on past it, as one under a neighbour does.
+cut off by the frame may go on past it, as one under a neighbour does. Where the detector
+split one region into several leaves (`Detection.region`), a sample on another part of
+the same region counts as hidden too: the seam between them was told from their tilt,
+not seen as an edge, so neither part's outline is known there.
 """
 
 from __future__ import annotations
@@ -43,11 +46,15 @@ def hidden_outline(
     nearer_m: float = 0.005,
     noise_sigmas: float = 3.0,
     fx_px: float = 424.0,
+    regions: Sequence[int] | None = None,
 ) -> list[float | None]:
     """Per blade (flat pixel indices into `depth_m`, or None), the fraction of its
     outline samples that see a nearer surface; None for a blade without pixels. A
     surface is nearer by more than `nearer_m` plus `noise_sigmas` times the stereo depth
-    noise at the outline pixel's depth (`stereo_sigma_m`, with the camera's `fx_px`)."""
+    noise at the outline pixel's depth (`stereo_sigma_m`, with the camera's `fx_px`).
+    Blades with the same nonzero `regions` entry are parts of one region the detector
+    split: a sample on another part of it counts as hidden too (the seam is no seen edge
+    of either part)."""
     h, w = depth_m.shape
     label = np.full(h * w, -1, np.int32)
     out: list[float | None] = [None] * len(blades)
@@ -92,16 +99,23 @@ def hidden_outline(
     band_end = np.where(valid.any(axis=1), np.argmax(valid, axis=1), w)
     row_ok = {d: (rows + d >= 0) & (rows + d < h) for d in (-ring_px, 0, ring_px)}
     col_ok = {d: (cols + d >= 0) & (cols + d < w) for d in (-ring_px, 0, ring_px)}
+    region = np.zeros(n + 1, np.int64)  # per blade (and -1: none, at the end)
+    if regions is not None:
+        if len(regions) != n:
+            raise ValueError(f"{len(regions)} regions for {n} blades")
+        region[:n] = np.asarray(regions, dtype=np.int64)
+    own_region = region[own]
     for dv, du in _DIRECTIONS * ring_px:
         inside = row_ok[dv] & col_ok[du]
         q = np.clip(flat + (dv * w + du), 0, h * w - 1)
         other = ~inside | (label[q] != own)
+        seam = other & inside & (own_region > 0) & (region[label[q]] == own_region)
         zq = depth_flat[q]
         in_band = (
             inside & (cols + du < band_end[np.clip(rows + dv, 0, h - 1)]) & (cols + du < band_px)
         )
         samples += np.bincount(own, other, n)
-        nearer += np.bincount(own, other & (~inside | in_band | ((zq > 0) & (zq < z))), n)
+        nearer += np.bincount(own, other & (~inside | in_band | seam | ((zq > 0) & (zq < z))), n)
     for i in np.flatnonzero(sizes):
         out[i] = float(nearer[i] / samples[i]) if samples[i] else 0.0
     return out

@@ -98,9 +98,13 @@ def process(
         t_hidden = time.perf_counter()
         hidden: list[float | None] = [None] * len(result.detections)
         try:
+            parts = result.blade_parts
             hidden = hidden_outline(
-                depth_m, [d.pixel_indices for d in result.detections], fx_px=intr.fx
-            )
+                depth_m,
+                [d.pixel_indices for d in result.detections] + [px for _, px in parts],
+                fx_px=intr.fx,
+                regions=[d.region for d in result.detections] + [r for r, _ in parts],
+            )[: len(result.detections)]
         except ValueError as exc:  # the detections stand without it
             log.warning("frame %d: no hidden outlines: %s", frame.header.seq, exc)
         hidden_ms = (time.perf_counter() - t_hidden) * 1000.0
@@ -108,7 +112,12 @@ def process(
             to_candidate(i, d, frame.camera_pose, h)
             for i, (d, h) in enumerate(zip(result.detections, hidden, strict=True))
         ]
-        mask_bits = blade_mask_bits(result.detections, (intr.height, intr.width))
+        extra = [px for _, px in result.blade_parts]
+        mask_bits = blade_mask_bits(
+            result.detections,
+            (intr.height, intr.width),
+            np.concatenate(extra) if extra else None,
+        )
         timing = dict(result.timing_ms)
         timing["hidden_outline"] = hidden_ms
     except (PerceptionError, ValueError) as exc:  # a bad frame: an empty result, keep serving
@@ -132,14 +141,19 @@ def process(
     )
 
 
-def blade_mask_bits(detections: list[Detection], shape: tuple[int, int]) -> NDArray | None:
-    """The pixels of every detection's blade, packed (see `LeafCandidates`); None if any
-    detection lacks its pixels (a detector that does not trace them)."""
+def blade_mask_bits(
+    detections: list[Detection], shape: tuple[int, int], extra: np.ndarray | None = None
+) -> NDArray | None:
+    """The pixels of every detection's blade and the `extra` blade pixels (a detector's
+    `DetectionResult.blade_pixels`), packed (see `LeafCandidates`); None if any detection
+    lacks its pixels (a detector that does not trace them)."""
     if any(d.pixel_indices is None for d in detections):
         return None
     mask = np.zeros(shape[0] * shape[1], bool)
     for d in detections:
         mask[d.pixel_indices] = True
+    if extra is not None:
+        mask[extra] = True
     return NDArray.from_mask(mask.reshape(shape))
 
 

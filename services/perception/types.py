@@ -61,6 +61,11 @@ class Detection:
     # can tell; 1.0 where it does not say. The default detector's is calibrated on the
     # tuning scenes (seeds 0-29 indoors: under 0.7, 38 % reversed; 0.95-0.99, 4 %)
     stem_confidence: float = 1.0
+    # the image region the detection came from where the detector split one region into
+    # several leaves (the default detector's plane split: touching leaves at different
+    # angles); detections with the same nonzero `region` are its parts and share a seam
+    # that is no seen edge of either. 0: a region of its own
+    region: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "position_m", _frozen_vector("position_m", self.position_m, 3))
@@ -91,9 +96,10 @@ class Detection:
         score: np.ndarray,
         stem_confidence: np.ndarray,
         pixel_indices: list[np.ndarray] | None,
+        region: np.ndarray | None = None,
     ) -> list[Detection]:
         """Detections from per-row arrays (n x 3 positions and stems, n x 4 quaternions,
-        n x 3 sizes, n counts, scores, confidences), checked once for all rows (finite,
+        n x 3 sizes, n counts, scores, confidences, regions), checked once for all rows (finite,
         unit quaternions, sizes >= 0) rather than one by one: a detector's many
         detections for the price of a few. Rows that fail go through the single checks
         (and raise as they would)."""
@@ -120,6 +126,7 @@ class Detection:
                 "points": int(points[i]),
                 "score": float(score[i]),
                 "stem_confidence": float(stem_confidence[i]),
+                "region": 0 if region is None else int(region[i]),
             }
             if not ok[i]:
                 out.append(
@@ -167,6 +174,10 @@ class DetectionResult:
     the downsampled cloud count downsampled points.
     `clusters` is the number of clusters before filtering; `rejected_clusters` counts the
     clusters each filter removed.
+    `blade_parts`: blade that is in no detection, as (region, flat pixel indices): the
+    default detector's parts of a split region (`Detection.region`) that did not pass as
+    leaves where another part did. The blade mask perception publishes includes them, and
+    a detection's seam with them counts in its hidden outline.
     """
 
     detections: list[Detection]
@@ -175,6 +186,7 @@ class DetectionResult:
     dropped_points: dict[str, int] = field(default_factory=dict)
     clusters: int = 0
     rejected_clusters: dict[str, int] = field(default_factory=dict)
+    blade_parts: list[tuple[int, np.ndarray]] = field(default_factory=list)
 
 
 @runtime_checkable

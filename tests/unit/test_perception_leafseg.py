@@ -13,6 +13,7 @@ from leafbot.services.perception.errors import (
     ParamsError,
 )
 from leafbot.services.perception.leafseg import LeafSegDetector, LeafSegParams, parse_params
+from leafbot.services.perception.occlusion import hidden_outline
 from leafbot.services.perception.scoring import Score, score_frame
 from leafbot.services.perception.service import make_detector
 from leafbot.services.perception.types import LeafDetector
@@ -347,6 +348,88 @@ def test_two_overlapping_blades_a_little_apart_stay_two() -> None:
     depth = np.where(front > 0, front, rear).astype(np.float32)
     result = LeafSegDetector().detect(depth, K)
     assert len(result.detections) == 2
+
+
+def _two_touching_blades_depth(half_angle_deg: float) -> tuple:
+    """Two flat obovate blades (90 x 48 mm) side by side 0.25 m away, their midribs along
+    the image's y axis 44 mm apart, tilted -+`half_angle_deg` about them: a fold whose
+    crease is rounded over ~6 mm (z = 0.25 + tan(angle) (sqrt(x^2 + c^2) - c)), so that
+    neither a depth step nor a normal edge parts them. Returns the depth image and the
+    two blades' normals (towards the camera)."""
+    rr, cc = np.mgrid[0:480, 0:848]
+    rx, ry = (cc - K[2]) / K[0], (rr - K[3]) / K[1]
+    slope, c = np.tan(np.radians(half_angle_deg)), 0.006
+    z = np.full(rx.shape, 0.25)
+    for _ in range(4):  # the ray's depth on the surface, by fixed-point steps
+        x = rx * z
+        z = 0.25 + slope * (np.sqrt(x * x + c * c) - c)
+    x, y = rx * z, ry * z
+    length, width = 0.09, 0.048
+    u = np.linspace(0, 1, 2001)
+    g = u**0.8 * (1 - u) ** 0.5
+    along = np.clip((y + 0.58 * length) / length, 0, 1)
+    half = 0.5 * width * along**0.8 * (1 - along) ** 0.5 / g.max()
+    inside = (along > 0) & (along < 1) & (np.abs(np.abs(x) - 0.022) <= half)
+    depth = np.where(inside, np.round(z * 1000) / 1000, 0.0).astype(np.float32)
+    t = np.radians(half_angle_deg)
+    return depth, [np.array([-np.sin(t), 0, -np.cos(t)]), np.array([np.sin(t), 0, -np.cos(t)])]
+
+
+def test_two_touching_blades_at_an_angle_are_split() -> None:
+    """Blades 30 deg apart, joined without an edge: one region, whose interior normals
+    fall in two groups; the split gives each blade its own plane and size."""
+    depth, normals = _two_touching_blades_depth(15.0)
+    merged = LeafSegDetector.from_dict({"plane_split_deg": 0.0}).detect(depth, K)
+    assert len(merged.detections) == 1  # without the split: one wide "leaf"
+    assert merged.detections[0].size_m[1] > 0.08
+    assert merged.detections[0].region == 0
+    result = LeafSegDetector().detect(depth, K)
+    assert len(result.detections) == 2
+    for d in result.detections:
+        angles = [np.degrees(np.arccos(np.clip(d.normal @ n, -1, 1))) for n in normals]
+        assert min(angles) < 5.0 and max(angles) > 25.0, angles
+        assert d.size_m[1] == pytest.approx(0.048, rel=0.25)
+    # the parts of one region, and perception counts their seam as hidden outline
+    a, b = result.detections
+    assert a.region == b.region != 0
+    hidden = hidden_outline(depth, [a.pixel_indices, b.pixel_indices], regions=[a.region] * 2)
+    assert min(hidden) > 0.1, hidden
+
+
+@pytest.mark.parametrize("shape", ["cup 25 deg", "cup -25 deg", "bend 0.08"])
+def test_a_curved_blade_is_not_split(shape: str) -> None:
+    """A blade's normals turn smoothly: cupped across (its margins turned 25 deg, the
+    world's most) or bent along its midrib (sag 8 % of its length), it stays one leaf."""
+    if shape.startswith("bend"):
+        depth, _, _ = _bent_blade_depth(0.08)
+    else:
+        depth = _cupped_blade_depth(float(shape.split()[1]))
+    assert len(LeafSegDetector().detect(depth, K).detections) == 1
+
+
+def _cupped_blade_depth(edge_slope_deg: float) -> np.ndarray:
+    """The blade of `_obovate_leaf_depth(True)` cupped across: h = c y^2 along its normal,
+    the margins' slope `edge_slope_deg` (> 0: towards the camera's side of the normal)."""
+    angle = np.radians(30.0)
+    tip_dir = np.array([0.0, np.cos(angle), -np.sin(angle)])
+    side = np.array([1.0, 0.0, 0.0])
+    normal = np.cross(side, tip_dir)
+    length, width = 0.09, 0.048
+    u = np.linspace(0, 1, 2001)
+    g = u**0.8 * (1 - u) ** 0.5
+    centre = np.array([0.0, 0.0, 0.25])
+    stem = centre - float(np.sum(u * g) / np.sum(g)) * length * tip_dir
+    rr, cc = np.mgrid[0:480, 0:848]
+    rays = np.stack([(cc - K[2]) / K[0], (rr - K[3]) / K[1], np.ones_like(rr, float)], -1)
+    p = rays * ((centre @ normal) / (rays @ normal))[..., None]
+    along = (p - stem) @ tip_dir
+    across = (p - stem) @ side
+    a = np.clip(along / length, 0, 1)
+    half = 0.5 * width * a**0.8 * (1 - a) ** 0.5 / g.max()
+    inside = (along > 0) & (along < length) & (np.abs(across) <= half)
+    h = np.tan(np.radians(edge_slope_deg)) / width * across**2
+    z = p[..., 2] + h * normal[2] / (rays @ normal)
+    return np.where(inside, np.round(z * 1000) / 1000, 0.0).astype(np.float32)
 
 
 def test_a_branch_is_not_a_leaf() -> None:

@@ -34,6 +34,24 @@ def test_touching_blades_at_the_same_depth_do_not_hide_each_other():
     assert hidden_outline(depth, [left, right]) == [0.0, 0.0]
 
 
+def test_the_seam_between_parts_of_one_split_region_counts_as_hidden():
+    """The same two blades, told apart only by the detector's split of one region: the
+    seam is no seen edge of either, so it is hidden; a third blade beside them, of
+    another region, still hides nothing."""
+    depth = np.full((80, 120), 0.6, np.float32)
+    depth[10:70, 10:70] = 0.5
+    depth[10:70, 80:110] = 0.5
+    left, right = _square(depth.shape, 10, 70, 10, 40), _square(depth.shape, 10, 70, 40, 70)
+    free = _square(depth.shape, 10, 70, 80, 110)
+    hidden = hidden_outline(depth, [left, right, free], regions=[3, 3, 0])
+    # each part: one side of four (60 of ~2 x 60 + 2 x 30 outline pixels) on the seam
+    assert 0.2 < hidden[0] < 0.45 and 0.2 < hidden[1] < 0.45
+    assert hidden[2] == 0.0
+    assert hidden_outline(depth, [left, right, free], regions=[3, 4, 0])[:2] == [0.0, 0.0]
+    with pytest.raises(ValueError, match="regions"):
+        hidden_outline(depth, [left, right], regions=[1])
+
+
 def test_a_blade_cut_off_by_the_frame_or_the_left_band_is_partly_hidden():
     """Past the image border, or in the invalid run that starts a row (the D435's left
     band), the blade may go on: that part of its outline counts as hidden. Invalid pixels

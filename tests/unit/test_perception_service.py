@@ -27,6 +27,14 @@ def test_the_blade_mask_is_every_detections_pixels() -> None:
     assert sorted(np.flatnonzero(mask).tolist()) == [0, 1, 21, 39]
 
 
+def test_the_blade_mask_holds_the_detectors_other_blade_pixels() -> None:
+    """A split region's part that did not pass as a leaf is blade all the same: the arm's
+    clearance check must not take it for an obstacle."""
+    bits = blade_mask_bits([detection([0, 1])], (4, 10), np.array([5, 6]))
+    assert bits is not None
+    assert sorted(np.flatnonzero(bits.to_mask((4, 10))).tolist()) == [0, 1, 5, 6]
+
+
 def test_no_mask_when_a_detector_does_not_trace_pixels() -> None:
     assert blade_mask_bits([detection([0]), detection(None)], (4, 10)) is None
     empty = blade_mask_bits([], (4, 10))
