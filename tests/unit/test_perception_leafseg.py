@@ -217,6 +217,10 @@ def test_params_are_checked() -> None:
         LeafSegParams(noise_factor=float("nan"))
     assert LeafSegParams.from_dict(LeafSegParams().to_dict()) == LeafSegParams()
     assert LeafSegParams.from_dict({"decimation": 1.0}).decimation == 1
+    with pytest.raises(ParamsError):
+        LeafSegParams(plane_split_interior=0.0)  # the interior needs a window
+    off = LeafSegParams(plane_split_deg=0.0, plane_split_depth=0, plane_split_clean=0.0)
+    assert off.plane_split_deg == 0.0  # each may be 0: off
     assert parse_params(["a=1", "b=x", "c=0.5"]) == {"a": 1, "b": "x", "c": 0.5}
     with pytest.raises(ParamsError):
         parse_params(["novalue"])
