@@ -480,7 +480,7 @@ class LeafSegDetector:
         The cloud is projected into a virtual depth image (the nearest point per pixel,
         the focal length chosen so that a pixel is ~1 mm at the cloud's median depth but
         no finer than the points' density, at most 848 x 480) and segmented like a
-        depth image; `pixel_indices` are rows of the input.
+        depth image; `pixel_indices` (and `blade_parts`' indices) are rows of the input.
         """
         clock = _Clock()
         points = as_points(points_m)
@@ -521,7 +521,10 @@ class LeafSegDetector:
             idx = det.pixel_indices
             mapped = None if idx is None else source[idx][source[idx] >= 0]
             detections.append(dataclasses.replace(det, pixel_indices=mapped))
-        return dataclasses.replace(result, detections=detections, input_points=len(rows))
+        parts = [(r, source[idx][source[idx] >= 0]) for r, idx in result.blade_parts]
+        return dataclasses.replace(
+            result, detections=detections, input_points=len(rows), blade_parts=parts
+        )
 
     # ------------------------------------------------------------------ pipeline
 

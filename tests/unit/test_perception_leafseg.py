@@ -122,6 +122,14 @@ def test_unorganised_cloud_gives_leaves(indoor) -> None:
     assert len(result.detections) >= 10
     for d in result.detections[:5]:
         assert d.pixel_indices is not None and d.pixel_indices.max() < len(points)
+    # the split regions' parts that are no leaf come back as rows of the input too (scene
+    # 7 has one)
+    assert result.blade_parts
+    claimed = np.concatenate([d.pixel_indices for d in result.detections])
+    regions = {d.region for d in result.detections}
+    for region, rows in result.blade_parts:
+        assert region in regions and rows.max() < len(points)
+        assert not np.isin(rows, claimed).any()
 
 
 def _off_stride() -> np.ndarray:
