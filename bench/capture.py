@@ -70,7 +70,7 @@ def setup(cfg: Config) -> Setup:
 
     model = arm_model(cfg)
     p = cfg.perception
-    detector = make_detector(p.method, p.paper if p.method == "paper" else None)
+    detector = make_detector(p.method, p.params() or None)
     return Setup(cfg, model, Planner.from_config(model, cfg.arm), detector)
 
 

@@ -72,6 +72,13 @@ class PerceptionSection(_Section, frozen=True):
     method: Literal["paper", "default"] = "default"
     max_points: Annotated[int, msgspec.Meta(gt=0)] = 2_000_000
     paper: dict[str, Any] = {}
+    # the default method's parameters for the robot's service (and bench capture), over
+    # the detector's own defaults (which `leafbot detect` and bench perception use)
+    default: dict[str, Any] = {}
+
+    def params(self) -> dict[str, Any]:
+        """The parameters of the chosen method's detector."""
+        return dict(self.paper if self.method == "paper" else self.default)
 
 
 class ArmSection(_Section, frozen=True):

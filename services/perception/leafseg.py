@@ -199,8 +199,9 @@ class LeafSegParams:
     # Two touching leaves at different angles, too near in depth for an edge (see
     # `_split_planes_all`): a region whose interior normals fall in two groups at least
     # plane_split_deg apart is split in two, and each part may be split again, to
-    # plane_split_depth levels (0: off). The interior: the pixels whose square of side
-    # about plane_split_interior x the smoothing window lies in their region. A split
+    # plane_split_depth levels (0: off). The interior: the pixels whose neighbours out to
+    # about plane_split_interior x the smoothing window (rows and columns) all lie in
+    # their region (on the sample grid of every other row and column). A split
     # whose two groups fit the normals more than 1 / plane_split_clean times better than
     # a linear field of them is not taken: on the tuning scenes such splits cut one leaf
     # (its pieces both mostly one leaf), where those of two leaves fit 1.2-2.5 times
@@ -756,8 +757,9 @@ class LeafSegDetector:
             crop = lab[vs, us]
             parts = self._split(f, crop == i + 1, vs, us)
             for part in parts[1:]:
-                n += 1
-                crop[part] = n
+                if part.any():
+                    n += 1
+                    crop[part] = n
         group = np.zeros(n + 1, np.int64)
         if p.plane_split_deg > 0 and p.plane_split_depth > 0:
             n, group = self._split_planes_all(f, lab, n, slices, min_px[ids])
@@ -774,7 +776,8 @@ class LeafSegDetector:
         # Pass 1: plane by unweighted PCA; keep the points near it.
         # (every other pixel: the plane only picks the inliers; all pixels where that
         # leaves a region fewer than 12)
-        cnt1, centre, cov = _moments(lp[::2], pts[::2], np.ones((len(lp) + 1) // 2), m)
+        half = ((rr + cc) & 1) == 0  # a checkerboard: by position, whatever else is in view
+        cnt1, centre, cov = _moments(lp[half], pts[half], np.ones(int(half.sum())), m)
         few = np.flatnonzero(cnt1 < 12)
         if len(few):
             sel1 = np.isin(lp, few)
@@ -974,11 +977,13 @@ class LeafSegDetector:
         length = length + extend
         frames = np.stack([xax, yax, zax], axis=2)
         quats = Rotation.from_matrix(frames[good]).as_quat()
-        # The parts of a split region that did not pass as leaves, where another part did:
-        # blade all the same (the whole passed before the split), not obstacles
+        # The parts of a split region that did not pass as leaves, where another part did,
+        # and that look like blade all the same (leaf-sized, not bent across like a twig
+        # or branch): kept out of the obstacles. A part that may be wood stays one.
         passed = np.zeros(m, bool)
         passed[group[good]] = True
-        leftover = ~good & (group > 0) & passed[group]
+        bladelike = ok & (k_sure < 0.7 * p.max_cross_curvature)
+        leftover = ~good & bladelike & (group > 0) & passed[group]
         leftover[0] = False
         keep = good | leftover
         pixels = self._full_pixels(f, lp, idx, keep, m) if p.trace_pixels else None
@@ -1241,13 +1246,13 @@ class LeafSegDetector:
         vv, uu = np.divmod(sel, sub.shape[1])
         nrm = np.stack([c[::2, ::2].reshape(-1)[sel] for c in f.n], 1).astype(np.float64)
         # Only regions whose normals spread at least as two such groups would (the smaller
-        # a quarter of the region) are tried: the resultant of their unit normals is small.
+        # 15 % of the region) are tried: the resultant of their unit normals is small.
         m = n + 1
         cnt = np.bincount(ls, minlength=m).astype(np.float64)
         resultant = np.sqrt(
             sum(np.square(np.bincount(ls, nrm[:, j], m)) for j in range(3))
         ) / np.maximum(cnt, 1.0)
-        q = 0.25
+        q = 0.15  # the smaller group's least share (see `_split_planes_all`'s callers)
         limit = math.sqrt(
             1.0 - 2.0 * q * (1.0 - q) * (1.0 - math.cos(math.radians(p.plane_split_deg)))
         )
@@ -1348,8 +1353,16 @@ class LeafSegDetector:
         markers[~mask] = -1
         ridge = (1000.0 * (1.0 - dist / max(top, 1e-9))).astype(np.uint16)
         if mask.size > 10000:
-            # on every other row and column (a quarter of the work; the cores are wide)
-            ws = ndimage.watershed_ift(ridge[::2, ::2], markers[::2, ::2])
+            # on every other row and column (a quarter of the work): each 2 x 2 block
+            # takes the highest marker in it, so a core keeps its place on the coarse grid
+            h2, w2 = (mask.shape[0] + 1) // 2, (mask.shape[1] + 1) // 2
+            coarse = np.full((h2, w2), -1, np.int16)
+            for dv in (0, 1):
+                for du in (0, 1):
+                    block = markers[dv::2, du::2]
+                    np.maximum(coarse[: block.shape[0], : block.shape[1]], block,
+                               out=coarse[: block.shape[0], : block.shape[1]])  # fmt: skip
+            ws = ndimage.watershed_ift(ridge[::2, ::2], coarse)
             ws = np.repeat(np.repeat(ws, 2, axis=0), 2, axis=1)[: mask.shape[0], : mask.shape[1]]
         else:
             ws = ndimage.watershed_ift(ridge, markers)

@@ -145,7 +145,7 @@ def blade_mask_bits(
     detections: list[Detection], shape: tuple[int, int], extra: np.ndarray | None = None
 ) -> NDArray | None:
     """The pixels of every detection's blade and the `extra` blade pixels (a detector's
-    `DetectionResult.blade_pixels`), packed (see `LeafCandidates`); None if any detection
+    `DetectionResult.blade_parts`' pixels), packed (see `LeafCandidates`); None if any detection
     lacks its pixels (a detector that does not trace them)."""
     if any(d.pixel_indices is None for d in detections):
         return None
@@ -159,7 +159,7 @@ def blade_mask_bits(
 
 def run(ctx: ServiceContext) -> None:
     cfg = ctx.config.perception
-    detector = make_detector(cfg.method, cfg.paper if cfg.method == "paper" else None)
+    detector = make_detector(cfg.method, cfg.params() or None)
     pub = ctx.bus.publisher(keys.PERCEPTION_CANDIDATES)
     slot: list[DepthFrame | None] = [None]
     cond = threading.Condition()

@@ -49,3 +49,19 @@ def test_bad_file(tmp_path: Path) -> None:
         config.load(bad, environ={})
     with pytest.raises(config.ConfigError, match="does not exist"):
         config.load(tmp_path / "missing.toml", environ={})
+
+
+def test_perception_params_follow_the_method() -> None:
+    """The robot's default-method parameters (the plane split off) and the paper's retune
+    reach the detector the service builds; `--set` reaches them too."""
+    from leafbot.services.perception.service import make_detector
+
+    cfg = config.load(environ={})
+    assert cfg.perception.params() == {"plane_split_deg": 0.0}
+    assert make_detector("default", cfg.perception.params()).params.plane_split_deg == 0.0
+    on = config.load(overrides=["perception.default.plane_split_deg=25"], environ={})
+    assert on.perception.params()["plane_split_deg"] == 25
+    paper = config.load(
+        overrides=["perception.method=paper", "perception.paper.eps_m=0.02"], environ={}
+    )
+    assert paper.perception.params() == {"eps_m": 0.02}

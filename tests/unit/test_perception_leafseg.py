@@ -122,8 +122,16 @@ def test_unorganised_cloud_gives_leaves(indoor) -> None:
     assert len(result.detections) >= 10
     for d in result.detections[:5]:
         assert d.pixel_indices is not None and d.pixel_indices.max() < len(points)
-    # the split regions' parts that are no leaf come back as rows of the input too (scene
-    # 7 has one)
+
+
+def test_unorganised_cloud_gives_blade_parts_as_rows_of_the_input() -> None:
+    """The split regions' parts that are no leaf (but blade-like) come back as rows of the
+    input cloud, as the detections' pixels do (scene 5 has four of them)."""
+    from leafbot.services.perception.cloud import depth_to_points
+
+    scene = make_scene(5, "indoor")
+    points, _ = depth_to_points(scene.depth_m, scene.intrinsics)
+    result = LeafSegDetector().detect_points(np.random.default_rng(0).permutation(points))
     assert result.blade_parts
     claimed = np.concatenate([d.pixel_indices for d in result.detections])
     regions = {d.region for d in result.detections}
