@@ -370,12 +370,12 @@ def test_two_overlapping_blades_a_little_apart_stay_two() -> None:
     assert len(result.detections) == 2
 
 
-def _two_touching_blades_depth(half_angle_deg: float) -> tuple:
+def _two_touching_blades_depth(half_angle_deg: float, fill: bool = False) -> tuple:
     """Two flat obovate blades (90 x 48 mm) side by side 0.25 m away, their midribs along
     the image's y axis 44 mm apart, tilted -+`half_angle_deg` about them: a fold whose
     crease is rounded over ~6 mm (z = 0.25 + tan(angle) (sqrt(x^2 + c^2) - c)), so that
-    neither a depth step nor a normal edge parts them. Returns the depth image and the
-    two blades' normals (towards the camera)."""
+    neither a depth step nor a normal edge parts them (`fill`: the surface everywhere).
+    Returns the depth image and the two blades' normals (towards the camera)."""
     rr, cc = np.mgrid[0:480, 0:848]
     rx, ry = (cc - K[2]) / K[0], (rr - K[3]) / K[1]
     slope, c = np.tan(np.radians(half_angle_deg)), 0.006
@@ -390,6 +390,8 @@ def _two_touching_blades_depth(half_angle_deg: float) -> tuple:
     along = np.clip((y + 0.58 * length) / length, 0, 1)
     half = 0.5 * width * along**0.8 * (1 - along) ** 0.5 / g.max()
     inside = (along > 0) & (along < 1) & (np.abs(np.abs(x) - 0.022) <= half)
+    if fill:  # the folded surface everywhere (no outline)
+        inside = np.ones_like(inside)
     depth = np.where(inside, np.round(z * 1000) / 1000, 0.0).astype(np.float32)
     t = np.radians(half_angle_deg)
     return depth, [np.array([-np.sin(t), 0, -np.cos(t)]), np.array([np.sin(t), 0, -np.cos(t)])]
@@ -414,6 +416,31 @@ def test_two_touching_blades_at_an_angle_are_split() -> None:
     assert a.region == b.region != 0
     hidden = hidden_outline(depth, [a.pixel_indices, b.pixel_indices], regions=[a.region] * 2)
     assert min(hidden) > 0.1, hidden
+
+
+def test_a_split_part_that_may_be_wood_stays_an_obstacle() -> None:
+    """The left blade of `_two_touching_blades_depth(15)` beside a 12 x 200 mm strip at
+    the other angle (the shape of a flattened twig), joined without an edge. Split, the
+    blade is found alone; the strip is no leaf, and it is not handed back as blade
+    either (`blade_parts`), so the arm's clearance check keeps it as an obstacle."""
+    depth, _ = _two_touching_blades_depth(15.0)
+    rr, cc = np.mgrid[0:480, 0:848]
+    x = (cc - K[2]) / K[0] * depth.astype(float)
+    # the right blade's pixels give way to the strip, on the same folded surface
+    right = (x > 0.002) & (depth > 0)
+    full, _ = _two_touching_blades_depth(15.0, fill=True)
+    zf = full.astype(float)
+    xf, yf = (cc - K[2]) / K[0] * zf, (rr - K[3]) / K[1] * zf
+    strip = (zf > 0) & (xf >= 0) & (xf <= 0.012) & (np.abs(yf) <= 0.1)
+    depth = np.where(right, 0.0, depth)
+    depth = np.where(strip, full, depth).astype(np.float32)
+    merged = LeafSegDetector.from_dict({"plane_split_deg": 0.0}).detect(depth, K)
+    assert len(merged.detections) == 1 and merged.detections[0].size_m[0] > 0.15
+    result = LeafSegDetector().detect(depth, K)
+    assert len(result.detections) == 1
+    blade = result.detections[0]
+    assert blade.region != 0 and blade.size_m[0] < 0.12
+    assert result.blade_parts == []
 
 
 @pytest.mark.parametrize("shape", ["cup 25 deg", "cup -25 deg", "bend 0.08"])
