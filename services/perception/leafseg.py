@@ -41,10 +41,10 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
      groups at least `plane_split_deg` apart, the smaller 15 % of it or more, not
      suspiciously clean, see `_split_planes_all`) is cut between the groups, and each
      part may be cut again. The parts share a `region` id: their seam is no seen edge,
-     and perception counts it in their hidden outline. Recall on the tuning scenes
-     (seeds 0-19) indoors 0.810 -> 0.843, outdoors 0.573 -> 0.617, precision 0.912 ->
-     0.901 and 0.848 -> 0.855. A blade cupped past ~30 deg at its margins would be
-     split too (the world's go to 25 deg);
+     and perception counts it in their hidden outline. On the tuning scenes (seeds 0-19),
+     without -> with it: recall indoors 0.810 -> 0.845, outdoors 0.577 -> 0.622;
+     precision 0.909 -> 0.896 and 0.846 -> 0.855. A blade cupped past ~30 deg at its
+     margins would be split too (the world's go to 25 deg);
    - plane: unweighted PCA (on every other pixel), then the points within 3 sigma(z) +
      2 mm of that plane are refitted with weights z^2 (the area a pixel covers);
    - merge: fragments of one blade (cut in two by an occluding petiole or twig, or by a
@@ -984,7 +984,6 @@ class LeafSegDetector:
         passed[group[good]] = True
         bladelike = ok & (k_sure < 0.7 * p.max_cross_curvature)
         leftover = ~good & bladelike & (group > 0) & passed[group]
-        leftover[0] = False
         keep = good | leftover
         pixels = self._full_pixels(f, lp, idx, keep, m) if p.trace_pixels else None
         if pixels is not None:
@@ -1252,7 +1251,7 @@ class LeafSegDetector:
         resultant = np.sqrt(
             sum(np.square(np.bincount(ls, nrm[:, j], m)) for j in range(3))
         ) / np.maximum(cnt, 1.0)
-        q = 0.15  # the smaller group's least share (see `_split_planes_all`'s callers)
+        q = _SPLIT_MIN_SHARE
         limit = math.sqrt(
             1.0 - 2.0 * q * (1.0 - q) * (1.0 - math.cos(math.radians(p.plane_split_deg)))
         )
@@ -1271,9 +1270,7 @@ class LeafSegDetector:
                 break
             a, b, cos_ab, n_a, n_b, clean = _two_groups(ls[on], nrm[on], uu[on], vv[on], m)
             ok = want & (cos_ab <= cos_max) & (np.minimum(n_a, n_b) * 4 >= min_px[owner])
-            # the smaller group is 15 % of the region or more: a thin strip of turned
-            # normals along an occluder's edge is the window's ramp across the step
-            ok &= np.minimum(n_a, n_b) >= 0.15 * (n_a + n_b)
+            ok &= np.minimum(n_a, n_b) >= _SPLIT_MIN_SHARE * (n_a + n_b)
             if p.plane_split_clean > 0:
                 ok &= clean * p.plane_split_clean <= 1.0
             todo = []
@@ -1325,7 +1322,7 @@ class LeafSegDetector:
             groups == 0, return_distances=False, return_indices=True
         )
         nearest = groups[near[0], near[1]]
-        nearest = np.repeat(np.repeat(nearest, 2, axis=0), 2, axis=1)[: v1 - v0, : u1 - u0]
+        nearest = _upsample2(nearest, (v1 - v0, u1 - u0))
         comp, k = ndimage.label(mask & (nearest == 1))
         if k == 0:
             return None
@@ -1363,7 +1360,7 @@ class LeafSegDetector:
                     np.maximum(coarse[: block.shape[0], : block.shape[1]], block,
                                out=coarse[: block.shape[0], : block.shape[1]])  # fmt: skip
             ws = ndimage.watershed_ift(ridge[::2, ::2], coarse)
-            ws = np.repeat(np.repeat(ws, 2, axis=0), 2, axis=1)[: mask.shape[0], : mask.shape[1]]
+            ws = _upsample2(ws, mask.shape)
         else:
             ws = ndimage.watershed_ift(ridge, markers)
         return [(ws == i) & mask for i in range(1, n_cores + 1)]
@@ -1398,6 +1395,17 @@ class LeafSegDetector:
         return {int(i): flat[bounds[i] : bounds[i + 1]] for i in np.flatnonzero(good)}
 
 
+#: The plane split's smaller group is this share of the region or more: a thin strip of
+#: turned normals along an occluder's edge is the smoothing window's ramp across the step.
+_SPLIT_MIN_SHARE = 0.15
+
+
+def _upsample2(a: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """`a` on every other row and column, back on the full grid of `shape` (each value
+    over its 2 x 2 block)."""
+    return np.repeat(np.repeat(a, 2, axis=0), 2, axis=1)[: shape[0], : shape[1]]
+
+
 def _two_groups(
     labels: np.ndarray, nrm: np.ndarray, uu: np.ndarray, vv: np.ndarray, m: int, rounds: int = 2
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -1409,7 +1417,8 @@ def _two_groups(
     residuals of the field / that of the groups; large: two clean groups)."""
     cnt = np.bincount(labels, minlength=m).astype(np.float64)
     inv = 1.0 / np.maximum(cnt, 1.0)
-    mean = np.stack([np.bincount(labels, nrm[:, j], m) for j in range(3)], 1) * inv[:, None]
+    total = np.stack([np.bincount(labels, nrm[:, j], m) for j in range(3)], 1)
+    mean = total * inv[:, None]
     cov = np.empty((m, 3, 3))
     for i in range(3):
         for j in range(i, 3):
@@ -1425,7 +1434,7 @@ def _two_groups(
         n_a = np.bincount(labels, side, m).astype(np.float64)
         n_b = cnt - n_a
         sa = np.stack([np.bincount(labels, nrm[:, j] * side, m) for j in range(3)], 1)
-        sb = np.stack([np.bincount(labels, nrm[:, j], m) for j in range(3)], 1) - sa
+        sb = total - sa
         a = sa / np.maximum(np.linalg.norm(sa, axis=1), 1e-12)[:, None]
         b = sb / np.maximum(np.linalg.norm(sb, axis=1), 1e-12)[:, None]
         side = np.einsum("ij,ij->i", nrm, np.take(a - b, labels, 0)) > 0

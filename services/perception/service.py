@@ -95,15 +95,15 @@ def process(
         intr = frame.intrinsics
         depth_m = frame_depth_m(frame)
         result = detector.detect(depth_m, intr.as_tuple())
+        part_pixels = [px for _, px in result.blade_parts]  # blade in no detection
         t_hidden = time.perf_counter()
         hidden: list[float | None] = [None] * len(result.detections)
         try:
-            parts = result.blade_parts
             hidden = hidden_outline(
                 depth_m,
-                [d.pixel_indices for d in result.detections] + [px for _, px in parts],
+                [d.pixel_indices for d in result.detections] + part_pixels,
                 fx_px=intr.fx,
-                regions=[d.region for d in result.detections] + [r for r, _ in parts],
+                regions=[d.region for d in result.detections] + [r for r, _ in result.blade_parts],
             )[: len(result.detections)]
         except ValueError as exc:  # the detections stand without it
             log.warning("frame %d: no hidden outlines: %s", frame.header.seq, exc)
@@ -112,11 +112,10 @@ def process(
             to_candidate(i, d, frame.camera_pose, h)
             for i, (d, h) in enumerate(zip(result.detections, hidden, strict=True))
         ]
-        extra = [px for _, px in result.blade_parts]
         mask_bits = blade_mask_bits(
             result.detections,
             (intr.height, intr.width),
-            np.concatenate(extra) if extra else None,
+            np.concatenate(part_pixels) if part_pixels else None,
         )
         timing = dict(result.timing_ms)
         timing["hidden_outline"] = hidden_ms

@@ -450,33 +450,8 @@ def test_a_curved_blade_is_not_split(shape: str) -> None:
     if shape.startswith("bend"):
         depth, _, _ = _bent_blade_depth(0.08)
     else:
-        depth = _cupped_blade_depth(float(shape.split()[1]))
+        depth, _, _ = _bent_blade_depth(0.0, edge_slope_deg=float(shape.split()[1]))
     assert len(LeafSegDetector().detect(depth, K).detections) == 1
-
-
-def _cupped_blade_depth(edge_slope_deg: float) -> np.ndarray:
-    """The blade of `_obovate_leaf_depth(True)` cupped across: h = c y^2 along its normal,
-    the margins' slope `edge_slope_deg` (> 0: towards the camera's side of the normal)."""
-    angle = np.radians(30.0)
-    tip_dir = np.array([0.0, np.cos(angle), -np.sin(angle)])
-    side = np.array([1.0, 0.0, 0.0])
-    normal = np.cross(side, tip_dir)
-    length, width = 0.09, 0.048
-    u = np.linspace(0, 1, 2001)
-    g = u**0.8 * (1 - u) ** 0.5
-    centre = np.array([0.0, 0.0, 0.25])
-    stem = centre - float(np.sum(u * g) / np.sum(g)) * length * tip_dir
-    rr, cc = np.mgrid[0:480, 0:848]
-    rays = np.stack([(cc - K[2]) / K[0], (rr - K[3]) / K[1], np.ones_like(rr, float)], -1)
-    p = rays * ((centre @ normal) / (rays @ normal))[..., None]
-    along = (p - stem) @ tip_dir
-    across = (p - stem) @ side
-    a = np.clip(along / length, 0, 1)
-    half = 0.5 * width * a**0.8 * (1 - a) ** 0.5 / g.max()
-    inside = (along > 0) & (along < length) & (np.abs(across) <= half)
-    h = np.tan(np.radians(edge_slope_deg)) / width * across**2
-    z = p[..., 2] + h * normal[2] / (rays @ normal)
-    return np.where(inside, np.round(z * 1000) / 1000, 0.0).astype(np.float32)
 
 
 def test_a_branch_is_not_a_leaf() -> None:
@@ -496,12 +471,16 @@ def test_a_branch_is_not_a_leaf() -> None:
     assert result.detections == []
 
 
-def _bent_blade_depth(sag: float, cut_slope: float | None = None) -> tuple:
+def _bent_blade_depth(
+    sag: float, cut_slope: float | None = None, edge_slope_deg: float = 0.0
+) -> tuple:
     """The blade of `_obovate_leaf_depth(True)`, bent along its midrib: the midrib
     sags by `sag` x length at its middle (h = 4 sag length u (1 - u) along the normal,
     the middle farther from the camera), optionally cut off beyond the line across =
-    12 mm - cut_slope x (along - length / 2) (an occluder's oblique edge). Returns the
-    depth image, the true midrib (stem to tip) and the true stem point."""
+    12 mm - cut_slope x (along - length / 2) (an occluder's oblique edge), and cupped
+    across (h += c y^2, the margins' slope `edge_slope_deg`; > 0: towards the camera's
+    side of the normal). Returns the depth image, the true midrib (stem to tip) and the
+    true stem point."""
     angle = np.radians(30.0)
     tip_dir = np.array([0.0, np.cos(angle), -np.sin(angle)])
     side = np.array([1.0, 0.0, 0.0])
@@ -522,7 +501,7 @@ def _bent_blade_depth(sag: float, cut_slope: float | None = None) -> tuple:
     if cut_slope is not None:
         inside &= across < 0.012 - cut_slope * (along - 0.5 * length)
     # the offset along the normal, as depth along each pixel's ray (small offsets)
-    h = sag * length * 4.0 * a * (1.0 - a)
+    h = sag * length * 4.0 * a * (1.0 - a) + np.tan(np.radians(edge_slope_deg)) / width * across**2
     z = p[..., 2] + h * normal[2] / (rays @ normal)
     depth = np.where(inside, np.round(z * 1000) / 1000, 0.0).astype(np.float32)
     return depth, tip_dir, stem
