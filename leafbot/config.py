@@ -99,6 +99,9 @@ class ArmSection(_Section, frozen=True):
     # the nominal one) and validates the quickest retrieval first ("quickest") or the one
     # nearest the nominal approach first ("nearest")
     check_approaches: Annotated[int, msgspec.Meta(ge=1, le=50)] = 24
+    # ... and for each, the offset pose's IK from this many random seeds besides the cut
+    # pose's branch and home (the quickest branch found is tried first; 0: those two only)
+    check_ik_seeds: Annotated[int, msgspec.Meta(ge=0, le=64)] = 0
     # The way back after a cut: a line this far back from the cut pose, then the joint move
     # home where the check found it clear of the cloud (0: the paper's way, back along the
     # approach line to the offset pose, then home)

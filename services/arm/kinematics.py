@@ -21,6 +21,7 @@ An :class:`ArmModel` holds one ``pinocchio.Data`` scratch buffer: use one model 
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -732,6 +733,55 @@ class ArmModel:
         _, q, err_p, err_o = min(found, key=lambda item: item[0])
         q.setflags(write=False)
         return IKResult(q, IKReason.OK, err_p, err_o, total_iterations)
+
+    def ik_solutions(
+        self,
+        position: ArrayLike,
+        quat_xyzw: ArrayLike,
+        frame: str = "cutter",
+        q_seeds: Sequence[ArrayLike] = (),
+        reference: ArrayLike | None = None,
+        *,
+        n_random_seeds: int = 8,
+        position_tol_m: float = 1e-3,
+        orientation_tol_rad: float = math.radians(0.5),
+        max_iterations: int = 100,
+    ) -> list[FloatArray]:
+        """Every distinct joint vector found that places ``frame`` at the pose: one descent
+        from each of ``q_seeds``, from home and from ``n_random_seeds`` random vectors (the
+        fixed RNG of :meth:`ik`). Each is within the limits, free of self-collision and has
+        its continuous joints wrapped to within pi of ``reference`` (default home). Unlike
+        :meth:`ik`, which keeps to the seed's branch, this finds the arm's other branches
+        (elbow, wrist) for a caller that chooses among them, such as the quickest move.
+        Empty when the pose is out of reach or no descent converged."""
+        fid = self._frame_id(frame)
+        target_p = _validated_position(position)
+        target_r = _matrix_from_quat(_validated_quat(quat_xyzw))
+        ref = HOME_Q.copy() if reference is None else _validated_joints(reference, "reference")
+        if float(np.linalg.norm(target_p - self._shoulder_m)) > self.reach_m(frame):
+            return []
+        seeds = [_validated_joints(q, "q_seeds") for q in q_seeds]
+        found: list[FloatArray] = []
+        for seed in itertools.chain(seeds, self._seeds(ref, True, n_random_seeds)):
+            q, err_p, err_o, _ = self._dls(
+                fid,
+                target_p,
+                target_r,
+                np.minimum(np.maximum(seed, self._lower), self._upper),
+                position_tol_m,
+                orientation_tol_rad,
+                max_iterations,
+            )
+            if err_p > position_tol_m or err_o > orientation_tol_rad:
+                continue
+            q = self._wrap_to_seed(q, ref)
+            if any(np.abs(q - other).max() < 1e-3 for other in found):
+                continue
+            if self._self_collision(q):
+                continue
+            q.setflags(write=False)
+            found.append(q)
+        return found
 
     def _seeds(self, reference: FloatArray, with_home: bool, n_random: int) -> Iterator[FloatArray]:
         """The reference (clamped into the limits), home, then seeded-random vectors:

@@ -85,6 +85,9 @@ class Planner:
         # this many random restarts (after the current joints and home)
         self.max_ik_variants = 8
         self.ik_restarts = 2
+        # ... and the offset pose's IK, besides the cut pose's branch and home, descends
+        # from this many random seeds: the quickest of the branches found is tried first
+        self.offset_ik_seeds = 0
         # "quickest": of the clear approaches that reach IK, validate the quickest
         # retrieval first (the joint move to the offset pose and back home, then the
         # line); "nearest": the one nearest the nominal approach first
@@ -104,6 +107,7 @@ class Planner:
         viability-check settings."""
         planner = cls(model, SPEEDS[speed or cfg.speed], cfg.linear_speed_m_s)
         planner.max_ik_variants = cfg.check_approaches
+        planner.offset_ik_seeds = cfg.check_ik_seeds
         planner.prefer = cfg.prefer_approach
         planner.capture_margin_m = cfg.capture_margin_m
         planner.capture_turn_rad = float(np.radians(cfg.capture_turn_deg))
@@ -225,24 +229,32 @@ class Planner:
                 return CheckResult(True, "", True, cut_v, None, 0.0, variant, hits)
             z = r.as_matrix()[:, 2]
             off_v = Pose.from_arrays(origin - z * travel_m, quat)
-            ik_off = self.model.ik(
-                off_v.position_array(), quat, "cutter", ik_cut.joints, n_random_seeds=0
+            # the offset pose's IK branches: the cut pose's (the line between them keeps to
+            # one), and those from home and from random seeds (another elbow or wrist is
+            # often a much shorter move), each with its continuous joints turned by whole
+            # turns to within half a turn of where the arm is: the move is the short way
+            off_qs = self.model.ik_solutions(
+                off_v.position_array(),
+                quat,
+                "cutter",
+                [ik_cut.joints],
+                q,
+                n_random_seeds=self.offset_ik_seeds,
             )
-            if ik_off.joints is None:
-                first_reason = first_reason or f"offset pose unreachable ({ik_off.reason})"
+            if not off_qs:
+                first_reason = first_reason or "offset pose unreachable (no IK solution)"
                 continue
-            # the same pose with the continuous joints turned by whole turns to within half
-            # a turn of where the arm is: the move there is the short way round
-            off_q = self.model.wrap_to_seed(ik_off.joints, q)
-            off_q, flipped, to_offset = self._quicker_flip(q, off_q)
-            if flipped:  # the same approach, the cutter turned half a turn about its axis
-                variant = (variant[0], variant[1], float((variant[2] + np.pi) % (2 * np.pi)))
-                quat = (r * Rotation.from_euler("z", np.pi)).as_quat()
-                cut_v = Pose.from_arrays(origin, quat)
-                off_v = Pose.from_arrays(off_v.position_array(), quat)
-            # the retrieval's joint moves: there and (the same move reversed) back home
-            key = 2.0 * to_offset.duration_s if self.prefer == "quickest" else float(order)
-            solved.append((key, order, off_q, to_offset, cut_v, off_v, variant, hits))
+            for off_q in off_qs:
+                off_q, flipped, to_offset = self._quicker_flip(q, off_q)
+                v, cut_f, off_f = variant, cut_v, off_v
+                if flipped:  # the same approach, the cutter turned half a turn about its axis
+                    v = (variant[0], variant[1], float((variant[2] + np.pi) % (2 * np.pi)))
+                    quat_f = (r * Rotation.from_euler("z", np.pi)).as_quat()
+                    cut_f = Pose.from_arrays(origin, quat_f)
+                    off_f = Pose.from_arrays(off_v.position_array(), quat_f)
+                # the retrieval's joint moves: there and (the same move reversed) back home
+                key = 2.0 * to_offset.duration_s if self.prefer == "quickest" else float(order)
+                solved.append((key, order, off_q, to_offset, cut_f, off_f, v, hits))
         # 2. validate them in that order (quickest or nearest first): the straight line on
         #    to the cut pose, self-collision along it, the cloud along the joint move
         solved.sort(key=lambda v: (v[0], v[1]))

@@ -358,3 +358,32 @@ def test_self_collision(arm: ArmModel) -> None:
     qs = rng.uniform(np.maximum(lower, -PI), np.minimum(upper, PI), (300, 6))
     fraction = np.mean([arm.self_collision(q) for q in qs])
     assert 0.005 < fraction < 0.2
+
+
+def test_ik_solutions_finds_the_arms_other_branches(arm: ArmModel) -> None:
+    home = arm.fk(HOME_Q, "cutter")
+    sols = arm.ik_solutions(home.position, home.quat_xyzw, "cutter", [], n_random_seeds=40)
+    # home itself (its own branch), and others: another elbow or wrist for the same pose
+    assert any(np.abs(q - HOME_Q).max() < 1e-3 for q in sols)
+    assert len(sols) >= 3, len(sols)
+    cont = arm.continuous_joints
+    for i, q in enumerate(sols):
+        dp, dr = arm.fk(q, "cutter").distance_to(home)
+        assert dp <= 1e-3 and dr <= math.radians(0.5)
+        assert arm.within_limits(q) and not arm.self_collision(q)
+        assert np.all(np.abs(q - HOME_Q)[cont] <= PI + 1e-9)  # wrapped to the reference
+        assert all(np.abs(q - other).max() >= 1e-3 for other in sols[:i])  # distinct
+        assert not q.flags.writeable
+
+
+def test_ik_solutions_starts_from_the_given_seeds_and_is_empty_out_of_reach(
+    arm: ArmModel,
+) -> None:
+    q = HOME_Q + np.array([0.4, -0.3, 0.3, 0.5, -0.4, 0.6])
+    target = arm.fk(q, "cutter")
+    sols = arm.ik_solutions(
+        target.position, target.quat_xyzw, "cutter", [q + 0.01], q, n_random_seeds=0
+    )
+    assert np.abs(sols[0] - q).max() < 1e-3  # the seed's own branch comes first
+    far = target.position + np.array([2.0, 0.0, 0.0])
+    assert arm.ik_solutions(far, target.quat_xyzw, "cutter", [q], n_random_seeds=4) == []

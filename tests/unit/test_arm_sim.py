@@ -240,3 +240,36 @@ def test_check_offers_a_short_way_back_only_where_the_move_home_from_it_is_clear
     cloud = inside + np.random.default_rng(0).uniform(-0.005, 0.005, (50, 3))
     assert planner._short_retreat(q_cut, chosen, None) is not None
     assert planner._short_retreat(q_cut, chosen, cloud) is None
+
+
+def test_check_searches_the_offset_poses_branches_for_the_quickest_move(model) -> None:
+    # demo-like cut poses: 0.25 m in front of the home cutter, the approach turned 55 deg
+    # from the home cutter's axis (about its x or y axis, either way) and rolled about
+    # itself; the branch the cut pose's IK lands on is often not the quickest to reach
+    home = model.fk(model.home_q, "cutter")
+    r_home = Rotation.from_quat(home.quat_xyzw)
+    ahead = home.position + 0.25 * home.rotation_matrix()[:, 2]
+    times: dict[int, list[float]] = {0: [], 8: []}
+    for axis in ("x", "y"):
+        for sign in (-1.0, 1.0):
+            for roll in (0.0, 45.0, 90.0, 135.0):
+                r = r_home * Rotation.from_euler(axis + "z", [sign * 55.0, roll], degrees=True)
+                z = r.as_matrix()[:, 2]
+                cut = Pose.from_arrays(ahead, r.as_quat())
+                offset = Pose.from_arrays(ahead - 0.12 * z, r.as_quat())
+                found = {}
+                for seeds in times:
+                    planner = Planner(model, MAXIMUM, 0.2)
+                    planner.offset_ik_seeds = seeds
+                    res = planner.check(model.home_q, cut, offset)
+                    if res.viable:
+                        move = planner.joint_move(model.home_q, res.offset_joints_rad)
+                        found[seeds] = move.duration_s
+                if 0 in found:  # (the search may also reach one the plain check does not)
+                    assert 8 in found
+                    for seeds, duration in found.items():
+                        times[seeds].append(duration)
+    assert len(times[0]) >= 4, times
+    quick, plain = np.array(times[8]), np.array(times[0])
+    assert np.all(quick <= plain + 1e-6), (quick, plain)  # never a slower choice
+    assert (plain - quick).max() > 0.3, (quick, plain)  # and a much quicker one somewhere
