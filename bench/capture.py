@@ -18,6 +18,14 @@ the others failed: a collision, the blade not in the chamber past its side ("wid
 through its slot ("slot") or out of its opening ("base out": the cut pose lies inside the
 blade), or a reversed midrib ("flip"); and the mean robot seconds of a viable leaf's moves,
 as the orchestrator makes them: out to the offset pose, in along the line, back home.
+
+`--bound` also prints, per viable leaf, the quickest the joint moves could be at all: out
+to the offset pose and home from the retreat pose (the short line back from the cut) over
+all of the check's 50 approaches and every IK branch found from 24 random seeds, with no
+clearance asked ("out_min_s", "home_min_s"), and the floor of a retrieval's actuation: those
+two, the line in as planned, the cutter's close and the short line back ("floor_s"). It
+says how much a better choice of approach could still win, and where the time goes that
+no choice wins back (the reorientation from home's view to the approach along the leaf).
 """
 
 from __future__ import annotations
@@ -39,6 +47,9 @@ if TYPE_CHECKING:
 FAILURES = ("collision", "flip", "width", "slot", "base out", "deep")
 # mean robot seconds per viable leaf: the joint move out, the line in, the way back home
 MOVES = ("out_s", "in_s", "back_s")
+# with --bound: the quickest joint moves out and home over every approach and IK branch,
+# and the floor of the retrieval's actuation (robot seconds, mean per viable leaf)
+BOUNDS = ("out_min_s", "home_min_s", "floor_s")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -52,6 +63,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="a configuration to compare with the defaults, e.g. arm.capture_margin_m=0.005 "
         "(repeatable: each is one configuration)",
     )
+    p.add_argument(
+        "--bound",
+        action="store_true",
+        help="also the quickest moves any approach and IK branch allows (slow: about a "
+        "second per viable leaf)",
+    )
 
 
 class Setup(NamedTuple):
@@ -61,9 +78,10 @@ class Setup(NamedTuple):
     model: ArmModel
     planner: Planner
     detector: LeafDetector
+    bound: bool = False
 
 
-def setup(cfg: Config) -> Setup:
+def setup(cfg: Config, bound: bool = False) -> Setup:
     from leafbot.services.arm.service import Planner
     from leafbot.services.perception.service import make_detector
     from leafbot.services.world.layout import arm_model
@@ -71,7 +89,36 @@ def setup(cfg: Config) -> Setup:
     model = arm_model(cfg)
     p = cfg.perception
     detector = make_detector(p.method, p.params() or None)
-    return Setup(cfg, model, Planner.from_config(model, cfg.arm), detector)
+    return Setup(cfg, model, Planner.from_config(model, cfg.arm), detector, bound)
+
+
+def move_floor(
+    s: Setup, cut, travel_m: float, seeds_out: list[np.ndarray], seeds_home: list[np.ndarray]
+) -> tuple[float, float]:
+    """(out, home): the quickest joint moves from home to the offset pose `travel_m` back
+    along the approach and from the retreat pose (`arm.retreat_back_m` back) home, over all
+    of the check's approaches about `cut` and every IK branch found, with no clearance. The
+    descents start from the given seeds too (the check's own joints: its moves are among
+    those compared), home and 24 random vectors."""
+    from scipy.spatial.transform import Rotation
+
+    model, planner = s.model, s.planner
+    home = model.home_q
+    r_cut = Rotation.from_quat(cut.quat_array())
+    best = {"out": np.inf, "home": np.inf}
+    for yaw, tilt, flip in planner.approach_variants:
+        r = r_cut * Rotation.from_euler("yxz", [yaw, tilt, flip])
+        z = r.as_matrix()[:, 2]
+        for which, back_m, seeds in (
+            ("out", travel_m, seeds_out),
+            ("home", s.cfg.arm.retreat_back_m, seeds_home),
+        ):
+            position = cut.position_array() - z * back_m
+            for q in model.ik_solutions(
+                position, r.as_quat(), "cutter", seeds, home, n_random_seeds=24
+            ):
+                best[which] = min(best[which], planner.joint_move(home, q).duration_s)
+    return best["out"], best["home"]
 
 
 def scene_frames(s: Setup, seeds: range):
@@ -103,7 +150,7 @@ def judge_view(s: Setup, canopy, frame) -> Counter:
     the size filter, the arm's check, the hidden outline); judge the viable ones."""
     from scipy.spatial.transform import Rotation
 
-    from leafbot.schemas import Header
+    from leafbot.schemas import Header, Pose
     from leafbot.services.arm.service import CloudCache, check_leaf
     from leafbot.services.orchestrator.retrieval import outline_ok, plan_retrieval, size_ok
     from leafbot.services.perception.service import process
@@ -156,6 +203,24 @@ def judge_view(s: Setup, canopy, frame) -> Counter:
         out["out_s"] += to_offset.duration_s
         out["in_s"] += line.duration_s
         out["back_s"] += back.duration_s + home.duration_s
+        if s.bound:
+            travel = float(
+                np.linalg.norm(plan.offset_pose.position_array() - plan.cut_pose.position_array())
+            )
+            # the short line back from the cut pose the check chose (no clearance asked)
+            z_cut = Rotation.from_quat(cut_q := res.cut_pose.quat_array()).as_matrix()[:, 2]
+            back_at = res.cut_pose.position_array() - z_cut * cfg.arm.retreat_back_m
+            short = planner.linear_move(line.goal, Pose.from_arrays(back_at, cut_q), "cutter")
+            out_min, home_min = move_floor(s, plan.cut_pose, travel, [to_offset.goal], [short.goal])
+            out["out_min_s"] += out_min
+            out["home_min_s"] += home_min
+            out["floor_s"] += (
+                out_min
+                + line.duration_s
+                + cfg.cutter.close_time_s
+                + (short.duration_s if cfg.arm.retreat_back_m > 0 else 0.0)
+                + home_min
+            )
         # the leaf the robot was after: the one whose stem (or centre) is nearest its stem
         aim = c.pose_base.position_array() if c.stem_base is None else np.asarray(c.stem_base)
         target = min(canopy.leaves, key=lambda leaf: np.linalg.norm(leaf.blade_start_m - aim))
@@ -194,9 +259,11 @@ def judge_view(s: Setup, canopy, frame) -> Counter:
 def run(args: argparse.Namespace) -> int:
     from leafbot import config
 
-    setups = {"defaults": setup(config.load())}
+    bound = bool(getattr(args, "bound", False))
+    setups = {"defaults": setup(config.load(), bound)}
     for item in args.set:
-        setups[item] = setup(config.load(overrides=[item]))
+        setups[item] = setup(config.load(overrides=[item]), bound)
+    columns = MOVES + (BOUNDS if bound else ())
     seeds = range(args.seed, args.seed + args.count)
     totals = {name: Counter() for name in setups}
     t0 = time.perf_counter()
@@ -216,7 +283,7 @@ def run(args: argparse.Namespace) -> int:
     )
     wn = max(len(name) for name in totals) + 2
     head = f"{'':{wn}}{'viable':>7}{'captured':>9}{'rate':>7}{'clean':>6}{'hidden':>7}"
-    print(head + "".join(f"{f:>10}" for f in FAILURES) + "".join(f"{k:>8}" for k in MOVES))
+    print(head + "".join(f"{f:>10}" for f in FAILURES) + "".join(f"{k:>11}" for k in columns))
     ref = totals["defaults"]
     for name, t in totals.items():
         rate = t["captured"] / t["viable"] if t["viable"] else float("nan")
@@ -224,7 +291,9 @@ def run(args: argparse.Namespace) -> int:
             f"{name:{wn}}{t['viable']:7d}{t['captured']:9d}{rate:7.2f}{t['clean']:6d}"
             f"{t['partly hidden']:7d}"
             + "".join(f"{t[f]:10d}" for f in FAILURES)
-            + "".join(f"{t[k] / t['viable'] if t['viable'] else float('nan'):8.2f}" for k in MOVES)
+            + "".join(
+                f"{t[k] / t['viable'] if t['viable'] else float('nan'):11.2f}" for k in columns
+            )
         )
         if name != "defaults" and ref["viable"] and ref["captured"]:
             base_rate = ref["captured"] / ref["viable"]

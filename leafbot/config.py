@@ -91,6 +91,9 @@ class ArmSection(_Section, frozen=True):
     # Wood the camera cannot see: beyond every detected leaf's stem point, along its midrib
     # away from the blade, this far is treated as an obstacle in the clearance check (0: off)
     twig_prior_m: Annotated[float, msgspec.Meta(ge=0, le=0.1)] = 0.05
+    # ... except where the frame sees more than this beyond a prior point: free space, no
+    # twig there (0: keep every prior point)
+    twig_carve_m: Annotated[float, msgspec.Meta(ge=0, le=0.1)] = 0.01
     # Detected blades are left out of the clearance check's cloud: as perception's blade
     # pixels, grown by blade_margin_px ("pixels"), or as each blade's bounding box ("boxes")
     clearance_blades: Literal["pixels", "boxes"] = "pixels"

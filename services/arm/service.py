@@ -478,10 +478,13 @@ class CloudCache:
         stride: int = 2,
         twig_prior_m: float = 0.0,
         keep_frames: int = 32,
+        twig_carve_m: float = 0.0,
     ) -> None:
         self.voxel_m = voxel_m
         self.stride = stride
         self.twig_prior_m = twig_prior_m
+        # a twig prior point the frame sees more than this beyond is in free space (0: off)
+        self.twig_carve_m = twig_carve_m
         self._recent: deque[DepthFrame] = deque(maxlen=keep_frames)
         self._leaves: LeafCandidates | None = None
         self._obstacles: tuple[tuple[int, int], np.ndarray] | None = None
@@ -503,7 +506,7 @@ class CloudCache:
     @classmethod
     def from_config(cls, cfg: ArmSection) -> CloudCache:
         """A cache with the `[arm]` section's clearance settings."""
-        cache = cls(voxel_m=0.005, twig_prior_m=cfg.twig_prior_m)
+        cache = cls(voxel_m=0.005, twig_prior_m=cfg.twig_prior_m, twig_carve_m=cfg.twig_carve_m)
         cache.use_blade_pixels = cfg.clearance_blades == "pixels"
         cache.blade_margin_px = cfg.blade_margin_px
         return cache
@@ -579,7 +582,10 @@ class CloudCache:
     def twig_points(self, target_stem_m: np.ndarray | None, weight: int) -> np.ndarray:
         """Points standing for the twig each detected leaf hangs on (none for the target):
         from 6 mm to `twig_prior_m` beyond its stem point along -midrib, every 4 mm, each
-        `weight` times so that one of them inside the chamber is a collision."""
+        `weight` times so that one of them inside the chamber is a collision. With
+        `twig_carve_m` > 0, a point is dropped where the leaves' frame sees more than that
+        beyond it: the camera looked through free space there, so no twig is there. A point
+        behind a nearer surface, outside the image or on an invalid pixel stays."""
         with self._lock:
             leaves = self._leaves
         if leaves is None or self.twig_prior_m <= 0:
@@ -596,7 +602,31 @@ class CloudCache:
             out.append(stem - steps[:, None] * axis)
         if not out:
             return np.zeros((0, 3))
-        return np.repeat(np.vstack(out), weight, axis=0)
+        points = np.vstack(out)
+        if self.twig_carve_m > 0:
+            frame = self._frame_of(leaves.frame_seq)
+            if frame is not None:
+                points = points[~self._seen_through(frame, points, self.twig_carve_m)]
+        return np.repeat(points, weight, axis=0)
+
+    @staticmethod
+    def _seen_through(frame: DepthFrame, points_m: np.ndarray, beyond_m: float) -> np.ndarray:
+        """Per point (base frame): whether `frame` sees a surface more than `beyond_m`
+        farther than it along its pixel's ray (so the point lies in free space)."""
+        pose = frame.camera_pose
+        local = Rotation.from_quat(pose.quat_array()).inv().apply(points_m - pose.position_array())
+        k = frame.intrinsics
+        z = local[:, 2]
+        ahead = z > 1e-6
+        zs = np.where(ahead, z, 1.0)
+        u = np.round(k.fx * local[:, 0] / zs + k.cx)
+        v = np.round(k.fy * local[:, 1] / zs + k.cy)
+        inside = ahead & (u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)
+        seen_m = np.zeros(len(points_m))
+        depth = frame.depth.to_numpy()
+        rows, cols = v[inside].astype(np.intp), u[inside].astype(np.intp)
+        seen_m[inside] = depth[rows, cols] * frame.depth_scale_m
+        return inside & (seen_m > 0) & (seen_m > z + beyond_m)
 
     def points(self) -> np.ndarray | None:
         with self._lock:

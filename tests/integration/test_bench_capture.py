@@ -5,7 +5,7 @@ import subprocess
 import sys
 
 from leafbot import config
-from leafbot.bench.capture import FAILURES, MOVES, judge_view, scene_frames, setup
+from leafbot.bench.capture import BOUNDS, FAILURES, MOVES, judge_view, scene_frames, setup
 
 
 def test_every_viable_leaf_is_captured_or_has_a_reason() -> None:
@@ -62,3 +62,19 @@ def test_the_command_compares_a_setting_with_the_defaults() -> None:
     # without the hidden-outline filter nothing is left out as partly hidden
     assert rows["orchestrator.max_hidden_outline=1.0"][5] == "0"
     assert "scene 1/1" in proc.stderr
+
+
+def test_the_bound_is_no_slower_than_the_moves_the_check_chose() -> None:
+    s = setup(config.load(), bound=True)
+    total: dict[str, float] = {}
+    for _, canopy, frame in scene_frames(s, range(41, 43)):
+        for k, v in judge_view(s, canopy, frame).items():
+            total[k] = total.get(k, 0) + v
+    n = total.get("viable", 0)
+    assert n > 0 and set(BOUNDS) <= set(total)
+    # the check's own move out is among those the bound compares
+    assert total["out_min_s"] <= total["out_s"] + 1e-9
+    # a floor above the line in and the cut, below all the moves the check chose
+    close_s = s.cfg.cutter.close_time_s
+    assert total["floor_s"] > total["in_s"] + n * close_s
+    assert total["floor_s"] < total["out_s"] + total["in_s"] + total["back_s"] + n * close_s

@@ -142,3 +142,49 @@ def test_blade_pixels_leave_out_the_blade_and_keep_the_branch_across_it() -> Non
     cache.set_leaves(candidates(NDArray.from_mask(np.zeros((h, w + 8), bool)), 3))
     assert branch_points(cache.obstacles()) == 0
     assert cache.exclusion == "blade boxes"
+
+
+def test_the_twig_prior_keeps_out_of_the_free_space_the_camera_saw_through() -> None:
+    """A leaf's prior twig lies 0.5 m ahead of the camera (base = camera frame here). Where
+    the camera saw a wall at 0.8 m behind it, no twig can be there: the points go; where
+    it saw a nearer surface (0.3 m), or nothing valid, or the points lie outside the image,
+    they stay."""
+    from leafbot.schemas import (
+        DepthFrame,
+        Header,
+        Intrinsics,
+        LeafCandidate,
+        LeafCandidates,
+        NDArray,
+        Pose,
+    )
+    from leafbot.services.arm.service import CloudCache
+
+    h, w = 120, 160
+    k = Intrinsics(fx=200.0, fy=200.0, cx=80.0, cy=60.0, width=w, height=h)
+
+    def prior(depth_mm: int, stem_x_m: float = 0.0, carve_m: float = 0.01) -> int:
+        depth = np.full((h, w), depth_mm, np.uint16)
+        frame = DepthFrame(header=Header(stamp_ns=0, seq=7, frame_id="camera", source="t"),
+                           depth=NDArray.from_numpy(depth), intrinsics=k,
+                           camera_pose=Pose(position=(0.0, 0.0, 0.0)))  # fmt: skip
+        stem = (stem_x_m, 0.0, 0.5)
+        centre = (stem_x_m + 0.05, 0.0, 0.5)  # midrib along +x: the twig along -x
+        leaf = LeafCandidate(candidate_id=1, pose_camera=Pose(position=centre),
+                             pose_base=Pose(position=centre), size_m=(0.1, 0.05, 0.003),
+                             stem_base=stem, points=100, score=1.0)  # fmt: skip
+        cache = CloudCache(twig_prior_m=0.03, twig_carve_m=carve_m)
+        cache.set_frame(frame)
+        cache.set_leaves(LeafCandidates(header=Header(stamp_ns=0, seq=1, frame_id="base",
+                                                      source="t"),
+                                        frame_seq=7, frame_stamp_ns=0,
+                                        camera_pose=frame.camera_pose, method="t",
+                                        candidates=[leaf], timing_ms={}))  # fmt: skip
+        return len(cache.twig_points(None, weight=1))
+
+    assert prior(800) == 0  # seen through to the wall: free space
+    assert prior(800, carve_m=0.0) == 7  # carving off: 6, 10, ..., 30 mm
+    assert prior(505) == 7  # the surface seen is within 10 mm of the points: it may be twig
+    assert prior(300) == 7  # hidden behind a nearer surface
+    assert prior(0) == 7  # nothing valid seen there
+    assert prior(800, stem_x_m=1.0) == 7  # outside the image (x / z = 2: u = 480)
