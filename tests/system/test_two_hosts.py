@@ -355,6 +355,7 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
         5.0, kind="orch", value="PERCEIVE"
     )
     assert moving, "the orchestrator never got going"
+    faults_before = _logged_transitions(hosts, "FAULT")
     down = time.time()
     _sh("ip", "-n", hosts.robot, "link", "set", hosts.robot_dev, "down")
     time.sleep(5.0)
@@ -377,10 +378,17 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     recording = hosts.tmp / "laptop.mcap"
     assert recording.exists() and recording.stat().st_size > 0
     # the orchestrator faulted (safe) and, with every service back, resumed the same trial
-    # by itself (orchestrator.resume_after_fault), which then ended normally
+    # by itself (orchestrator.resume_after_fault), which then ended normally. The laptop's
+    # observer reaches the orchestrator through the robot's router: it sees nothing sent
+    # during the outage, and the FAULT state between the link's return and the resume (1 s
+    # of settling) may go out before the observer is connected again (seen once in five
+    # runs); the orchestrator's own log has every transition either way.
     fault = laptop_side.wait(1.0, after=down, kind="orch", value="FAULT")
-    assert fault, "the orchestrator did not fault when the robot went away"
-    resumed = laptop_side.wait(30.0, after=fault["t"], kind="orch", value="HOME")
+    logged = _logged_transitions(hosts, "FAULT") - faults_before
+    assert fault or logged > 0, (
+        f"the orchestrator did not fault when the robot went away\n{hosts.logs(20)}"
+    )
+    resumed = laptop_side.wait(30.0, after=down, kind="orch", value="HOME")
     assert resumed, "the trial did not resume after the link returned"
     report(record_property, "link_up_trial_resumed_after_s", round(resumed["t"] - up, 2))
     trial.join(200.0)
@@ -390,6 +398,14 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     summary = hosts.conduct(trial=2, seed=8)
     assert summary["trial"] == 2
     assert not robot_side.garbled and not laptop_side.garbled
+
+
+def _logged_transitions(hosts: TwoHosts, to_state: str) -> int:
+    """How many transitions to `to_state` the orchestrator's log holds so far."""
+    log = hosts.tmp / "orchestrator.log"
+    text = log.read_text(errors="replace") if log.exists() else ""
+    return sum(f"-> {to_state} " in line or line.endswith(f"-> {to_state}") for line in
+               text.splitlines())  # fmt: skip
 
 
 # Runs in the laptop namespace: garbage on every key, and garbage queries on every command
