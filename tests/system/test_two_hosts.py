@@ -361,9 +361,13 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     time.sleep(5.0)
     _sh("ip", "-n", hosts.robot, "link", "set", hosts.robot_dev, "up")
     up = time.time()
-    # the robot side saw the orchestrator's token go, and the cutter disarmed
-    gone = robot_side.wait(1.0, after=down, kind="alive", name="orchestrator", up=False)
-    assert gone, "the robot never noticed the laptop was gone"
+    # the robot side saw the orchestrator's token go, and the cutter disarmed. The token
+    # goes about when the link returns (5.0 s after the cut in a passing run, not at the
+    # 3 s lease), so a wait of 1 s after the return failed when the old session lingered
+    # (once in three fresh-clone runs): it may take 3 s. The cutter disarms on its own
+    # (no orchestrator state for 1 s while armed), about 1 s after the cut.
+    gone = robot_side.wait(3.0, after=down, kind="alive", name="orchestrator", up=False)
+    assert gone, f"the robot never noticed the laptop was gone\n{hosts.logs(20)}"
     report(record_property, "link_down_orchestrator_gone_after_s", round(gone["t"] - down, 2))
     disarmed = robot_side.wait(1.0, after=down, kind="armed", value=False)
     if disarmed:
