@@ -102,12 +102,14 @@ def move_floor(
     those compared), home and 24 random vectors."""
     from scipy.spatial.transform import Rotation
 
+    from leafbot.services.arm.service import turned_approach
+
     model, planner = s.model, s.planner
     home = model.home_q
     r_cut = Rotation.from_quat(cut.quat_array())
     best = {"out": np.inf, "home": np.inf}
-    for yaw, tilt, flip in planner.approach_variants:
-        r = r_cut * Rotation.from_euler("yxz", [yaw, tilt, flip])
+    for variant in planner.approach_variants:
+        r = turned_approach(r_cut, variant)
         z = r.as_matrix()[:, 2]
         for which, back_m, seeds in (
             ("out", travel_m, seeds_out),
@@ -215,11 +217,7 @@ def judge_view(s: Setup, canopy, frame) -> Counter:
             out["out_min_s"] += out_min
             out["home_min_s"] += home_min
             out["floor_s"] += (
-                out_min
-                + line.duration_s
-                + cfg.cutter.close_time_s
-                + (short.duration_s if cfg.arm.retreat_back_m > 0 else 0.0)
-                + home_min
+                out_min + line.duration_s + cfg.cutter.close_time_s + short.duration_s + home_min
             )
         # the leaf the robot was after: the one whose stem (or centre) is nearest its stem
         aim = c.pose_base.position_array() if c.stem_base is None else np.asarray(c.stem_base)
@@ -259,11 +257,10 @@ def judge_view(s: Setup, canopy, frame) -> Counter:
 def run(args: argparse.Namespace) -> int:
     from leafbot import config
 
-    bound = bool(getattr(args, "bound", False))
-    setups = {"defaults": setup(config.load(), bound)}
+    setups = {"defaults": setup(config.load(), args.bound)}
     for item in args.set:
-        setups[item] = setup(config.load(overrides=[item]), bound)
-    columns = MOVES + (BOUNDS if bound else ())
+        setups[item] = setup(config.load(overrides=[item]), args.bound)
+    columns = MOVES + (BOUNDS if args.bound else ())
     seeds = range(args.seed, args.seed + args.count)
     totals = {name: Counter() for name in setups}
     t0 = time.perf_counter()

@@ -181,8 +181,8 @@ class Planner:
         blade_rel = None if blade_m is None or not len(blade_m) else blade_m - origin
         variants = []
         unfit = 0
-        for order, (yaw, tilt, flip) in enumerate(self.approach_variants):
-            r = r_cut * Rotation.from_euler("yxz", [yaw, tilt, flip])
+        for order, variant in enumerate(self.approach_variants):
+            r = turned_approach(r_cut, variant)
             rm = r.as_matrix()
             if (
                 blade_rel is not None
@@ -193,7 +193,7 @@ class Planner:
             hits = 0
             if near is not None and len(near):
                 hits = points_in_swept_box(near @ rm, travel_m, self.box, self.margin_m)
-            variants.append((hits > self.max_hits, order, hits, r, (yaw, tilt, flip)))
+            variants.append((hits > self.max_hits, order, hits, r, variant))
         variants.sort(key=lambda v: (v[0], v[1]))
         if not variants:  # a candidate still, if the cutter can be placed at all
             reachable = self.model.ik(origin, r_cut.as_quat(), "cutter", q, n_random_seeds=0).ok
@@ -244,8 +244,12 @@ class Planner:
             if not off_qs:
                 first_reason = first_reason or "offset pose unreachable (no IK solution)"
                 continue
+            taken: list[np.ndarray] = []  # a flip may land on another branch found
             for off_q in off_qs:
                 off_q, flipped, to_offset = self._quicker_flip(q, off_q)
+                if any(np.abs(off_q - t).max() < 1e-3 for t in taken):
+                    continue
+                taken.append(off_q)
                 v, cut_f, off_f = variant, cut_v, off_v
                 if flipped:  # the same approach, the cutter turned half a turn about its axis
                     v = (variant[0], variant[1], float((variant[2] + np.pi) % (2 * np.pi)))
@@ -465,6 +469,12 @@ def approach_variants(
         )
     )
     return out
+
+
+def turned_approach(r_cut: Rotation, variant: tuple[float, float, float]) -> Rotation:
+    """The cut pose's orientation turned by one of `approach_variants`: yaw about its y
+    axis (the leaf normal), tilt about its x, flip about its own z."""
+    return r_cut * Rotation.from_euler("yxz", list(variant))
 
 
 class CloudCache:

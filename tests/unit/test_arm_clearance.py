@@ -4,6 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from leafbot.schemas import (
+    DepthFrame,
+    Header,
+    Intrinsics,
+    LeafCandidate,
+    LeafCandidates,
+    NDArray,
+    Pose,
+)
 from leafbot.services.arm.clearance import (
     ChamberBox,
     exclude_leaf,
@@ -11,8 +20,36 @@ from leafbot.services.arm.clearance import (
     points_in_swept_box,
     voxel_downsample,
 )
+from leafbot.services.arm.service import CloudCache
 
 BOX = ChamberBox()
+# a 160 x 120 px camera at the base frame's origin (camera frame = base frame)
+K = Intrinsics(fx=200.0, fy=200.0, cx=80.0, cy=60.0, width=160, height=120)
+
+
+def _frame(depth_mm: np.ndarray) -> DepthFrame:
+    """A depth frame (seq 7) from the camera `K` at the origin."""
+    return DepthFrame(header=Header(stamp_ns=0, seq=7, frame_id="camera", source="t"),
+                      depth=NDArray.from_numpy(depth_mm), intrinsics=K,
+                      camera_pose=Pose(position=(0.0, 0.0, 0.0)))  # fmt: skip
+
+
+def _leaves(
+    candidates: list[LeafCandidate], seq: int = 1, mask: NDArray | None = None
+) -> LeafCandidates:
+    """Perception's answer to frame 7 (`_frame`)."""
+    return LeafCandidates(header=Header(stamp_ns=0, seq=seq, frame_id="base", source="t"),
+                          frame_seq=7, frame_stamp_ns=0, camera_pose=Pose(position=(0, 0, 0)),
+                          method="t", candidates=candidates, timing_ms={},
+                          blade_mask_bits=mask)  # fmt: skip
+
+
+def _twig_leaf(cid: int, stem: tuple[float, float, float]) -> LeafCandidate:
+    """A leaf whose midrib runs along +x from `stem`: its twig prior lies along -x."""
+    centre = (stem[0] + 0.05, stem[1], stem[2])
+    return LeafCandidate(candidate_id=cid, pose_camera=Pose(position=centre),
+                         pose_base=Pose(position=centre), size_m=(0.1, 0.05, 0.003),
+                         stem_base=stem, points=100, score=1.0)  # fmt: skip
 
 
 def test_a_point_in_the_path_counts_and_one_beside_it_does_not() -> None:
@@ -62,28 +99,8 @@ def test_voxel_downsample_keeps_one_point_per_voxel() -> None:
 
 
 def test_the_twig_prior_puts_wood_beyond_every_stem_but_the_targets() -> None:
-    from leafbot.schemas import Header, LeafCandidate, LeafCandidates, Pose
-    from leafbot.services.arm.service import CloudCache
-
-    def leaf(cid: int, stem: tuple[float, float, float]) -> LeafCandidate:
-        # midrib along +x: the twig lies along -x beyond the stem
-        centre = (stem[0] + 0.05, stem[1], stem[2])
-        return LeafCandidate(candidate_id=cid, pose_camera=Pose(position=centre),
-                             pose_base=Pose(position=centre), size_m=(0.1, 0.05, 0.003),
-                             stem_base=stem, points=100, score=1.0)  # fmt: skip
-
     cache = CloudCache(twig_prior_m=0.03)
-    cache.set_leaves(
-        LeafCandidates(
-            header=Header(stamp_ns=0, seq=1, frame_id="base", source="t"),
-            frame_seq=1,
-            frame_stamp_ns=0,
-            camera_pose=Pose(position=(0, 0, 0)),
-            method="t",
-            candidates=[leaf(1, (0.5, 0.0, 0.5)), leaf(2, (0.5, 0.2, 0.5))],
-            timing_ms={},
-        )
-    )
+    cache.set_leaves(_leaves([_twig_leaf(1, (0.5, 0.0, 0.5)), _twig_leaf(2, (0.5, 0.2, 0.5))]))
     pts = cache.twig_points(np.array([0.5, 0.0, 0.5]), weight=4)  # leaf 1 is the target
     assert len(pts) == 7 * 4  # 6, 10, ..., 30 mm beyond leaf 2's stem, 4 times each
     assert np.allclose(pts[:, 1], 0.2) and np.all(pts[:, 0] < 0.5 - 0.005)
@@ -95,36 +112,19 @@ def test_the_twig_prior_puts_wood_beyond_every_stem_but_the_targets() -> None:
 def test_blade_pixels_leave_out_the_blade_and_keep_the_branch_across_it() -> None:
     """A flat blade at 0.4 m with a branch (a column of pixels 10 mm nearer) across
     it: the blade's box hides the branch; perception's blade pixels do not."""
-    from leafbot.schemas import (
-        DepthFrame,
-        Header,
-        Intrinsics,
-        LeafCandidate,
-        LeafCandidates,
-        NDArray,
-        Pose,
-    )
-    from leafbot.services.arm.service import CloudCache
-
-    h, w = 120, 160
+    h, w = K.height, K.width
     depth = np.zeros((h, w), np.uint16)
     depth[30:90, 40:120] = 400  # the blade, mm
     depth[30:90, 74:86] = 390  # a branch in front of it, 12 px wide
     blade = depth == 400
-    k = Intrinsics(fx=200.0, fy=200.0, cx=80.0, cy=60.0, width=w, height=h)
-    header = Header(stamp_ns=0, seq=7, frame_id="camera", source="t")
-    frame = DepthFrame(header=header, depth=NDArray.from_numpy(depth), intrinsics=k,
-                       camera_pose=Pose(position=(0.0, 0.0, 0.0)))  # fmt: skip
+    frame = _frame(depth)
     # the blade as perception would give it: its centre, normal along the camera's z
     leaf = LeafCandidate(candidate_id=0, pose_camera=Pose(position=(0.0, 0.0, 0.4)),
                          pose_base=Pose(position=(0.0, 0.0, 0.4)), size_m=(0.16, 0.12, 0.003),
                          points=100, score=1.0)  # fmt: skip
 
     def candidates(mask: NDArray | None, seq: int) -> LeafCandidates:
-        return LeafCandidates(header=Header(stamp_ns=0, seq=seq, frame_id="base", source="t"),
-                              frame_seq=7, frame_stamp_ns=0, camera_pose=frame.camera_pose,
-                              method="t", candidates=[leaf], timing_ms={},
-                              blade_mask_bits=mask)  # fmt: skip
+        return _leaves([leaf], seq, mask)
 
     def branch_points(cloud: np.ndarray) -> int:
         return int(np.count_nonzero(np.isclose(cloud[:, 2], 0.39, atol=0.002)))
@@ -149,37 +149,11 @@ def test_the_twig_prior_keeps_out_of_the_free_space_the_camera_saw_through() -> 
     the camera saw a wall at 0.8 m behind it, no twig can be there: the points go; where
     it saw a nearer surface (0.3 m), or nothing valid, or the points lie outside the image,
     they stay."""
-    from leafbot.schemas import (
-        DepthFrame,
-        Header,
-        Intrinsics,
-        LeafCandidate,
-        LeafCandidates,
-        NDArray,
-        Pose,
-    )
-    from leafbot.services.arm.service import CloudCache
-
-    h, w = 120, 160
-    k = Intrinsics(fx=200.0, fy=200.0, cx=80.0, cy=60.0, width=w, height=h)
 
     def prior(depth_mm: int, stem_x_m: float = 0.0, carve_m: float = 0.01) -> int:
-        depth = np.full((h, w), depth_mm, np.uint16)
-        frame = DepthFrame(header=Header(stamp_ns=0, seq=7, frame_id="camera", source="t"),
-                           depth=NDArray.from_numpy(depth), intrinsics=k,
-                           camera_pose=Pose(position=(0.0, 0.0, 0.0)))  # fmt: skip
-        stem = (stem_x_m, 0.0, 0.5)
-        centre = (stem_x_m + 0.05, 0.0, 0.5)  # midrib along +x: the twig along -x
-        leaf = LeafCandidate(candidate_id=1, pose_camera=Pose(position=centre),
-                             pose_base=Pose(position=centre), size_m=(0.1, 0.05, 0.003),
-                             stem_base=stem, points=100, score=1.0)  # fmt: skip
         cache = CloudCache(twig_prior_m=0.03, twig_carve_m=carve_m)
-        cache.set_frame(frame)
-        cache.set_leaves(LeafCandidates(header=Header(stamp_ns=0, seq=1, frame_id="base",
-                                                      source="t"),
-                                        frame_seq=7, frame_stamp_ns=0,
-                                        camera_pose=frame.camera_pose, method="t",
-                                        candidates=[leaf], timing_ms={}))  # fmt: skip
+        cache.set_frame(_frame(np.full((K.height, K.width), depth_mm, np.uint16)))
+        cache.set_leaves(_leaves([_twig_leaf(1, (stem_x_m, 0.0, 0.5))]))
         return len(cache.twig_points(None, weight=1))
 
     assert prior(800) == 0  # seen through to the wall: free space
