@@ -28,8 +28,9 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
    which cuts the remaining thin bridges (petioles, twigs, overlap slivers).
 5. `label`: connected components (4-connected) of the smooth pixels, grown back over the
    edge bands by a watershed on the raw depth jumps.
-6. `fit`, all regions at once (labelled sums with `np.bincount`, batched `eigh`; no
-   per-region Python loop except for the few regions that are split):
+6. `fit`, all regions at once (labelled sums with `np.bincount`, or in one compiled pass
+   each where `kernels` can, batched `eigh`; no per-region Python loop except for the few
+   regions that are split):
    - speckle: regions under `min_pixels`, or under `min_area_fraction` of the smallest
      leaf's length x width at their depth, are dropped before anything else;
    - split: a region bigger or longer than the largest leaf is split by a
@@ -119,6 +120,8 @@ from scipy.spatial.transform import Rotation
 
 from .cloud import as_points, validate_intrinsics
 from .errors import CloudTooLargeError, IntrinsicsMismatchError, InvalidInputError, ParamsError
+from .kernels import curvature_sums, project, warm_up, watershed_ift
+from .kernels import moments as _moments
 from .types import Detection, DetectionResult, Intrinsics
 
 # Outline moments of the avocado blade (half-width ~ u^0.8 (1-u)^0.5): length / sigma
@@ -414,6 +417,7 @@ class _Frame:
     zs: np.ndarray | None = None
     n: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # unit normals, to camera
     smooth: np.ndarray | None = None
+    jump_thr: np.ndarray | None = None  # the raw depth step that is an edge, per pixel
     normal_edge_deg: float = 0.0
     v0: int = 0  # the crop's origin and width in the input image
     u0: int = 0
@@ -450,6 +454,7 @@ class LeafSegDetector:
 
     def __init__(self, params: LeafSegParams | None = None) -> None:
         self.params = params if params is not None else LeafSegParams()
+        warm_up()  # the compiled kernels, once per process (`kernels`)
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> LeafSegDetector:
@@ -680,7 +685,7 @@ class LeafSegDetector:
             smooth &= dot >= cos_t
         # Raw jumps between neighbours mark the exact edge line.
         z = f.z
-        jump_thr = p.jump_m(f.sigma(p, z), z / np.float32(k.fx_px))
+        jump_thr = f.jump_thr = p.jump_m(f.sigma(p, z), z / np.float32(k.fx_px))
         jh = np.abs(z[:, 1:] - z[:, :-1]) > jump_thr[:, 1:]
         jv = np.abs(z[1:, :] - z[:-1, :]) > jump_thr[1:, :]
         smooth[:, 1:] &= ~jh
@@ -698,12 +703,11 @@ class LeafSegDetector:
         """Components of the smooth pixels, grown over the edge bands by a watershed on
         the raw depth's jumps (in units of their threshold): each band pixel joins the
         region it reaches over the smallest jumps. Invalid pixels stay unlabelled."""
-        p = self.params
         seeds, n = ndimage.label(f.smooth)
         if n == 0:
             return seeds, 0
         z = f.z
-        thr = p.jump_m(f.sigma(p, z), z / np.float32(f.k.fx_px))
+        thr = f.jump_thr  # (from `_edges`)
         jump = np.zeros_like(z)
         dh = np.abs(z[:, 1:] - z[:, :-1])
         dv = np.abs(z[1:, :] - z[:-1, :])
@@ -714,7 +718,7 @@ class LeafSegDetector:
         with np.errstate(invalid="ignore", divide="ignore"):
             cost = np.clip(jump / np.maximum(thr, 1e-6) * 64.0, 0, 254).astype(np.uint8)
         cost[~f.valid] = 255
-        grown = ndimage.watershed_ift(cost, seeds.astype(np.int32))
+        grown = watershed_ift(cost, seeds.astype(np.int32))
         # A band pixel reached only over a real jump is not part of the surface.
         grown[~f.valid | (cost >= 64) & ~f.smooth] = 0
         return grown, int(n)
@@ -777,16 +781,16 @@ class LeafSegDetector:
         # (every other pixel: the plane only picks the inliers; all pixels where that
         # leaves a region fewer than 12)
         half = ((rr + cc) & 1) == 0  # a checkerboard: by position, whatever else is in view
-        cnt1, centre, cov = _moments(lp[half], pts[half], np.ones(int(half.sum())), m)
+        cnt1, centre, cov = _moments(lp, pts, None, m, select=half)
         few = np.flatnonzero(cnt1 < 12)
         if len(few):
             sel1 = np.isin(lp, few)
-            _, c_few, v_few = _moments(lp[sel1], pts[sel1], np.ones(int(sel1.sum())), m)
+            _, c_few, v_few = _moments(lp, pts, None, m, select=sel1)
             centre[few], cov[few] = c_few[few], v_few[few]
         _, vecs = _eigh(cov)
         normal = vecs[:, :, 0]
         # (np.take: a row gather ~8 times quicker than fancy indexing)
-        off = np.abs(np.einsum("ij,ij->i", pts - np.take(centre, lp, 0), np.take(normal, lp, 0)))
+        off = np.abs(project(lp, pts, centre, (normal,))[0])
         inl = off <= 3.0 * f.sigma(p, zp) + 0.002
         lp, pts, zp, idx = lp[inl], pts[inl], zp[inl], idx[inl]
         # Pass 2: each pixel covers an area ~ z^2 on the blade: weight by it.
@@ -876,10 +880,7 @@ class LeafSegDetector:
             gate_n = np.bincount(gate_l, minlength=m)
             gate_frac = gate_n / np.maximum(gate_n + ring_n, 1)
             score *= _ramps(-gate_frac, -p.max_gated_ring, -0.5 * p.max_gated_ring)
-        local = pts - np.take(centre, lp, 0)
-        sx = np.einsum("ij,ij->i", local, np.take(xax, lp, 0))
-        sy = np.einsum("ij,ij->i", local, np.take(yax, lp, 0))
-        sh = np.einsum("ij,ij->i", local, np.take(zax, lp, 0))  # offsets from the plane
+        sx, sy, sh = project(lp, pts, centre, (xax, yax, zax))  # sh: offsets from the plane
         wn = wts / wsum[lp]
         # Cylinders: a blade is nearly flat across; a branch or twig bends across it
         # with its own radius (a few mm) and runs straight along it.
@@ -1359,10 +1360,10 @@ class LeafSegDetector:
                     block = markers[dv::2, du::2]
                     np.maximum(coarse[: block.shape[0], : block.shape[1]], block,
                                out=coarse[: block.shape[0], : block.shape[1]])  # fmt: skip
-            ws = ndimage.watershed_ift(ridge[::2, ::2], coarse)
+            ws = watershed_ift(ridge[::2, ::2], coarse)
             ws = _upsample2(ws, mask.shape)
         else:
-            ws = ndimage.watershed_ift(ridge, markers)
+            ws = watershed_ift(ridge, markers)
         return [(ws == i) & mask for i in range(1, n_cores + 1)]
 
     def _full_pixels(
@@ -1462,27 +1463,6 @@ def _two_groups(
     return a, b, cos_ab, n_a, n_b, clean
 
 
-def _moments(
-    labels: np.ndarray, pts: np.ndarray, wts: np.ndarray, m: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per label: weight sum, weighted centroid (m, 3), weighted covariance (m, 3, 3).
-    From raw sums about one point of the cloud (so no per-point gather of the centroids;
-    about that point the cancellation in E[xx] - E[x]E[x] stays far below a leaf's
-    thickness in float64)."""
-    wsum = np.bincount(labels, wts, m)
-    inv = 1.0 / np.maximum(wsum, 1e-300)
-    origin = pts[0] if len(pts) else np.zeros(3)
-    x = pts - origin
-    wx = [wts * x[:, j] for j in range(3)]
-    mean = np.stack([np.bincount(labels, wx[j], m) for j in range(3)], 1) * inv[:, None]
-    cov = np.empty((m, 3, 3))
-    for a in range(3):
-        for b in range(a, 3):
-            raw = np.bincount(labels, wx[a] * x[:, b], m) * inv
-            cov[:, a, b] = cov[:, b, a] = raw - mean[:, a] * mean[:, b]
-    return wsum, mean + origin, cov
-
-
 def _eigh(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Batched eigen-decomposition (ascending values), safe on empty labels."""
     cov = np.where(np.isfinite(cov), cov, 0.0)
@@ -1546,27 +1526,19 @@ def _cross_curvature(
     equations (m, 3, 3) and right-hand sides (m, 3) of h = a x^2 + b y^2 + t x y (for
     `_curvature_turn`; x and y are principal axes, so x y has mean 0), sharing the sums
     of the first fit."""
-    m = len(mx)
-    qx, qy = sx * sx - mx[labels], sy * sy - my[labels]
-    wqx, wqy = wn * qx, wn * qy
-    cxx = np.bincount(labels, wqx * qx, m)
-    cyy = np.bincount(labels, wqy * qy, m)
-    cxy = np.bincount(labels, wqx * qy, m)
-    bx = np.bincount(labels, wqx * sh, m)
-    by = np.bincount(labels, wqy * sh, m)
+    sums = curvature_sums(labels, sx, sy, sh, wn, mx, my, len(mx), with_twist)
+    cxx, cyy, cxy, bx, by = sums[:, :5].T
     det = cxx * cyy - cxy * cxy
     ok = det > 1e-12 * np.maximum(cxx * cyy, 1e-300)
     safe = np.where(ok, det, 1.0)
     b = np.where(ok, (cxx * by - cxy * bx) / safe, 0.0)
     system = None
     if with_twist:
-        qt = sx * sy
-        wqt = wn * qt
-        ct = [np.bincount(labels, w, m) for w in (wqx * qt, wqy * qt, wqt * qt)]
+        ct = sums[:, 5:8]
         mat = np.stack(
-            [np.stack([cxx, cxy, ct[0]], 1), np.stack([cxy, cyy, ct[1]], 1), np.stack(ct, 1)], 1
+            [np.stack([cxx, cxy, ct[:, 0]], 1), np.stack([cxy, cyy, ct[:, 1]], 1), ct], 1
         )
-        system = mat, np.stack([bx, by, np.bincount(labels, wqt * sh, m)], 1)
+        system = mat, np.stack([bx, by, sums[:, 8]], 1)
     return 2.0 * b, np.where(ok, 4.0 * cxx / safe, 0.0), system
 
 

@@ -1,0 +1,389 @@
+"""Per-label sums over the pixels of a depth image's regions, in one pass each.
+
+The default detector's fit (`leafseg`) reduces every region's points to a few sums: the
+weighted moments of the points, their offsets along a region's own axes, the normal
+equations of the curvature fits. In numpy each sum is a pass of its own (`np.bincount`
+with a weight array built first), so a fit makes some forty passes over all region
+pixels: at the robot's working distance (0.35-0.45 m, full resolution, ~250 000 region
+pixels) that was most of its 120 ms. Here each kernel makes one pass, compiled by Numba
+where it is installed (`numba`, a dependency of the `perception` extra), and falls back
+to the numpy passes it replaces where it is not: the results are the same either way (the
+sums are taken in the same order, so the moments agree to the last bit; the tests hold
+both to the numpy reference).
+
+Labels are int64 in [0, m); label 0 is "no region" and is summed like any other.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+try:  # the compiled kernels (cached beside this file, or in NUMBA_CACHE_DIR)
+    if os.environ.get("LEAFBOT_NO_NUMBA"):
+        raise ImportError("LEAFBOT_NO_NUMBA is set")
+    import numba
+
+    _jit = numba.njit(cache=True, nogil=True)
+    COMPILED = True
+except ImportError as exc:  # numpy only: the same results, several times slower
+    log.info("perception kernels run in numpy (%s)", exc)
+    numba = None
+    COMPILED = False
+
+    def _jit(fn):  # type: ignore[no-untyped-def]
+        return fn
+
+
+# --- moments -------------------------------------------------------------------------
+
+
+def moments_numpy(
+    labels: np.ndarray, pts: np.ndarray, wts: np.ndarray, m: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`moments` in numpy passes (the reference)."""
+    wsum = np.bincount(labels, wts, m)
+    inv = 1.0 / np.maximum(wsum, 1e-300)
+    origin = pts[0] if len(pts) else np.zeros(3)
+    x = pts - origin
+    wx = [wts * x[:, j] for j in range(3)]
+    mean = np.stack([np.bincount(labels, wx[j], m) for j in range(3)], 1) * inv[:, None]
+    cov = np.empty((m, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            raw = np.bincount(labels, wx[a] * x[:, b], m) * inv
+            cov[:, a, b] = cov[:, b, a] = raw - mean[:, a] * mean[:, b]
+    return wsum, mean + origin, cov
+
+
+@_jit
+def _moment_sums(labels, pts, wts, select, m):  # type: ignore[no-untyped-def]
+    s0 = np.zeros(m)
+    s1 = np.zeros((m, 3))
+    s2 = np.zeros((m, 6))
+    origin = np.zeros(3)
+    n = labels.shape[0]
+    start = 0
+    while start < n and not select[start]:
+        start += 1
+    if start == n:
+        return s0, s1, s2, origin
+    o0, o1, o2 = pts[start, 0], pts[start, 1], pts[start, 2]
+    unit = wts.shape[0] == 0
+    for i in range(start, n):
+        if not select[i]:
+            continue
+        lab = labels[i]
+        w = 1.0 if unit else wts[i]
+        x0 = pts[i, 0] - o0
+        x1 = pts[i, 1] - o1
+        x2 = pts[i, 2] - o2
+        w0, w1, w2 = w * x0, w * x1, w * x2
+        s0[lab] += w
+        s1[lab, 0] += w0
+        s1[lab, 1] += w1
+        s1[lab, 2] += w2
+        s2[lab, 0] += w0 * x0
+        s2[lab, 1] += w0 * x1
+        s2[lab, 2] += w0 * x2
+        s2[lab, 3] += w1 * x1
+        s2[lab, 4] += w1 * x2
+        s2[lab, 5] += w2 * x2
+    origin[0], origin[1], origin[2] = o0, o1, o2
+    return s0, s1, s2, origin
+
+
+_PAIRS = ((0, 0, 0), (0, 1, 1), (0, 2, 2), (1, 1, 3), (1, 2, 4), (2, 2, 5))
+
+
+def moments(
+    labels: np.ndarray,
+    pts: np.ndarray,
+    wts: np.ndarray | None,
+    m: int,
+    select: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per label: weight sum (m,), weighted centroid (m, 3), weighted covariance (m, 3, 3)
+    of the points (n, 3) with weights `wts` (None: 1 each), of only those where `select`
+    (n,) is true if it is given (as if the arrays were cut to them first). From raw sums
+    about one point of the cloud (so no per-point gather of the centroids; about that
+    point the cancellation in E[xx] - E[x]E[x] stays far below a leaf's thickness in
+    float64)."""
+    if not COMPILED:
+        if select is not None:
+            labels, pts = labels[select], pts[select]
+            wts = None if wts is None else wts[select]
+        return moments_numpy(labels, pts, np.ones(len(labels)) if wts is None else wts, m)
+    n = len(labels)
+    s0, s1, s2, origin = _moment_sums(
+        np.ascontiguousarray(labels, np.int64),
+        np.ascontiguousarray(pts, np.float64),
+        np.empty(0) if wts is None else np.ascontiguousarray(wts, np.float64),
+        np.ones(n, np.bool_) if select is None else np.ascontiguousarray(select, np.bool_),
+        m,
+    )
+    inv = 1.0 / np.maximum(s0, 1e-300)
+    mean = s1 * inv[:, None]
+    cov = np.empty((m, 3, 3))
+    for a, b, k in _PAIRS:
+        cov[:, a, b] = cov[:, b, a] = s2[:, k] * inv - mean[:, a] * mean[:, b]
+    return s0, mean + origin, cov
+
+
+# --- offsets along each label's own axes -----------------------------------------------
+
+
+def project_numpy(
+    labels: np.ndarray, pts: np.ndarray, centre: np.ndarray, axes: tuple[np.ndarray, ...]
+) -> tuple[np.ndarray, ...]:
+    """`project` in numpy passes (the reference)."""
+    local = pts - np.take(centre, labels, 0)
+    return tuple(np.einsum("ij,ij->i", local, np.take(ax, labels, 0)) for ax in axes)
+
+
+@_jit
+def _project3(labels, pts, centre, a, b, c):  # type: ignore[no-untyped-def]
+    n = labels.shape[0]
+    sa = np.empty(n)
+    sb = np.empty(n)
+    sc = np.empty(n)
+    for i in range(n):
+        lab = labels[i]
+        d0 = pts[i, 0] - centre[lab, 0]
+        d1 = pts[i, 1] - centre[lab, 1]
+        d2 = pts[i, 2] - centre[lab, 2]
+        sa[i] = d0 * a[lab, 0] + d1 * a[lab, 1] + d2 * a[lab, 2]
+        sb[i] = d0 * b[lab, 0] + d1 * b[lab, 1] + d2 * b[lab, 2]
+        sc[i] = d0 * c[lab, 0] + d1 * c[lab, 1] + d2 * c[lab, 2]
+    return sa, sb, sc
+
+
+def project(
+    labels: np.ndarray, pts: np.ndarray, centre: np.ndarray, axes: tuple[np.ndarray, ...]
+) -> tuple[np.ndarray, ...]:
+    """Per point, its offset from its label's `centre` along each of the label's `axes`
+    (each (m, 3)): one array (n,) per axis. Equal to the numpy reference to rounding
+    (the dot products are summed in another order)."""
+    if not COMPILED or not 1 <= len(axes) <= 3:
+        return project_numpy(labels, pts, centre, axes)
+    f64 = [np.ascontiguousarray(ax, np.float64) for ax in axes]
+    f64 += [f64[0]] * (3 - len(f64))
+    out = _project3(
+        np.ascontiguousarray(labels, np.int64),
+        np.ascontiguousarray(pts, np.float64),
+        np.ascontiguousarray(centre, np.float64),
+        *f64,
+    )
+    return out[: len(axes)]
+
+
+# --- the curvature fits' sums ----------------------------------------------------------
+
+
+def curvature_sums_numpy(
+    labels: np.ndarray,
+    sx: np.ndarray,
+    sy: np.ndarray,
+    sh: np.ndarray,
+    wn: np.ndarray,
+    mx: np.ndarray,
+    my: np.ndarray,
+    m: int,
+    with_twist: bool = True,
+) -> np.ndarray:
+    """`curvature_sums` in numpy passes (the reference); without `with_twist`, the last
+    four columns are zeros."""
+    qx, qy = sx * sx - mx[labels], sy * sy - my[labels]
+    wqx, wqy = wn * qx, wn * qy
+    weights = [wqx * qx, wqy * qy, wqx * qy, wqx * sh, wqy * sh]
+    out = np.zeros((m, 9))
+    if with_twist:
+        qt = sx * sy
+        wqt = wn * qt
+        weights += [wqx * qt, wqy * qt, wqt * qt, wqt * sh]
+    for k, w in enumerate(weights):
+        out[:, k] = np.bincount(labels, w, m)
+    return out
+
+
+@_jit
+def _curvature_sums(labels, sx, sy, sh, wn, mx, my, m):  # type: ignore[no-untyped-def]
+    out = np.zeros((m, 9))
+    for i in range(labels.shape[0]):
+        lab = labels[i]
+        x, y, h, w = sx[i], sy[i], sh[i], wn[i]
+        qx = x * x - mx[lab]
+        qy = y * y - my[lab]
+        qt = x * y
+        wqx, wqy, wqt = w * qx, w * qy, w * qt
+        out[lab, 0] += wqx * qx
+        out[lab, 1] += wqy * qy
+        out[lab, 2] += wqx * qy
+        out[lab, 3] += wqx * h
+        out[lab, 4] += wqy * h
+        out[lab, 5] += wqx * qt
+        out[lab, 6] += wqy * qt
+        out[lab, 7] += wqt * qt
+        out[lab, 8] += wqt * h
+    return out
+
+
+def curvature_sums(
+    labels: np.ndarray,
+    sx: np.ndarray,
+    sy: np.ndarray,
+    sh: np.ndarray,
+    wn: np.ndarray,
+    mx: np.ndarray,
+    my: np.ndarray,
+    m: int,
+    with_twist: bool = True,
+) -> np.ndarray:
+    """Per label (m, 9), the weighted sums of the fits h = a x^2 + b y^2 (+ t x y) about
+    each label's means `mx` of x^2 and `my` of y^2 (qx = x^2 - mx, qy = y^2 - my, qt = x y,
+    weights `wn`): qx qx, qy qy, qx qy, qx h, qy h, and with `with_twist` (else zeros in
+    numpy; the compiled pass sums them anyway) qx qt, qy qt, qt qt, qt h."""
+    if not COMPILED:
+        return curvature_sums_numpy(labels, sx, sy, sh, wn, mx, my, m, with_twist)
+    f = [np.ascontiguousarray(a, np.float64) for a in (sx, sy, sh, wn, mx, my)]
+    return _curvature_sums(np.ascontiguousarray(labels, np.int64), *f, m)
+
+
+# --- the watershed ------------------------------------------------------------------------
+
+
+@_jit
+def _watershed_ift(cost, markers, out):  # type: ignore[no-untyped-def]
+    n = cost.shape[0]
+    w = out.shape[1] if out.ndim == 2 else 1
+    maxval = 0
+    for i in range(n):
+        if cost[i] > maxval:
+            maxval = cost[i]
+    first = np.full(maxval + 1, -1, np.int32)
+    last = np.full(maxval + 1, -1, np.int32)
+    nxt = np.full(n, -1, np.int32)
+    prv = np.full(n, -1, np.int32)
+    best = np.empty(n, np.int32)
+    done = np.zeros(n, np.bool_)
+    lab = out.reshape(-1)
+    for i in range(n):
+        label = markers[i]
+        lab[i] = label
+        if label != 0:
+            best[i] = 0
+            if first[0] < 0:
+                first[0] = i
+                last[0] = i
+            elif label > 0:  # object markers first
+                nxt[i] = first[0]
+                prv[first[0]] = i
+                first[0] = i
+            else:  # background markers after them
+                prv[i] = last[0]
+                nxt[last[0]] = i
+                last[0] = i
+        else:
+            best[i] = maxval + 1
+    steps = (-w, -1, 1, w)  # the 4-neighbours in raster order
+    for level in range(maxval + 1):
+        while first[level] >= 0:
+            v = first[level]
+            first[level] = nxt[v]
+            if nxt[v] >= 0:
+                prv[nxt[v]] = -1
+            prv[v] = -1
+            nxt[v] = -1
+            done[v] = True
+            for step in steps:
+                p = v + step
+                if p < 0 or p >= n or done[p]:
+                    continue
+                d = cost[p] - cost[v]
+                if d < 0:
+                    d = -d
+                top = best[v] if best[v] > d else d
+                old = best[p]
+                if top < old:
+                    best[p] = top
+                    label = lab[v]
+                    lab[p] = label
+                    if nxt[p] >= 0 or prv[p] >= 0:  # in a queue: out of it
+                        a, b = prv[p], nxt[p]
+                        if first[old] == p:
+                            first[old] = b
+                        if last[old] == p:
+                            last[old] = a
+                        if a >= 0:
+                            nxt[a] = b
+                        if b >= 0:
+                            prv[b] = a
+                    if label < 0:
+                        prv[p] = last[top]
+                        nxt[p] = -1
+                        if last[top] >= 0:
+                            nxt[last[top]] = p
+                        last[top] = p
+                        if first[top] < 0:
+                            first[top] = p
+                    else:
+                        nxt[p] = first[top]
+                        prv[p] = -1
+                        if first[top] >= 0:
+                            prv[first[top]] = p
+                        first[top] = p
+                        if last[top] < 0:
+                            last[top] = p
+    return out
+
+
+def watershed_ift(cost: np.ndarray, markers: np.ndarray) -> np.ndarray:
+    """`scipy.ndimage.watershed_ift(cost, markers)` on a 2-D image with its default
+    4-connectivity, step for step (the same bucket queue, the same order within a bucket,
+    the same neighbour test on the flat index, so the same labels wherever scipy's
+    implementation is the one in scipy/ndimage/src/ni_measure.c), in one compiled pass:
+    several times quicker than scipy's. `cost` uint8 or uint16; the labels come back in
+    the dtype of `markers`."""
+    cost = np.asarray(cost)
+    markers = np.asarray(markers)
+    if not COMPILED or cost.ndim != 2 or cost.shape != markers.shape:
+        from scipy import ndimage
+
+        return ndimage.watershed_ift(cost, markers)
+    if cost.dtype not in (np.uint8, np.uint16):
+        raise TypeError("only 8 and 16 unsigned inputs are supported")
+    out = np.empty(cost.shape, markers.dtype)
+    _watershed_ift(
+        np.ascontiguousarray(cost).reshape(-1).astype(np.int32),
+        np.ascontiguousarray(markers).reshape(-1).astype(np.int64),
+        out,
+    )
+    return out
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Compile (or load from Numba's cache) every kernel for the types the detector
+    passes, once per process: a detector's first frame then takes as long as any other
+    (cold, the compilation takes about 5 s on this project's 2-core machine; cached,
+    about 0.3 s)."""
+    global _warm
+    if _warm or not COMPILED:
+        return
+    labels = np.array([0, 1, 1], np.int64)
+    pts = np.arange(9.0).reshape(3, 3)
+    moments(labels, pts, None, 2, select=np.ones(3, bool))
+    moments(labels, pts, np.ones(3), 2)
+    axes = np.eye(3)[:2]
+    project(labels, pts, pts[:2], (axes, axes, axes))
+    curvature_sums(labels, *pts.T, np.ones(3), np.ones(2), np.ones(2), 2)
+    cost = np.zeros((2, 2), np.uint8)
+    for dtype in (np.int32, np.int16):
+        watershed_ift(cost, np.array([[1, 0], [0, 0]], dtype))
+    _warm = True
