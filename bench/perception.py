@@ -32,7 +32,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-RANGES_M: dict[str, tuple[float, float]] = {"indoor": (0.2, 0.3), "outdoor": (0.5, 1.6)}
+# The two ranges, and "home": the robot's own view of the demo's canopy from its
+# home pose (world.distance_m 0.40; the nearest leaves about 0.30 m, a median depth about
+# 0.40 m), which lies between them. Full resolution there (a decimated pixel would exceed
+# max_pixel_m), so the slowest of the three; not run unless asked for.
+RANGES_M: dict[str, tuple[float, float]] = {
+    "indoor": (0.2, 0.3),
+    "outdoor": (0.5, 1.6),
+    "home": (0.36, 0.44),
+}
+DEFAULT_RANGES = ("indoor", "outdoor")
 REPORT_SEEDS = range(1000, 1010)
 TUNE_SEEDS = range(0, 100)
 # The paper retuned for distance: a farther background cut, coarser voxels, larger eps,
@@ -67,7 +76,7 @@ def make_scene(seed: int, range_name: str, *, sunlight_factor: float = 1.5) -> S
     from leafbot.services.world.views import leaves_in_view, view_pose
 
     lo, hi = RANGES_M[range_name]
-    rng = np.random.default_rng([seed, 0 if range_name == "indoor" else 1])
+    rng = np.random.default_rng([seed, list(RANGES_M).index(range_name)])
     canopy = generate_canopy(seed)
     distance = float(rng.uniform(lo, hi))
     cam, quat = view_pose(canopy, distance, rng)
@@ -197,7 +206,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=int, nargs="+", help="scene seeds (default 1000-1009)")
     p.add_argument("--count", type=int, help="use this many seeds from the first one")
     p.add_argument("--tune", action="store_true", help="the tuning seeds 0-99 instead")
-    p.add_argument("--ranges", nargs="+", choices=list(RANGES_M), default=list(RANGES_M))
+    p.add_argument("--ranges", nargs="+", choices=list(RANGES_M), default=list(DEFAULT_RANGES),
+                   help="indoor 0.2-0.3 m, outdoor 0.5-1.6 m (the default: both), home "
+                   "0.36-0.44 m (the robot's own view)")  # fmt: skip
     p.add_argument(
         "--methods", nargs="+", choices=("paper", "default"), default=["paper", "default"]
     )

@@ -588,3 +588,16 @@ def test_batched_detections_check_every_row() -> None:
     rows["quat_xyzw"][1] = [0.0, 0.0, 0.0, 2.0]  # a bad row raises as one detection would
     with pytest.raises(InvalidInputError, match="unit quaternion"):
         Detection.checked_batch(**rows)
+
+
+def test_the_bench_has_the_robots_own_range_and_the_default_finds_leaves_there() -> None:
+    from leafbot.bench.perception import DEFAULT_RANGES, RANGES_M
+
+    assert DEFAULT_RANGES == ("indoor", "outdoor")  # the two, unless asked for more
+    scene = make_scene(1003, "home")
+    lo, hi = RANGES_M["home"]
+    assert lo <= scene.distance_m <= hi
+    result = LeafSegDetector().detect(scene.depth_m, scene.intrinsics)
+    score = Score()
+    score.add(score_frame(result.detections, scene.leaves, leaf_id_image=scene.leaf_id))
+    assert score.summary()["recall"] > 0.6
