@@ -170,7 +170,7 @@ def judge_view(s: Setup, canopy, frame) -> Counter:
     for c in leaves.candidates:
         if not size_ok(c, o.min_leaf_length_m, o.max_leaf_length_m)[0]:
             continue
-        plan = plan_retrieval(c, o.petiole_margin_m)
+        plan = plan_retrieval(c, o.petiole_margin_m, o.offset_beyond_tip_m)
         res = check_leaf(
             planner,
             cache,

@@ -26,8 +26,12 @@ class RetrievalPlan:
     stem_estimated: bool  # True when perception gave no stem point
 
 
-def plan_retrieval(candidate: LeafCandidate, petiole_margin_m: float = 0.008) -> RetrievalPlan:
-    """The cut pose (blade across the petiole) and the offset pose one leaf length back."""
+def plan_retrieval(
+    candidate: LeafCandidate, petiole_margin_m: float = 0.008, offset_beyond_tip_m: float = 0.0
+) -> RetrievalPlan:
+    """The cut pose (blade across the petiole) and the offset pose one leaf length back
+    from the leaf's centre (the paper's), or with `offset_beyond_tip_m` > 0 the chamber's
+    opening that far beyond the detected tip."""
     pose = candidate.pose_base
     rot = Rotation.from_quat(pose.quat_array()).as_matrix()
     x_leaf, y_leaf = rot[:, 0], rot[:, 1]
@@ -46,7 +50,8 @@ def plan_retrieval(candidate: LeafCandidate, petiole_margin_m: float = 0.008) ->
     quat = Rotation.from_matrix(r_tool).as_quat()
     cut_origin = stem + z_t * petiole_margin_m
     # the paper: the offset pose is one leaf length from the leaf's centre, along the approach
-    offset_origin = centre - z_t * length_m
+    back_m = length_m if offset_beyond_tip_m <= 0 else length_m / 2.0 + offset_beyond_tip_m
+    offset_origin = centre - z_t * back_m
     return RetrievalPlan(
         cut_pose=Pose.from_arrays(cut_origin, quat),
         offset_pose=Pose.from_arrays(offset_origin, quat),
@@ -198,8 +203,14 @@ class CandidateQueue:
     later view found that the robot then attempted.
     """
 
-    def __init__(self, petiole_margin_m: float = 0.008, match_tolerance_m: float = 0.02) -> None:
+    def __init__(
+        self,
+        petiole_margin_m: float = 0.008,
+        match_tolerance_m: float = 0.02,
+        offset_beyond_tip_m: float = 0.0,
+    ) -> None:
         self.petiole_margin_m = petiole_margin_m
+        self.offset_beyond_tip_m = offset_beyond_tip_m
         self.match_tolerance_m = match_tolerance_m
         # the same view again: a leaf still there is seen within noise of where it was
         self.verify_tolerance_m = min(match_tolerance_m, 0.012)
@@ -213,7 +224,7 @@ class CandidateQueue:
             prior = self._match(c, self.targets) or self._match(c, self.seen)
             if prior is not None:
                 prior.candidate = c
-                plan = plan_retrieval(c, self.petiole_margin_m)
+                plan = plan_retrieval(c, self.petiole_margin_m, self.offset_beyond_tip_m)
                 if not prior.checked:
                     prior.plan = plan
                 elif not prior.tried and not same_plan(prior.planned_from or prior.plan, plan):
@@ -230,7 +241,8 @@ class CandidateQueue:
                 # tried keeps its plan and label: it is not chosen again, and counts as it was)
                 fresh.append(prior)
             else:
-                t = Target(candidate=c, plan=plan_retrieval(c, self.petiole_margin_m))
+                plan = plan_retrieval(c, self.petiole_margin_m, self.offset_beyond_tip_m)
+                t = Target(candidate=c, plan=plan)
                 fresh.append(t)
                 self.seen.append(t)
         if self.counted is None:

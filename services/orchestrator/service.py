@@ -680,7 +680,10 @@ class Orchestrator:
             self.attempt = 0
             self.run = TrialRun(
                 trial=self._requested_trial,
-                queue=CandidateQueue(petiole_margin_m=self.cfg.petiole_margin_m),
+                queue=CandidateQueue(
+                    petiole_margin_m=self.cfg.petiole_margin_m,
+                    offset_beyond_tip_m=self.cfg.offset_beyond_tip_m,
+                ),
             )
             self.send("start", f"trial {self._requested_trial}")
         elif state in ("paused", "fault"):

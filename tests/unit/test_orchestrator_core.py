@@ -124,6 +124,10 @@ def test_cut_pose_puts_the_blade_across_the_petiole() -> None:
     np.testing.assert_allclose(plan.offset_pose.position_array(), [0.5, 0.0, 0.435], atol=1e-9)
     assert not plan.stem_estimated
     assert np.linalg.det(r_cut) == pytest.approx(1.0)
+    # or the chamber's opening a set distance beyond the tip (length 0.09 by default)
+    near = plan_retrieval(c, petiole_margin_m=0.008, offset_beyond_tip_m=0.015)
+    np.testing.assert_allclose(near.offset_pose.position_array(), [0.5, 0.0, 0.405], atol=1e-9)
+    assert near.cut_pose == plan.cut_pose
 
 
 def test_stem_is_estimated_when_perception_gives_none() -> None:
