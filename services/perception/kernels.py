@@ -1,15 +1,17 @@
-"""Per-label sums over the pixels of a depth image's regions, in one pass each.
+"""Per-label sums over the pixels of a depth image's regions, and the watershed, in one
+compiled pass each.
 
 The default detector's fit (`leafseg`) reduces every region's points to a few sums: the
 weighted moments of the points, their offsets along a region's own axes, the normal
-equations of the curvature fits. In numpy each sum is a pass of its own (`np.bincount`
-with a weight array built first), so a fit makes some forty passes over all region
-pixels: at the robot's working distance (0.35-0.45 m, full resolution, ~250 000 region
-pixels) that was most of its 120 ms. Here each kernel makes one pass, compiled by Numba
-where it is installed (`numba`, a dependency of the `perception` extra), and falls back
-to the numpy passes it replaces where it is not: the results are the same either way (the
-sums are taken in the same order, so the moments agree to the last bit; the tests hold
-both to the numpy reference).
+equations of the curvature fits. In numpy each sum is a pass of its own (`np.bincount`,
+with a weight array built first), some forty passes over all region pixels a frame.
+Here each kernel makes one pass, compiled by Numba where it is installed (`numba`, in
+the `perception` extra); where it is not, the numpy passes (and scipy's watershed) run
+instead. The answers are the same either way: the moments, the curvature sums and the
+watershed's labels bit for bit (the sums are taken in the same order), the projections
+to rounding (their dot products are not); the tests hold each kernel to its reference.
+With them the detector ran 1.27-1.33x quicker on the demo's home-view frames (full
+resolution, one core), and 1.11-1.22x on the perception bench's indoor and outdoor scenes.
 
 Labels are int64 in [0, m); label 0 is "no region" and is summed like any other.
 """

@@ -68,12 +68,12 @@ def test_projections_and_curvature_sums_equal_the_numpy_passes() -> None:
     sx, sy, sh = kernels.project(labels, pts, centre, axes)
     mx, my = rng.uniform(size=m), rng.uniform(size=m)
     full = kernels.curvature_sums(labels, sx, sy, sh, wts, mx, my, m)
-    np.testing.assert_allclose(
-        full, kernels.curvature_sums_numpy(labels, sx, sy, sh, wts, mx, my, m), rtol=1e-12
+    np.testing.assert_array_equal(
+        full, kernels.curvature_sums_numpy(labels, sx, sy, sh, wts, mx, my, m)
     )
     # without the twist the numpy passes leave its four columns out (zeros)
     five = kernels.curvature_sums_numpy(labels, sx, sy, sh, wts, mx, my, m, with_twist=False)
-    np.testing.assert_allclose(five[:, :5], full[:, :5], rtol=1e-12)
+    np.testing.assert_array_equal(five[:, :5], full[:, :5])
     assert not five[:, 5:].any()
 
 
