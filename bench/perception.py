@@ -69,7 +69,7 @@ class Scene:
 
 
 def make_scene(seed: int, range_name: str, *, sunlight_factor: float = 1.5) -> Scene:
-    """Render the scene `seed` of `range_name` ('indoor' or 'outdoor')."""
+    """Render the scene `seed` of `range_name` ('indoor', 'outdoor' or 'home')."""
     from leafbot.services.perception.scoring import TruthLeaf
     from leafbot.services.world.canopy import generate_canopy
     from leafbot.services.world.render import D435Model, DepthRenderer, intrinsics_d435

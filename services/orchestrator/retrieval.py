@@ -27,7 +27,7 @@ class RetrievalPlan:
 
 
 def plan_retrieval(
-    candidate: LeafCandidate, petiole_margin_m: float = 0.008, offset_beyond_tip_m: float = 0.0
+    candidate: LeafCandidate, petiole_margin_m: float = 0.008, offset_beyond_tip_m: float = 0.015
 ) -> RetrievalPlan:
     """The cut pose (blade across the petiole) and the offset pose one leaf length back
     from the leaf's centre (the paper's), or with `offset_beyond_tip_m` > 0 the chamber's
@@ -207,7 +207,7 @@ class CandidateQueue:
         self,
         petiole_margin_m: float = 0.008,
         match_tolerance_m: float = 0.02,
-        offset_beyond_tip_m: float = 0.0,
+        offset_beyond_tip_m: float = 0.015,
     ) -> None:
         self.petiole_margin_m = petiole_margin_m
         self.offset_beyond_tip_m = offset_beyond_tip_m

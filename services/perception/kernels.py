@@ -26,19 +26,38 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 try:  # the compiled kernels (cached beside this file, or in NUMBA_CACHE_DIR)
-    if os.environ.get("LEAFBOT_NO_NUMBA"):
+    if os.environ.get("LEAFBOT_NO_NUMBA", "").lower() in ("1", "true", "yes"):
         raise ImportError("LEAFBOT_NO_NUMBA is set")
     import numba
 
-    _jit = numba.njit(cache=True, nogil=True)
     COMPILED = True
-except ImportError as exc:  # numpy only: the same results, several times slower
+except Exception as exc:  # missing, or installed but broken (llvmlite raises OSError)
     log.info("perception kernels run in numpy (%s)", exc)
     numba = None
     COMPILED = False
 
-    def _jit(fn):  # type: ignore[no-untyped-def]
+
+def _jit(fn):  # type: ignore[no-untyped-def]
+    """Numba's njit, cached where a cache folder is writable; the plain function (its
+    dispatcher is not used then) where numba is off."""
+    if numba is None:
         return fn
+    try:
+        return numba.njit(cache=True, nogil=True)(fn)
+    except RuntimeError:  # no writable cache folder (a read-only install): compile each run
+        return numba.njit(nogil=True)(fn)
+
+
+def _labels(labels: np.ndarray, m: int, *per_point: np.ndarray | None) -> np.ndarray:
+    """`labels` as contiguous int64, checked before a compiled pass indexes with them (it
+    does not check bounds): within [0, m), and as long as every per-point array."""
+    labels = np.ascontiguousarray(labels, np.int64)
+    n = len(labels)
+    if labels.ndim != 1 or any(a is not None and len(a) != n for a in per_point):
+        raise ValueError("labels and the per-point arrays differ in length")
+    if n and (int(labels.min()) < 0 or int(labels.max()) >= m):
+        raise ValueError(f"labels outside [0, {m})")
+    return labels
 
 
 # --- moments -------------------------------------------------------------------------
@@ -120,12 +139,16 @@ def moments(
             labels, pts = labels[select], pts[select]
             wts = None if wts is None else wts[select]
         return moments_numpy(labels, pts, np.ones(len(labels)) if wts is None else wts, m)
-    n = len(labels)
+    labels = _labels(labels, m, pts, wts, select)
+    if select is not None and np.asarray(select).dtype != np.bool_:
+        raise TypeError("select must be a boolean mask")
+    if np.shape(pts)[1:] != (3,):
+        raise ValueError("pts must be (n, 3)")
     s0, s1, s2, origin = _moment_sums(
-        np.ascontiguousarray(labels, np.int64),
+        labels,
         np.ascontiguousarray(pts, np.float64),
         np.empty(0) if wts is None else np.ascontiguousarray(wts, np.float64),
-        np.ones(n, np.bool_) if select is None else np.ascontiguousarray(select, np.bool_),
+        np.ones(len(labels), np.bool_) if select is None else np.ascontiguousarray(select),
         m,
     )
     inv = 1.0 / np.maximum(s0, 1e-300)
@@ -172,10 +195,13 @@ def project(
     (the dot products are summed in another order)."""
     if not COMPILED or not 1 <= len(axes) <= 3:
         return project_numpy(labels, pts, centre, axes)
-    f64 = [np.ascontiguousarray(ax, np.float64) for ax in axes]
-    f64 += [f64[0]] * (3 - len(f64))
+    f64 = [np.ascontiguousarray(ax, np.float64) for ax in (centre, *axes)]
+    m = len(centre)
+    if any(a.shape != (m, 3) for a in f64) or np.shape(pts)[1:] != (3,):
+        raise ValueError("centre and axes must be (m, 3), pts (n, 3)")
+    f64 = f64[1:] + [f64[1]] * (3 - len(axes))
     out = _project3(
-        np.ascontiguousarray(labels, np.int64),
+        _labels(labels, m, pts),
         np.ascontiguousarray(pts, np.float64),
         np.ascontiguousarray(centre, np.float64),
         *f64,
@@ -251,8 +277,10 @@ def curvature_sums(
     numpy; the compiled pass sums them anyway) qx qt, qy qt, qt qt, qt h."""
     if not COMPILED:
         return curvature_sums_numpy(labels, sx, sy, sh, wn, mx, my, m, with_twist)
+    if len(mx) != m or len(my) != m:
+        raise ValueError(f"mx and my must have {m} entries")
     f = [np.ascontiguousarray(a, np.float64) for a in (sx, sy, sh, wn, mx, my)]
-    return _curvature_sums(np.ascontiguousarray(labels, np.int64), *f, m)
+    return _curvature_sums(_labels(labels, m, sx, sy, sh, wn), *f, m)
 
 
 # --- the watershed ------------------------------------------------------------------------
@@ -358,6 +386,8 @@ def watershed_ift(cost: np.ndarray, markers: np.ndarray) -> np.ndarray:
         return ndimage.watershed_ift(cost, markers)
     if cost.dtype not in (np.uint8, np.uint16):
         raise TypeError("only 8 and 16 unsigned inputs are supported")
+    if cost.size >= 2**31:  # the queue's links are int32
+        raise ValueError(f"an image of {cost.size} pixels is too large")
     out = np.empty(cost.shape, markers.dtype)
     _watershed_ift(
         np.ascontiguousarray(cost).reshape(-1).astype(np.int32),
@@ -375,9 +405,18 @@ def warm_up() -> None:
     passes, once per process: a detector's first frame then takes as long as any other
     (cold, the compilation takes about 5 s on this project's 2-core machine; cached,
     about 0.3 s)."""
-    global _warm
+    global _warm, COMPILED
     if _warm or not COMPILED:
         return
+    try:
+        _compile_all()
+    except Exception as exc:  # a numba that cannot compile here: numpy, said once
+        log.warning("perception kernels run in numpy: numba failed to compile them (%s)", exc)
+        COMPILED = False
+    _warm = True
+
+
+def _compile_all() -> None:
     labels = np.array([0, 1, 1], np.int64)
     pts = np.arange(9.0).reshape(3, 3)
     moments(labels, pts, None, 2, select=np.ones(3, bool))
@@ -388,4 +427,3 @@ def warm_up() -> None:
     cost = np.zeros((2, 2), np.uint8)
     for dtype in (np.int32, np.int16):
         watershed_ift(cost, np.array([[1, 0], [0, 0]], dtype))
-    _warm = True

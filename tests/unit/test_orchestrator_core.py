@@ -116,7 +116,7 @@ def test_cut_pose_puts_the_blade_across_the_petiole() -> None:
     rot = Rotation.from_matrix(np.column_stack([[0, 0, 1], [0, 1, 0], [-1, 0, 0]]))
     stem = (0.5, 0.0, 0.30)
     c = leaf(1, (0.5, 0.0, 0.345), stem=stem, quat=tuple(rot.as_quat()))
-    plan = plan_retrieval(c, petiole_margin_m=0.008)
+    plan = plan_retrieval(c, petiole_margin_m=0.008, offset_beyond_tip_m=0.0)
     r_cut = Rotation.from_quat(plan.cut_pose.quat_array()).as_matrix()
     np.testing.assert_allclose(r_cut[:, 2], [0, 0, -1], atol=1e-9)  # approach tip -> stem
     np.testing.assert_allclose(plan.cut_pose.position_array(), [0.5, 0.0, 0.292], atol=1e-9)
@@ -128,6 +128,11 @@ def test_cut_pose_puts_the_blade_across_the_petiole() -> None:
     near = plan_retrieval(c, petiole_margin_m=0.008, offset_beyond_tip_m=0.015)
     np.testing.assert_allclose(near.offset_pose.position_array(), [0.5, 0.0, 0.405], atol=1e-9)
     assert near.cut_pose == plan.cut_pose
+    # and the queue plans with the distance it was given
+    q = CandidateQueue(offset_beyond_tip_m=0.03)
+    q.refresh([c])
+    np.testing.assert_allclose(q.targets[0].plan.offset_pose.position_array(), [0.5, 0.0, 0.42],
+                               atol=1e-9)  # fmt: skip
 
 
 def test_stem_is_estimated_when_perception_gives_none() -> None:

@@ -92,14 +92,38 @@ def _watershed_case(rng: np.random.Generator, dtype: type) -> tuple[np.ndarray, 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
 def test_the_watershed_is_scipys_label_for_label(dtype: type) -> None:
     # ties, plateaus, background markers, rows that wrap (scipy's neighbour test is on
-    # the flat index), one-pixel images: the same labels in the same dtype
-    rng = np.random.default_rng(0)
-    for _ in range(200):
-        cost, markers = _watershed_case(rng, dtype)
+    # the flat index), single rows, columns and pixels, the full range of the cost's type:
+    # the same labels in the same dtype
+    rng = np.random.default_rng(0 if dtype is np.uint8 else 1)
+    cases = [_watershed_case(rng, dtype) for _ in range(200)]
+    top = np.iinfo(dtype).max
+    for shape in ((1, 1), (1, 9), (9, 1)):
+        cost = rng.integers(0, top, shape, endpoint=True).astype(dtype)
+        markers = np.zeros(shape, np.int32)
+        markers.reshape(-1)[0] = 1
+        markers.reshape(-1)[-1] = -1 if markers.size > 1 else 1
+        cases.append((cost, markers))
+    cases.append((np.array([[0, top, 0], [top, 0, top]], dtype), np.array([[1, 0, 2], [0, 0, 0]])))
+    for cost, markers in cases:
         got = kernels.watershed_ift(cost, markers)
         want = ndimage.watershed_ift(cost, markers)
         assert got.dtype == want.dtype
         np.testing.assert_array_equal(got, want)
+
+
+@needs_numba
+def test_the_compiled_passes_refuse_what_they_would_read_or_write_past() -> None:
+    labels, pts = np.array([0, 1, 5]), np.zeros((3, 3))
+    with pytest.raises(ValueError, match="outside"):
+        kernels.moments(labels, pts, None, 3)
+    with pytest.raises(ValueError, match="length"):
+        kernels.moments(labels[:2], pts, None, 6)
+    with pytest.raises(TypeError, match="boolean"):
+        kernels.moments(labels, pts, None, 6, select=np.array([0, 1, 2]))
+    with pytest.raises(ValueError, match="outside"):
+        kernels.project(labels, pts, np.zeros((3, 3)), (np.zeros((3, 3)),))
+    with pytest.raises(ValueError, match="entries"):
+        kernels.curvature_sums(labels, *pts.T, np.ones(3), np.ones(2), np.ones(6), 6)
 
 
 def test_the_watershed_refuses_what_scipy_refuses() -> None:
@@ -107,17 +131,23 @@ def test_the_watershed_refuses_what_scipy_refuses() -> None:
         kernels.watershed_ift(np.zeros((3, 3), np.float32), np.zeros((3, 3), np.int32))
 
 
-def test_without_numba_the_numpy_passes_give_the_same_answers(numpy_only: None) -> None:
-    labels, pts, wts = _cloud(5)
+def test_without_numba_the_numpy_passes_give_the_moments_and_the_watershed(
+    numpy_only: None,
+) -> None:
+    # against a direct computation: each label's weighted mean and covariance
+    labels, pts, wts = _cloud(5, n=600, m=6)
     select = pts[:, 0] > 0
-    got = kernels.moments(labels, pts, wts, 40, select=select)
-    want = kernels.moments_numpy(labels[select], pts[select], wts[select], 40)
-    for a, b in zip(got, want, strict=True):
-        np.testing.assert_array_equal(a, b)
-    cost, markers = _watershed_case(np.random.default_rng(1), np.uint8)
-    np.testing.assert_array_equal(
-        kernels.watershed_ift(cost, markers), ndimage.watershed_ift(cost, markers)
-    )
+    wsum, mean, cov = kernels.moments(labels, pts, wts, 6, select=select)
+    for label in range(6):
+        mine = select & (labels == label)
+        assert wsum[label] == pytest.approx(wts[mine].sum())
+        np.testing.assert_allclose(mean[label], np.average(pts[mine], 0, wts[mine]), atol=1e-12)
+        want = np.cov(pts[mine].T, aweights=wts[mine], bias=True)
+        np.testing.assert_allclose(cov[label], want, atol=1e-12)
+    # a ridge of cost 9 between two markers: each side floods to its own marker
+    cost = np.array([[0, 1, 9, 1, 0]], np.uint8)
+    got = kernels.watershed_ift(cost, np.array([[1, 0, 0, 0, 2]], np.int32))
+    np.testing.assert_array_equal(got[0, [0, 1, 3, 4]], [1, 1, 2, 2])
 
 
 @needs_numba
@@ -136,3 +166,21 @@ def test_the_detector_finds_the_same_leaves_with_and_without_the_kernels(
         np.testing.assert_allclose(a.quat_xyzw, b.quat_xyzw, atol=1e-9)
         np.testing.assert_allclose(a.stem_m, b.stem_m, atol=1e-12)
         assert a.score == pytest.approx(b.score, abs=1e-12)
+
+
+def test_a_numba_that_cannot_compile_leaves_the_numpy_passes(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.setattr(kernels, "_warm", False)
+    monkeypatch.setattr(kernels, "COMPILED", True)
+
+    def broken() -> None:
+        raise RuntimeError("no LLVM here")
+
+    monkeypatch.setattr(kernels, "_compile_all", broken)
+    kernels.warm_up()
+    assert kernels.COMPILED is False
+    assert "no LLVM here" in caplog.text
+    labels, pts, wts = _cloud(2, n=50, m=3)
+    wsum, _, _ = kernels.moments(labels, pts, wts, 3)
+    assert wsum.sum() == pytest.approx(wts.sum())
