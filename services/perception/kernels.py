@@ -10,8 +10,8 @@ the `perception` extra); where it is not, the numpy passes (and scipy's watershe
 instead. The answers are the same either way: the moments, the curvature sums and the
 watershed's labels bit for bit (the sums are taken in the same order), the projections
 to rounding (their dot products are not); the tests hold each kernel to its reference.
-With them the detector ran 1.27-1.33x quicker on the demo's home-view frames (full
-resolution, one core), and 1.11-1.22x on the perception bench's indoor and outdoor scenes.
+With them the detector ran 1.31-1.33x quicker on the demo's home-view frames (full
+resolution, one core), and 1.16-1.21x on the perception bench's indoor and outdoor scenes.
 
 Labels are int64 in [0, m); label 0 is "no region" and is summed like any other.
 """
