@@ -64,8 +64,8 @@ CMD ["camera"]
 
 FROM open3d-runtime AS perception
 # The detector's Numba kernels, compiled into the image, in a cache folder the service's
-# user may write (Numba uses a cache only where it can write): a container's first
-# detector is then made in about 0.3 s, not 5 s.
+# user may write (Numba uses a cache only where it can write), so a container's first
+# detector loads them (about 0.3 s outside a container) instead of compiling (about 5 s).
 ENV NUMBA_CACHE_DIR=/var/cache/leafbot-numba
 RUN --mount=from=wheel,source=/wheels,target=/wheels \
     pip install "$(ls /wheels/leafbot-*.whl)[perception]" && \

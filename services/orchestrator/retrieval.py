@@ -49,7 +49,8 @@ def plan_retrieval(
     r_tool = np.column_stack([x_t, y_t, z_t])
     quat = Rotation.from_matrix(r_tool).as_quat()
     cut_origin = stem + z_t * petiole_margin_m
-    # the paper: the offset pose is one leaf length from the leaf's centre, along the approach
+    # along the approach, back from the leaf's centre: one leaf length (the paper's), or
+    # half a length and `offset_beyond_tip_m` (the chamber's opening that far past the tip)
     back_m = length_m if offset_beyond_tip_m <= 0 else length_m / 2.0 + offset_beyond_tip_m
     offset_origin = centre - z_t * back_m
     return RetrievalPlan(

@@ -171,20 +171,18 @@ def project_numpy(
 
 
 @_jit
-def _project3(labels, pts, centre, a, b, c):  # type: ignore[no-untyped-def]
+def _project(labels, pts, centre, axes):  # type: ignore[no-untyped-def]
     n = labels.shape[0]
-    sa = np.empty(n)
-    sb = np.empty(n)
-    sc = np.empty(n)
+    k = axes.shape[0]
+    out = np.empty((k, n))
     for i in range(n):
         lab = labels[i]
         d0 = pts[i, 0] - centre[lab, 0]
         d1 = pts[i, 1] - centre[lab, 1]
         d2 = pts[i, 2] - centre[lab, 2]
-        sa[i] = d0 * a[lab, 0] + d1 * a[lab, 1] + d2 * a[lab, 2]
-        sb[i] = d0 * b[lab, 0] + d1 * b[lab, 1] + d2 * b[lab, 2]
-        sc[i] = d0 * c[lab, 0] + d1 * c[lab, 1] + d2 * c[lab, 2]
-    return sa, sb, sc
+        for j in range(k):
+            out[j, i] = d0 * axes[j, lab, 0] + d1 * axes[j, lab, 1] + d2 * axes[j, lab, 2]
+    return out
 
 
 def project(
@@ -193,20 +191,19 @@ def project(
     """Per point, its offset from its label's `centre` along each of the label's `axes`
     (each (m, 3)): one array (n,) per axis. Equal to the numpy reference to rounding
     (the dot products are summed in another order)."""
-    if not COMPILED or not 1 <= len(axes) <= 3:
+    if not COMPILED or not axes:
         return project_numpy(labels, pts, centre, axes)
-    f64 = [np.ascontiguousarray(ax, np.float64) for ax in (centre, *axes)]
     m = len(centre)
-    if any(a.shape != (m, 3) for a in f64) or np.shape(pts)[1:] != (3,):
+    stacked = np.ascontiguousarray(np.stack(axes), np.float64)
+    if np.shape(centre) != (m, 3) or stacked.shape[1:] != (m, 3) or np.shape(pts)[1:] != (3,):
         raise ValueError("centre and axes must be (m, 3), pts (n, 3)")
-    f64 = f64[1:] + [f64[1]] * (3 - len(axes))
-    out = _project3(
+    out = _project(
         _labels(labels, m, pts),
         np.ascontiguousarray(pts, np.float64),
         np.ascontiguousarray(centre, np.float64),
-        *f64,
+        stacked,
     )
-    return out[: len(axes)]
+    return tuple(out)
 
 
 # --- the curvature fits' sums ----------------------------------------------------------
@@ -289,7 +286,7 @@ def curvature_sums(
 @_jit
 def _watershed_ift(cost, markers, out):  # type: ignore[no-untyped-def]
     n = cost.shape[0]
-    w = out.shape[1] if out.ndim == 2 else 1
+    w = out.shape[1]
     maxval = 0
     for i in range(n):
         if cost[i] > maxval:

@@ -789,7 +789,6 @@ class LeafSegDetector:
             centre[few], cov[few] = c_few[few], v_few[few]
         _, vecs = _eigh(cov)
         normal = vecs[:, :, 0]
-        # (np.take: a row gather ~8 times quicker than fancy indexing)
         off = np.abs(project(lp, pts, centre, (normal,))[0])
         inl = off <= 3.0 * f.sigma(p, zp) + 0.002
         lp, pts, zp, idx = lp[inl], pts[inl], zp[inl], idx[inl]
