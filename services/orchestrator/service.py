@@ -109,7 +109,11 @@ class Orchestrator:
         # a fault after an unanswered request: resumable only if a service is seen gone
         # before this deadline (monotonic s)
         self._loss_deadline: float | None = None
-        self._loss_seen = False
+        # required services seen gone since the last step began (cleared only there, before
+        # the step's requests go out, so no loss is forgotten in a race with a failing
+        # request): a step blocked in a request (a viability check waits up to
+        # check_timeout_s) may fail after they are back, and its fault is still theirs
+        self._lost_in_step: set[str] = set()
         self.home_position = np.zeros(3)
         self.machine = RetrievalMachine(model=self)
         self.machine.add_listener(self)
@@ -261,7 +265,7 @@ class Orchestrator:
         if was and not alive and service in REQUIRED:
             log.warning("lost %s (liveliness)", service)
             self._all_back_since = None
-            self._loss_seen = True
+            self._lost_in_step.add(service)
             if self.machine.state_id in RetrievalMachineActive:
                 self._interrupt_kind = f"{LOST}{service}"
                 self._interrupt.set()
@@ -282,7 +286,7 @@ class Orchestrator:
         return (
             self._resumable_fault
             and not self._estopped
-            and (self._loss_deadline is None or self._loss_seen)
+            and (self._loss_deadline is None or bool(self._lost_in_step))
             and self.machine.state_id == "fault"
             and since is not None
             and not self.missing()
@@ -705,6 +709,7 @@ class Orchestrator:
             if action is None:  # idle, fault, paused, estop: wait for a command
                 return
             try:
+                self._lost_in_step = set()
                 self.check_interrupt()
                 action(self)
             except Stopped as why:
@@ -760,13 +765,14 @@ class Orchestrator:
         sign of a lost link, before liveliness says so: FAULT now, and the fault stays
         resumable for `lost_grace_s` in case a service is then seen gone (else the trial
         ends then, see `_expire_provisional`)."""
-        missing = self.missing()
+        # gone now, or gone and back while the step waited on its request: either way the
+        # request went unanswered because of them
+        missing = self.missing() or sorted(self._lost_in_step)
         if missing:
             self._fault(f"{why}; {LOST}{', '.join(missing)}", resumable=True)
         elif request_failed and self.cfg.resume_after_fault and self.cfg.lost_grace_s > 0:
             with self._lock:
                 self._loss_deadline = time.monotonic() + self.cfg.lost_grace_s
-                self._loss_seen = False
             self._fault(f"{why} (a lost link?)", resumable=True)
         else:
             self._fault(why)
@@ -778,7 +784,7 @@ class Orchestrator:
             due = (
                 self._resumable_fault
                 and self._loss_deadline is not None
-                and not self._loss_seen
+                and not self._lost_in_step
                 and time.monotonic() > self._loss_deadline
             )
             if not due:

@@ -356,22 +356,32 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     )
     assert moving, "the orchestrator never got going"
     faults_before = _logged_transitions(hosts, "FAULT")
+    resumes_before = _logged_resumes(hosts)
     down = time.time()
     _sh("ip", "-n", hosts.robot, "link", "set", hosts.robot_dev, "down")
     time.sleep(5.0)
     _sh("ip", "-n", hosts.robot, "link", "set", hosts.robot_dev, "up")
     up = time.time()
-    # the robot side saw the orchestrator's token go, and the cutter disarmed. The token
-    # goes about when the link returns (5.0 s after the cut in a passing run, not at the
-    # 3 s lease), so a wait of 1 s after the return failed when the old session lingered
-    # (once in three fresh-clone runs): it may take 3 s. The cutter disarms on its own
-    # (no orchestrator state for 1 s while armed), about 1 s after the cut.
-    gone = robot_side.wait(3.0, after=down, kind="alive", name="orchestrator", up=False)
-    assert gone, f"the robot never noticed the laptop was gone\n{hosts.logs(20)}"
-    report(record_property, "link_down_orchestrator_gone_after_s", round(gone["t"] - down, 2))
-    disarmed = robot_side.wait(1.0, after=down, kind="armed", value=False)
-    if disarmed:
+    # The robot side must not rely on liveliness to learn of the loss in time. Its router
+    # keeps the laptop's sessions until the link carries again: its sends to the laptop
+    # (depth frames) fill the socket within the lease, and Zenoh's close of an expired
+    # transport waits on the stuck send (eclipse-zenoh/zenoh#1896, #1886). The tokens go
+    # when the laptop's sessions reconnect and replace the old ones: 5.1 s after the cut in
+    # most runs (the link's return), 8 s and more in one of nine, when the laptop's
+    # reconnect retry came later. What keeps the robot safe meanwhile is the cutter's own
+    # heartbeat: armed, it disarms once no orchestrator state has come for 1 s.
+    with robot_side.lock:
+        armed_at_cut = [e["value"] for e in robot_side.events if e["kind"] == "armed"
+                        and e["t"] < down][-1:] == [True]  # fmt: skip
+    if armed_at_cut:
+        disarmed = robot_side.wait(1.0, after=down, kind="armed", value=False)
+        assert disarmed and disarmed["t"] - down < 2.0, (
+            f"the cutter stayed armed with the orchestrator gone\n{hosts.logs(20)}"
+        )
         report(record_property, "link_down_cutter_disarmed_after_s", round(disarmed["t"] - down, 2))
+    gone = robot_side.wait(20.0, after=down, kind="alive", name="orchestrator", up=False)
+    assert gone, f"the robot's router never dropped the laptop's old session\n{hosts.logs(20)}"
+    report(record_property, "link_down_orchestrator_gone_after_s", round(gone["t"] - down, 2))
     # every service is back on both sides after the link returns
     for name in (*ROBOT_SERVICES, *LAPTOP_SERVICES):
         back = laptop_side.wait(30.0, after=up, kind="alive", name=name, up=True)
@@ -386,15 +396,25 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     # observer reaches the orchestrator through the robot's router: it sees nothing sent
     # during the outage, and the FAULT state between the link's return and the resume (1 s
     # of settling) may go out before the observer is connected again (seen once in five
-    # runs); the orchestrator's own log has every transition either way.
+    # runs); the orchestrator's own log has every transition either way. The same holds
+    # for the resume's HOME: the observer and the orchestrator reconnect each on its own
+    # retry schedule, and HOME (a short move at 10x) was over before the observer was back
+    # in a CI run, which failed although the trial had resumed. The log decides; the
+    # observer, where it saw it, times it.
     fault = laptop_side.wait(1.0, after=down, kind="orch", value="FAULT")
     logged = _logged_transitions(hosts, "FAULT") - faults_before
     assert fault or logged > 0, (
         f"the orchestrator did not fault when the robot went away\n{hosts.logs(20)}"
     )
-    resumed = laptop_side.wait(30.0, after=down, kind="orch", value="HOME")
-    assert resumed, "the trial did not resume after the link returned"
-    report(record_property, "link_up_trial_resumed_after_s", round(resumed["t"] - up, 2))
+    deadline = time.monotonic() + 30.0
+    while _logged_resumes(hosts) == resumes_before and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _logged_resumes(hosts) > resumes_before, (
+        f"the trial did not resume after the link returned\n{hosts.logs(40)}"
+    )
+    resumed = laptop_side.wait(1.0, after=down, kind="orch", value="HOME")
+    if resumed:
+        report(record_property, "link_up_trial_resumed_after_s", round(resumed["t"] - up, 2))
     trial.join(200.0)
     assert result and isinstance(result[0], dict), f"the trial did not end: {result}"
     assert not result[0]["ended_because"].startswith("fault"), result[0]
@@ -409,6 +429,14 @@ def _logged_transitions(hosts: TwoHosts, to_state: str) -> int:
     log = hosts.tmp / "orchestrator.log"
     text = log.read_text(errors="replace") if log.exists() else ""
     return sum(f"-> {to_state} " in line or line.endswith(f"-> {to_state}") for line in
+               text.splitlines())  # fmt: skip
+
+
+def _logged_resumes(hosts: TwoHosts) -> int:
+    """How many resumes after a fault (FAULT -> HOME, "resumed") the orchestrator's log holds."""
+    log = hosts.tmp / "orchestrator.log"
+    text = log.read_text(errors="replace") if log.exists() else ""
+    return sum("FAULT" in line and "-> HOME" in line and "resumed" in line for line in
                text.splitlines())  # fmt: skip
 
 

@@ -329,3 +329,66 @@ def test_an_estop_during_a_step_is_not_called_an_internal_error():
     assert orch.machine.state_id == "estop"
     assert "internal error" not in orch.run.ended_because
     assert not any("internal error" in str(getattr(m, "ended_because", "")) for m in published)
+
+
+@pytest.mark.parametrize("lost_meanwhile", [True, False])
+def test_a_request_that_fails_after_a_lost_link_returned_is_still_a_resumable_loss(
+    lost_meanwhile: bool,
+):
+    """A viability check waits up to check_timeout_s (10 s) on its reply. A 5 s outage in
+    that wait is seen (the services' tokens go, then come back) while the request is still
+    out, and the request fails only after everything is back. The fault is the outage's: it
+    names the services that went and resumes, rather than waiting `lost_grace_s` for a loss
+    that has already happened and then ending the trial (a CI run's failure). Without a loss
+    in the step, the unanswered request stays provisional, as before."""
+    import threading
+    from types import SimpleNamespace
+
+    from leafbot import config
+    from leafbot.services.orchestrator.service import (
+        REQUIRED,
+        Orchestrator,
+        StepFailed,
+        TrialRun,
+    )
+
+    published: list[object] = []
+
+    class Bus:
+        def publisher(self, key):
+            return SimpleNamespace(put=published.append, header=lambda f="": None)
+
+    ctx = SimpleNamespace(config=config.load(environ={}), bus=Bus(), stop=threading.Event())
+    orch = Orchestrator(ctx)
+    orch._safe_stop = lambda: None  # no arm or cutter here
+    for name in REQUIRED:
+        orch.on_alive(name, True)
+    orch.run = TrialRun(trial=1, queue=CandidateQueue())
+    orch.machine.current_state_value = "check"
+
+    def check_across_an_outage(self) -> None:
+        if lost_meanwhile:  # liveliness, from Zenoh's thread, while the request is out
+            for name in ("arm", "camera"):
+                self.on_alive(name, False)
+            for name in ("arm", "camera"):
+                self.on_alive(name, True)
+        raise StepFailed("arm check: request failed: Timeout", request_failed=True)
+
+    orch.ACTIONS = {**Orchestrator.ACTIONS, "check": check_across_an_outage}
+    orch._run_until_rest()
+    assert orch.machine.state_id == "fault"
+    assert orch._resumable_fault
+    if lost_meanwhile:
+        assert "lost arm, camera" in orch.run.ended_because
+        assert orch._loss_deadline is None
+        orch._all_back_since -= ctx.config.orchestrator.resume_settle_s  # settled
+        assert orch._auto_resume_due()
+    else:
+        assert "a lost link?" in orch.run.ended_because
+        assert orch._loss_deadline is not None and not orch._lost_in_step
+        orch._all_back_since -= ctx.config.orchestrator.resume_settle_s
+        assert not orch._auto_resume_due()  # waits to see a service go
+        orch._loss_deadline -= ctx.config.orchestrator.lost_grace_s + 1.0
+        orch._expire_provisional()
+        assert not orch._resumable_fault  # none went: a real failure, the trial ends
+        assert published, "the trial's summary did not go out"
