@@ -366,8 +366,8 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     # keeps the laptop's sessions until the link carries again: its sends to the laptop
     # (depth frames) fill the socket within the lease, and Zenoh's close of an expired
     # transport waits on the stuck send (eclipse-zenoh/zenoh#1896, #1886). The tokens go
-    # when the laptop's sessions reconnect and replace the old ones: 5.1 s after the cut in
-    # most runs (the link's return), 8 s and more in one of nine, when the laptop's
+    # when the laptop's sessions reconnect and replace the old ones: 5.05-5.9 s after the
+    # cut in 19 of 20 runs (the link's return), not within 8 s in one, when the laptop's
     # reconnect retry came later. What keeps the robot safe meanwhile is the cutter's own
     # heartbeat: armed, it disarms once no orchestrator state has come for 1 s.
     with robot_side.lock:
