@@ -115,6 +115,9 @@ class ArmSection(_Section, frozen=True):
     capture_margin_m: Annotated[float, msgspec.Meta(ge=-0.2, le=0.02)] = 0.01
     # ... with the blade turned this far either way about its stem (the midrib's error)
     capture_turn_deg: Annotated[float, msgspec.Meta(ge=0, le=30)] = 0.0
+    # A motion the orchestrator commanded while its states were coming stops once none has
+    # come for this long (its heartbeat, as the cutter's; 0: off)
+    orchestrator_timeout_s: Annotated[float, msgspec.Meta(ge=0, le=10)] = 1.0
 
 
 class CutterSection(_Section, frozen=True):

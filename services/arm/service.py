@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -27,6 +28,7 @@ from leafbot.schemas import (
     ArmState,
     DepthFrame,
     LeafCandidates,
+    OrchestratorState,
     Pose,
     keys,
 )
@@ -40,6 +42,7 @@ from .clearance import (
     voxel_downsample,
 )
 from .errors import ArmError, PlanningError
+from .heartbeat import Heartbeat
 from .kinematics import ArmModel
 from .motion import (
     DRIVER_DEFAULT,
@@ -718,6 +721,7 @@ def run(ctx: ServiceContext) -> None:
     lock = threading.Lock()
     pub = ctx.bus.publisher(keys.ARM_STATE)
     clock = ctx.clock
+    heartbeat = Heartbeat(cfg.orchestrator_timeout_s)
 
     def reply(cmd: ArmCommand, ok: bool, reason: str = "", **kw) -> ArmReply:
         if not ok:
@@ -758,6 +762,8 @@ def run(ctx: ServiceContext) -> None:
             except ArmError as exc:
                 return reply(cmd, False, str(exc))
             ok, why = sim.start(traj, cmd.command_id, now)
+            if ok:
+                heartbeat.motion_started(cmd.header.source, time.monotonic())
             return reply(cmd, ok, why, planned_duration_s=float(traj.duration_s))
 
     def check(cmd: ArmCommand, q: np.ndarray) -> ArmReply:
@@ -792,7 +798,13 @@ def run(ctx: ServiceContext) -> None:
 
     def publish() -> None:
         with lock:
-            snap = sim.step(clock.robot_s())
+            now = clock.robot_s()
+            snap = sim.step(now)
+            why = heartbeat.overdue(snap.moving, time.monotonic())
+            if why:
+                log.warning("%s (command %s)", why, snap.command_id)
+                sim.stop(now, why)
+                snap = sim.step(now)
         tool = model.fk(snap.joints_rad, "cutter")
         pub.put(
             ArmState(
@@ -811,6 +823,9 @@ def run(ctx: ServiceContext) -> None:
     ctx.bus.serve(keys.ARM_CMD, ArmCommand, handle)
     ctx.bus.subscribe(keys.CAMERA_DEPTH, DepthFrame, cloud.set_frame)
     ctx.bus.subscribe(keys.PERCEPTION_CANDIDATES, LeafCandidates, cloud.set_leaves)
+    ctx.bus.subscribe(
+        keys.ORCHESTRATOR_STATE, OrchestratorState, lambda _m: heartbeat.beat(time.monotonic())
+    )
     ctx.bus.declare_alive()
     log.info("arm ready (sim %s, speed %s)", cfg.variant, cfg.speed)
 

@@ -36,6 +36,7 @@ from leafbot.schemas import (
     TrialSummary,
     keys,
 )
+from leafbot.services.arm.heartbeat import SILENT as ARM_SILENT
 from leafbot.services.bus import Latest, RequestError
 
 from .machine import RetrievalMachine
@@ -338,6 +339,9 @@ class Orchestrator:
                 timeout_s=0.1,
             )
             if s is not None:
+                if s.phase == "aborted" and s.fault_reason.startswith(ARM_SILENT):
+                    # the arm stopped it: our states did not reach it (a lost link?)
+                    raise StepFailed(f"arm {kind}: {s.fault_reason}", request_failed=True)
                 ok = s.phase == "succeeded"
                 return (
                     ok,

@@ -100,3 +100,95 @@ def test_arm_service_moves_stops_and_refuses(tmp_path: Path) -> None:
         cluster.stop_all()
         bus.close()
         router.close()
+
+
+def test_the_orchestrators_motion_stops_when_its_states_stop(tmp_path: Path) -> None:
+    """The orchestrator's state is the arm's heartbeat: a motion it commanded while its
+    states were coming runs to its end while they keep coming, and stops about
+    `arm.orchestrator_timeout_s` (1 s) after they stop, saying why. The stop the orchestrator
+    would send cannot cross a link that is down, and the robot's router may keep the lost
+    laptop's session until it reconnects (docs/deploy.md)."""
+    from leafbot.schemas import OrchestratorState
+    from leafbot.services.arm.heartbeat import SILENT
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(endpoint)
+    cluster = Cluster([f'zenoh.connect=["{endpoint}"]', "sim.time_scale=1"], tmp_path)
+    bus = Bus.open(ZenohSettings(mode="client", connect=(endpoint,)), "r1", "orchestrator")
+    states: list[ArmState] = []
+    lock = threading.Lock()
+    beating = threading.Event()
+    stop = threading.Event()
+
+    def on_state(s: ArmState) -> None:
+        with lock:
+            states.append(s)
+
+    def latest() -> ArmState:
+        with lock:
+            return states[-1]
+
+    def heart() -> None:  # the orchestrator's state, every 0.2 s, while `beating` is set
+        pub = bus.publisher(keys.ORCHESTRATOR_STATE)
+        while not stop.wait(0.2):
+            if beating.is_set():
+                pub.put(
+                    OrchestratorState(header=pub.header(), state="APPROACH", trial=1, attempt=1)
+                )
+
+    def cmd(kind: str, cid: str, **kw) -> ArmReply:
+        c = ArmCommand(header=bus.header(), command_id=cid, kind=kind, **kw)  # type: ignore[arg-type]
+        return bus.request(keys.ARM_CMD, c, ArmReply, timeout_s=10.0)
+
+    threading.Thread(target=heart, daemon=True).start()
+    try:
+        bus.subscribe(keys.ARM_STATE, ArmState, on_state)
+        cluster.start("arm")
+        Conductor(bus).wait_alive(("arm",), cluster, 60.0)
+        _wait(lambda: len(states) > 5, 20, "arm/state")
+        home = np.array(latest().joints_rad)
+        beating.set()
+        time.sleep(0.6)
+        # beating throughout: a 1.5 s move runs to its end
+        out = home + np.array([0.9, 0.0, 0.0, 0.0, 0.0, 0.0])
+        r = cmd("move_joints", "h1", joints_rad=[float(v) for v in out])
+        assert r.accepted and r.planned_duration_s > 1.2, (r.reason, r.planned_duration_s)
+        done = _wait(
+            lambda: (s := latest()).command_id == "h1" and s.phase != "executing" and s,
+            10,
+            "the first move's end",
+        )
+        assert done.phase == "succeeded", (done.phase, done.fault_reason)
+        # beating at the command, then silent: the move stops about 1 s later, part-way
+        r = cmd("move_joints", "h2", joints_rad=[float(v) for v in home])
+        assert r.accepted and r.planned_duration_s > 1.2, r.reason
+        beating.clear()
+        silent = time.monotonic()
+        stopped = _wait(
+            lambda: (s := latest()).command_id == "h2" and s.phase != "executing" and s,
+            10,
+            "the second move's end",
+        )
+        stopped_after_s = time.monotonic() - silent
+        assert stopped.phase == "aborted" and stopped.fault_reason.startswith(SILENT), (
+            stopped.phase,
+            stopped.fault_reason,
+        )
+        assert 0.8 < stopped_after_s < 1.5, stopped_after_s  # the last beat + 1 s, at 25 Hz
+        q = np.array(stopped.joints_rad)
+        assert 0.0 < abs(q[0] - out[0]) < 0.9  # part-way home
+        # with no orchestrator state coming at the command (a tool), a move runs to its end
+        r = cmd("move_joints", "h3", joints_rad=[float(v) for v in home])
+        assert r.accepted, r.reason
+        done = _wait(
+            lambda: (s := latest()).command_id == "h3" and s.phase != "executing" and s,
+            10,
+            "the tool's move's end",
+        )
+        assert done.phase == "succeeded", (done.phase, done.fault_reason)
+        assert not states[-1].moving
+    finally:
+        stop.set()
+        cluster.stop_all()
+        bus.close()
+        router.close()

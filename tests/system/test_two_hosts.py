@@ -32,16 +32,17 @@ ROBOT_SERVICES = ("world", "arm", "cutter", "camera")
 LAPTOP_SERVICES = ("recorder", "perception", "orchestrator")
 TIME_SCALE = 10
 
-# Runs in a namespace: prints one JSON line per liveliness change, orchestrator state and
-# cutter arming change (with time.time()), so the test can time what it sees. Zenoh calls back
-# from several threads, and print() writes the text and the newline separately: unlocked, two
-# events could share a line and both be lost (this was the "observer never sees a service").
+# Runs in a namespace: prints one JSON line per liveliness change, orchestrator state,
+# cutter arming and arm motion change (with time.time()), so the test can time what it
+# sees. Zenoh calls back from several threads, and print() writes the text and the newline
+# separately: unlocked, two events could share a line and both be lost (this was the
+# "observer never sees a service").
 OBSERVER = r"""
 import json, logging, sys, threading, time
 logging.basicConfig(level=logging.DEBUG, format="%(asctime)s %(name)s %(message)s")
 for noisy in ("zenoh", "urllib3"):
     logging.getLogger(noisy).setLevel(logging.WARNING)
-from leafbot.schemas import CutterStatus, OrchestratorState, keys
+from leafbot.schemas import ArmState, CutterStatus, OrchestratorState, keys
 from leafbot.services.bus import Bus, ZenohSettings
 s = ZenohSettings(config_file=sys.argv[2], mode="client", connect=(sys.argv[1],))
 last = {}
@@ -60,6 +61,7 @@ with Bus.open(s, "r1", "observer") as bus:
     bus.watch_alive(lambda name, up: say(kind="alive", name=name, up=up))
     bus.subscribe(keys.ORCHESTRATOR_STATE, OrchestratorState, lambda m: changed("orch", m.state))
     bus.subscribe(keys.CUTTER_STATUS, CutterStatus, lambda m: changed("armed", m.armed))
+    bus.subscribe(keys.ARM_STATE, ArmState, lambda m: changed("moving", m.moving))
     say(kind="ready")
     sys.stdin.read()
 """
@@ -368,11 +370,20 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     # transport waits on the stuck send (eclipse-zenoh/zenoh#1896, #1886). The tokens go
     # when the laptop's sessions reconnect and replace the old ones: 5.05-5.9 s after the
     # cut in 19 of 20 runs (the link's return), not within 8 s in one, when the laptop's
-    # reconnect retry came later. What keeps the robot safe meanwhile is the cutter's own
-    # heartbeat: armed, it disarms once no orchestrator state has come for 1 s.
+    # reconnect retry came later. What keeps the robot safe meanwhile are the cutter's and
+    # the arm's own heartbeats: once no orchestrator state has come for 1 s the cutter, if
+    # armed, disarms, and the arm stops the orchestrator's motion.
     with robot_side.lock:
         armed_at_cut = [e["value"] for e in robot_side.events if e["kind"] == "armed"
                         and e["t"] < down][-1:] == [True]  # fmt: skip
+        moving_at_cut = [e["value"] for e in robot_side.events if e["kind"] == "moving"
+                         and e["t"] < down][-1:] == [True]  # fmt: skip
+    if moving_at_cut:  # stopped by the heartbeat, or at its end if that came first
+        still = robot_side.wait(1.0, after=down, kind="moving", value=False)
+        assert still and still["t"] - down < 2.0, (
+            f"the arm went on moving with the orchestrator gone\n{hosts.logs(20)}"
+        )
+        report(record_property, "link_down_arm_still_after_s", round(still["t"] - down, 2))
     if armed_at_cut:
         disarmed = robot_side.wait(1.0, after=down, kind="armed", value=False)
         assert disarmed and disarmed["t"] - down < 2.0, (

@@ -253,3 +253,28 @@ def test_linear_move_failures_say_where(arm: ArmModel) -> None:
     with pytest.raises(JointLimitError) as at_start:
         plan_linear_move(arm, bad_start, start)
     assert at_start.value.step == 0
+
+
+def test_the_heartbeat_watches_only_the_orchestrators_motions_made_while_it_beats():
+    from leafbot.services.arm.heartbeat import SILENT, Heartbeat
+
+    hb = Heartbeat(timeout_s=1.0)
+    hb.motion_started("orchestrator", 10.0)  # no state seen yet: a tool's move
+    assert not hb.watched and hb.overdue(True, 20.0) == ""
+    hb.beat(10.0)
+    hb.motion_started("arm-cli", 10.5)  # beating, but not the orchestrator's command
+    assert not hb.watched
+    hb.motion_started("orchestrator", 10.5)
+    assert hb.watched
+    assert hb.overdue(True, 11.0) == ""  # 1.0 s since the last beat: not yet
+    hb.beat(11.0)
+    assert hb.overdue(True, 11.9) == ""
+    why = hb.overdue(True, 12.3)
+    assert why.startswith(SILENT) and "1.3 s" in why
+    assert hb.overdue(False, 12.3) == ""  # nothing moving: nothing to stop
+    hb.motion_started("orchestrator", 20.0)  # stale beats: not watched
+    assert not hb.watched
+    off = Heartbeat(timeout_s=0.0)
+    off.beat(1.0)
+    off.motion_started("orchestrator", 1.0)
+    assert not off.watched and off.overdue(True, 9.0) == ""

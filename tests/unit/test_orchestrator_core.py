@@ -392,3 +392,45 @@ def test_a_request_that_fails_after_a_lost_link_returned_is_still_a_resumable_lo
         orch._expire_provisional()
         assert not orch._resumable_fault  # none went: a real failure, the trial ends
         assert published, "the trial's summary did not go out"
+
+
+def test_a_motion_the_arm_stopped_for_want_of_our_states_is_a_request_that_failed():
+    """The arm stops the orchestrator's motion once its states stop coming (its heartbeat).
+    The orchestrator, seeing that, was cut off from the arm: the step fails as an unanswered
+    request does (a fault that resumes if a service is seen gone), not as the arm's own
+    failure would."""
+    import threading
+    from types import SimpleNamespace
+
+    from leafbot import config
+    from leafbot.schemas import ArmReply, ArmState, Header
+    from leafbot.services.arm.heartbeat import SILENT
+    from leafbot.services.orchestrator.service import Orchestrator, StepFailed
+
+    class Bus:
+        def publisher(self, key):
+            return SimpleNamespace(put=lambda m: None, header=lambda f="": None)
+
+    ctx = SimpleNamespace(
+        config=config.load(environ={}),
+        bus=Bus(),
+        stop=threading.Event(),
+        clock=SimpleNamespace(time_scale=10.0),
+    )
+    orch = Orchestrator(ctx)
+    h = Header(stamp_ns=0, seq=1, frame_id="base", source="arm")
+    for reason, request_failed in ((f"{SILENT} for 1.0 s: stopped", True), ("stop command", None)):
+        orch.arm = lambda kind, **f: ArmReply(
+            header=h, command_id="m1", accepted=True, planned_duration_s=1.0
+        )
+        at = Pose(position=(0.0, 0.0, 0.0))
+        state = ArmState(header=h, joints_rad=[0.0] * 6, tool_pose=at, moving=False,
+                         command_id="m1", phase="aborted", fault_reason=reason)  # fmt: skip
+        orch.arm_state.set(state)
+        if request_failed:
+            with pytest.raises(StepFailed) as failed:
+                orch.move("move_linear", pose=Pose(position=(0.4, 0.0, 0.3)))
+            assert failed.value.request_failed and SILENT in str(failed.value)
+        else:  # any other stop: the motion failed, the step decides
+            ok, why, _ = orch.move("move_linear", pose=Pose(position=(0.4, 0.0, 0.3)))
+            assert not ok and "aborted: stop command" in why
