@@ -4,8 +4,9 @@ The robot cannot count on liveliness to learn that the laptop is gone: its route
 a lost client's session until that client reconnects (docs/deploy.md), and a stop the
 orchestrator sends in its fault cannot cross a link that is down. So a motion the
 orchestrator commanded while its states were coming stops by itself once none has come
-for `timeout_s`. A motion commanded with no orchestrator state coming (a tool, a test, the
-`leafbot arm` command) has no heartbeat to lose and runs to its end.
+for `timeout_s` (real seconds: at time scale K the simulated arm runs K times that much of
+its trajectory first). A motion commanded with no orchestrator state coming (a test, or a
+tool that sends arm commands) has no heartbeat to lose and runs to its end.
 """
 
 from __future__ import annotations

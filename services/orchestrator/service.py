@@ -695,7 +695,9 @@ class Orchestrator:
             )
             self.send("start", f"trial {self._requested_trial}")
         elif state in ("paused", "fault"):
-            self._resumable_fault = False
+            with self._lock:
+                self._resumable_fault = False
+                self._loss_deadline = None  # a `resume` out of a provisional fault
             if self.run is not None:
                 self.run.ended_because = ""
             self.send(
@@ -713,7 +715,7 @@ class Orchestrator:
             if action is None:  # idle, fault, paused, estop: wait for a command
                 return
             try:
-                self._lost_in_step = set()
+                self._lost_in_step.clear()  # not a new set: on_alive adds to this one
                 self.check_interrupt()
                 action(self)
             except Stopped as why:
@@ -770,14 +772,15 @@ class Orchestrator:
         resumable for `lost_grace_s` in case a service is then seen gone (else the trial
         ends then, see `_expire_provisional`)."""
         # gone now, or gone and back while the step waited on its request: either way the
-        # request went unanswered because of them
-        missing = self.missing() or sorted(self._lost_in_step)
+        # request went unanswered because of them (a step that failed for a reason of its
+        # own is not made resumable by a service that blinked meanwhile)
+        missing = self.missing() or (sorted(self._lost_in_step) if request_failed else [])
         if missing:
             self._fault(f"{why}; {LOST}{', '.join(missing)}", resumable=True)
         elif request_failed and self.cfg.resume_after_fault and self.cfg.lost_grace_s > 0:
             with self._lock:
                 self._loss_deadline = time.monotonic() + self.cfg.lost_grace_s
-            self._fault(f"{why} (a lost link?)", resumable=True)
+            self._fault(f"{why} (a lost link?)", resumable=True, provisional=True)
         else:
             self._fault(why)
 
@@ -799,15 +802,19 @@ class Orchestrator:
         if self.run is not None:
             self.trial_pub.put(self.summary())
 
-    def _fault(self, why: str, resumable: bool = False) -> None:
+    def _fault(self, why: str, resumable: bool = False, provisional: bool = False) -> None:
         """To FAULT. A resumable fault (a lost service, with `resume_after_fault`) keeps
         the trial open: it goes on once every required service is back; otherwise the
-        trial ends here and its summary goes out."""
+        trial ends here and its summary goes out. `provisional`: the caller has set
+        `_loss_deadline` (resumable only if a service is seen gone by then); any other
+        fault clears a deadline an earlier fault left."""
         run = self.run
         resumable = resumable and self.cfg.resume_after_fault and run is not None
         if run is not None:
             run.ended_because = f"fault: {why}"  # cleared if it resumes
         with self._lock:
+            if not provisional:
+                self._loss_deadline = None
             if self.machine.state_id in RetrievalMachineActive or self.machine.state_id == "paused":
                 self.send("fail", why + ("; resumes when all are back" if resumable else ""))
                 self._resumable_fault = resumable and not self._estopped

@@ -177,7 +177,8 @@ def test_the_orchestrators_motion_stops_when_its_states_stop(tmp_path: Path) -> 
         assert 0.8 < stopped_after_s < 1.5, stopped_after_s  # the last beat + 1 s, at 25 Hz
         q = np.array(stopped.joints_rad)
         assert 0.0 < abs(q[0] - out[0]) < 0.9  # part-way home
-        # with no orchestrator state coming at the command (a tool), a move runs to its end
+        # with no orchestrator state coming at the command, a move runs to its end (the same
+        # source; the unit test holds that another source's move is not watched)
         r = cmd("move_joints", "h3", joints_rad=[float(v) for v in home])
         assert r.accepted, r.reason
         done = _wait(

@@ -209,7 +209,11 @@ def test_killing_the_arm_faults_safely_and_without_resume_the_trial_ends(tmp_pat
         run.start_and_kill_the_arm()
         # (the safe stop's requests to the dead arm time out first; a loaded machine is slow)
         summary = run.conductor.summaries.wait_for(lambda s: s.trial == 1, 15.0)
-        assert summary is not None and summary.ended_because == "fault: lost arm"
+        # "fault: lost arm", or, where the kill fell on a request to the arm (the move's, sent
+        # as the trial reaches the motion), "fault: arm move_joints: ... no reply ...; lost arm"
+        assert summary is not None, "no summary of the trial"
+        why = summary.ended_because
+        assert why.startswith("fault: ") and why.endswith("lost arm"), why
         # the motion that was under way is in the statistics, marked as interrupted
         assert any(a.reason.startswith("interrupted in ") for a in summary.attempts)
         assert not run.cutter_armed()

@@ -378,7 +378,10 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
                         and e["t"] < down][-1:] == [True]  # fmt: skip
         moving_at_cut = [e["value"] for e in robot_side.events if e["kind"] == "moving"
                          and e["t"] < down][-1:] == [True]  # fmt: skip
-    if moving_at_cut:  # stopped by the heartbeat, or at its end if that came first
+    # At time scale 10 a motion ends by itself within tenths of a second, so this only holds
+    # the arm to stopping at all; the heartbeat itself is tested at time scale 1 in
+    # tests/integration/test_arm_service.py.
+    if moving_at_cut:
         still = robot_side.wait(1.0, after=down, kind="moving", value=False)
         assert still and still["t"] - down < 2.0, (
             f"the arm went on moving with the orchestrator gone\n{hosts.logs(20)}"

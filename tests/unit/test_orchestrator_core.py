@@ -389,9 +389,11 @@ def test_a_request_that_fails_after_a_lost_link_returned_is_still_a_resumable_lo
         orch._all_back_since -= ctx.config.orchestrator.resume_settle_s
         assert not orch._auto_resume_due()  # waits to see a service go
         orch._loss_deadline -= ctx.config.orchestrator.lost_grace_s + 1.0
+        before = len(published)
         orch._expire_provisional()
         assert not orch._resumable_fault  # none went: a real failure, the trial ends
-        assert published, "the trial's summary did not go out"
+        summaries = [m for m in published[before:] if type(m).__name__ == "TrialSummary"]
+        assert len(summaries) == 1 and "a lost link?" in summaries[0].ended_because
 
 
 def test_a_motion_the_arm_stopped_for_want_of_our_states_is_a_request_that_failed():
@@ -434,3 +436,53 @@ def test_a_motion_the_arm_stopped_for_want_of_our_states_is_a_request_that_faile
         else:  # any other stop: the motion failed, the step decides
             ok, why, _ = orch.move("move_linear", pose=Pose(position=(0.4, 0.0, 0.3)))
             assert not ok and "aborted: stop command" in why
+
+
+def test_a_resume_command_clears_a_provisional_faults_deadline():
+    """A provisional fault (an unanswered request) sets a deadline for a loss to be seen.
+    A `resume` out of it, then a lost service in the next step: that fault is a loss, and
+    it resumes when the service is back; the old deadline, long past, must not end the
+    trial (it did when a resume left it set and no loss fell in the new step's own set)."""
+    import threading
+    from types import SimpleNamespace
+
+    from leafbot import config
+    from leafbot.services.orchestrator.service import (
+        LOST,
+        REQUIRED,
+        Orchestrator,
+        StepFailed,
+        TrialRun,
+    )
+
+    class Bus:
+        def publisher(self, key):
+            return SimpleNamespace(put=lambda m: None, header=lambda f="": None)
+
+    ctx = SimpleNamespace(config=config.load(environ={}), bus=Bus(), stop=threading.Event())
+    orch = Orchestrator(ctx)
+    orch._safe_stop = lambda: None
+    for name in REQUIRED:
+        orch.on_alive(name, True)
+    orch.run = TrialRun(trial=1, queue=CandidateQueue())
+    orch.machine.current_state_value = "check"
+
+    def unanswered(self) -> None:
+        raise StepFailed("arm check: request failed: Timeout", request_failed=True)
+
+    def lost_at_home(self) -> None:  # the arm goes as HOME ends; the next step sees it
+        self.on_alive("arm", False)
+        self.send("homed", "at home")
+
+    orch.ACTIONS = {**Orchestrator.ACTIONS, "check": unanswered, "home": lost_at_home}
+    orch._run_until_rest()
+    assert orch.machine.state_id == "fault" and orch._loss_deadline is not None
+    orch._loss_deadline -= 100.0  # long past
+    orch._begin()  # the `resume` command's way in
+    assert orch.machine.state_id == "fault"
+    assert f"{LOST}arm" in orch.run.ended_because and orch._resumable_fault
+    orch.on_alive("arm", True)
+    orch._all_back_since -= ctx.config.orchestrator.resume_settle_s
+    orch._expire_provisional()
+    assert orch._resumable_fault, "the old deadline ended a loss's fault"
+    assert orch._auto_resume_due()
