@@ -352,11 +352,11 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     result: list[dict | Exception] = []
     trial = threading.Thread(target=lambda: result.append(_try_conduct(hosts)), daemon=True)
     trial.start()
-    # wait for the orchestrator to be under way, then cut the link
-    moving = laptop_side.wait(120.0, kind="orch", value="APPROACH") or laptop_side.wait(
-        5.0, kind="orch", value="PERCEIVE"
-    )
-    assert moving, "the orchestrator never got going"
+    # wait for the orchestrator to be under way, then cut the link. (Falling back on
+    # PERCEIVE, as this did, cut an idle system once: scene 7's trial found no viable leaf
+    # in one run of five and ended at once. Scene 32 had 5 and 7 in two demo runs.)
+    moving = laptop_side.wait(120.0, kind="orch", value="APPROACH")
+    assert moving, f"the trial never reached an approach: {result}\n{hosts.logs(20)}"
     faults_before = _logged_transitions(hosts, "FAULT")
     resumes_before = _logged_resumes(hosts)
     down = time.time()
@@ -513,7 +513,7 @@ def test_garbage_on_every_key_is_counted_and_every_service_keeps_serving(
 
 def _try_conduct(hosts: TwoHosts) -> dict | Exception:
     try:
-        return hosts.conduct(trial=1, seed=7, timeout_s=180.0)
+        return hosts.conduct(trial=1, seed=32, timeout_s=180.0)
     except Exception as exc:  # the test says what it expected
         print(f"trial during the outage: {exc!r}"[:300])
         return exc
