@@ -19,6 +19,13 @@ through its slot ("slot") or out of its opening ("base out": the cut pose lies i
 blade), or a reversed midrib ("flip"); and the mean robot seconds of a viable leaf's moves,
 as the orchestrator makes them: out to the offset pose, in along the line, back home.
 
+`--collisions` also prints a line per collision of the defaults: the branch hit (its radius),
+on which move (the joint move "out" or the line "in"), how many points of its hit part the
+camera saw, how many points of the frame's cloud and of the cloud the check tested lie near
+that part, how many of those seen pixels lie in perception's blade mask or in its margin,
+and how far the target's petiole base is from the branch. It says whether a collision was
+perception's (a branch seen but left out with a blade) or the camera's (a branch not seen).
+
 `--bound` also prints, per viable leaf, the quickest the joint moves could be at all: out
 to the offset pose and home from the retreat pose (the short line back from the cut) over
 all of the check's 50 approaches and every IK branch found from 24 random seeds, with no
@@ -62,6 +69,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="a configuration to compare with the defaults, e.g. arm.capture_margin_m=0.005 "
         "(repeatable: each is one configuration)",
+    )
+    p.add_argument(
+        "--collisions",
+        action="store_true",
+        help="also a line per collision of the defaults: which branch, on which move, and "
+        "whether the camera saw it and the check's cloud held it",
     )
     p.add_argument(
         "--bound",
@@ -147,9 +160,10 @@ def scene_frames(s: Setup, seeds: range):
         )
 
 
-def judge_view(s: Setup, canopy, frame) -> Counter:
+def judge_view(s: Setup, canopy, frame, collisions: list[dict] | None = None) -> Counter:
     """Check every leaf of one view as the orchestrator does (what perception publishes,
-    the size filter, the arm's check, the hidden outline); judge the viable ones."""
+    the size filter, the arm's check, the hidden outline); judge the viable ones. With
+    `collisions`, each collision's account (`explain_collision`) is appended to it."""
     from scipy.spatial.transform import Rotation
 
     from leafbot.schemas import Header, Pose
@@ -189,11 +203,12 @@ def judge_view(s: Setup, canopy, frame) -> Counter:
         out["viable"] += 1
         to_offset = planner.joint_move(model.home_q, np.asarray(res.offset_joints_rad))
         line = planner.linear_move(to_offset.goal, res.cut_pose, "cutter")
-        sweep = []
-        for traj, dt in ((to_offset, 0.05), (line, 0.02)):
+        sweeps: dict[str, list] = {"out": [], "in": []}
+        for name, traj, dt in (("out", to_offset, 0.05), ("in", line, 0.02)):
             for q in traj.sampled(dt)[1]:
                 pose = model.fk(q, "cutter")
-                sweep.append((pose.position, pose.quat_xyzw))
+                sweeps[name].append((pose.position, pose.quat_xyzw))
+        sweep = sweeps["out"] + sweeps["in"]
         # the robot time of the retrieval's moves, as the orchestrator makes them: out to
         # the offset pose, the line on to the cut pose, and back (the short line and home
         # where the check found that clear, else back along the line and home)
@@ -240,6 +255,10 @@ def judge_view(s: Setup, canopy, frame) -> Counter:
         midrib = Rotation.from_quat(c.pose_base.quat_array()).as_matrix()[:, 0]
         if j.collision:
             why = "collision"
+            if collisions is not None:
+                collisions += explain_collision(
+                    canopy, frame, leaves, cache, c, cut, sweeps, target, j.collision_branch_ids
+                )
         elif float(midrib @ target.axis) < 0:
             why = "flip"
         elif np.abs(local[:, 0]).max() > planner.box.width_m / 2:
@@ -254,6 +273,78 @@ def judge_view(s: Setup, canopy, frame) -> Counter:
     return out
 
 
+def explain_collision(
+    canopy, frame, leaves, cache, candidate, cut, sweeps, target, branch_ids
+) -> list[dict]:
+    """One account per branch a viable leaf's retrieval hit (see the module docs)."""
+    from scipy import ndimage
+    from scipy.spatial.transform import Rotation
+
+    from leafbot.services.arm.clearance import exclude_leaf
+    from leafbot.services.world.judge import CHAMBER, chamber_collisions
+
+    c = candidate
+    phase = {name: set(chamber_collisions(canopy, sw)) for name, sw in sweeps.items()}
+    depth = frame.depth.to_numpy() * frame.depth_scale_m
+    k, cam_pose = frame.intrinsics, frame.camera_pose
+    r_cam = Rotation.from_quat(cam_pose.quat_array())
+    seen_cloud = cache._cloud(frame)
+    tested = cache.obstacles()
+    if tested is not None:
+        stem = None if c.stem_base is None else np.asarray(c.stem_base)
+        tested = exclude_leaf(tested, c.pose_base.position_array(), c.pose_base.quat_array(),
+                              c.size_m, stem, cut.position_array())  # fmt: skip
+    blade = None if leaves.blade_mask_bits is None else leaves.blade_mask_bits.to_mask(depth.shape)
+    to_mask = None if blade is None else ndimage.distance_transform_cdt(~blade, "taxicab")
+    half = np.array([CHAMBER.width_m / 2, CHAMBER.height_m / 2, CHAMBER.depth_m / 2])
+    poses = [*sweeps["out"], *sweeps["in"], (cut.position_array(), cut.quat_array())]
+    out = []
+    for bid in branch_ids:
+        b = next(b for b in canopy.branches if b.branch_id == bid)
+        n = max(2, int(b.length_m / 0.002) + 1)
+        pts = b.start_m + np.linspace(0.0, 1.0, n)[:, None] * (b.end_m - b.start_m)
+        hit = np.zeros(n, bool)
+        for pos, q in poses:  # the branch's axis points the chamber box comes within reach of
+            local = (pts - pos) @ Rotation.from_quat(q).as_matrix() + [0, 0, CHAMBER.depth_m / 2]
+            hit |= (np.maximum(np.abs(local) - half, 0.0) ** 2).sum(1) < b.radius_m**2
+        hp = pts[hit]
+        cam = r_cam.inv().apply(hp - cam_pose.position_array())
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.round(cam[:, 0] / cam[:, 2] * k.fx + k.cx)
+            v = np.round(cam[:, 1] / cam[:, 2] * k.fy + k.cy)
+        inside = (cam[:, 2] > 0) & (u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)
+        ui, vi = u[inside].astype(int), v[inside].astype(int)
+        d = depth[vi, ui]
+        seen = (d > 0) & (np.abs(d - cam[inside, 2]) < b.radius_m + 0.006)
+
+        in_mask = in_margin = 0
+        if to_mask is not None and seen.any():
+            dist = to_mask[vi[seen], ui[seen]]
+            in_mask = int(np.count_nonzero(dist == 0))
+            in_margin = int(np.count_nonzero((dist > 0) & (dist <= cache.blade_margin_px)))
+        move = "+".join(name for name in ("out", "in") if bid in phase[name]) or "final"
+        out.append({
+            "seed": frame.header.seq, "leaf": target.leaf_id, "branch": bid,
+            "radius_mm": round(b.radius_m * 1000, 1), "move": move,
+            "hit_points": int(hit.sum()), "seen": int(seen.sum()),
+            "frame_cloud_near": _points_near(seen_cloud, hp, b.radius_m + 0.004),
+            "tested_cloud_near": _points_near(tested, hp, b.radius_m + 0.004),
+            "seen_in_blade_mask": in_mask, "seen_in_margin": in_margin,
+            "petiole_base_to_branch_mm": round(
+                1000 * float(np.linalg.norm(pts - target.petiole_base_m, axis=1).min())
+            ),
+        })  # fmt: skip
+    return out
+
+
+def _points_near(cloud: np.ndarray | None, axis_m: np.ndarray, within_m: float) -> int:
+    """How many points of `cloud` lie within `within_m` of the axis points (every 4th)."""
+    if cloud is None or len(cloud) == 0 or len(axis_m) == 0:
+        return 0
+    gap = np.linalg.norm(cloud[:, None, :] - axis_m[None, ::4, :], axis=2).min(axis=1)
+    return int(np.count_nonzero(gap < within_m))
+
+
 def run(args: argparse.Namespace) -> int:
     from leafbot import config
 
@@ -263,10 +354,11 @@ def run(args: argparse.Namespace) -> int:
     columns = MOVES + (BOUNDS if args.bound else ())
     seeds = range(args.seed, args.seed + args.count)
     totals = {name: Counter() for name in setups}
+    collisions: list[dict] | None = [] if args.collisions else None
     t0 = time.perf_counter()
     for n, (_, canopy, frame) in enumerate(scene_frames(setups["defaults"], seeds), 1):
         for name, s in setups.items():
-            totals[name] += judge_view(s, canopy, frame)
+            totals[name] += judge_view(s, canopy, frame, collisions if name == "defaults" else None)
         done = totals["defaults"]
         print(
             f"scene {n}/{args.count} (seed {seeds[n - 1]}): defaults so far viable "
@@ -296,6 +388,12 @@ def run(args: argparse.Namespace) -> int:
             base_rate = ref["captured"] / ref["viable"]
             line += f"   rate {rate / base_rate:.2f}x the defaults'"
         print(line)
+    if collisions is not None:
+        print(
+            f"collisions of the defaults: {len(collisions)} (a branch hit by a viable leaf's moves)"
+        )
+        for row in collisions:
+            print("  " + "  ".join(f"{k} {v}" for k, v in row.items()))
     return 0
 
 

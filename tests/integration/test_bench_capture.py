@@ -78,3 +78,31 @@ def test_the_bound_is_no_slower_than_the_moves_the_check_chose() -> None:
     close_s = s.cfg.cutter.close_time_s
     assert total["floor_s"] > total["in_s"] + n * close_s
     assert total["floor_s"] < total["out_s"] + total["in_s"] + total["back_s"] + n * close_s
+
+
+def test_each_collision_is_explained_branch_by_branch() -> None:
+    """--collisions: every collision of a viable leaf gets an account of each branch hit
+    (seeds 20-21 have two: one with the branch unseen, one with it seen only in a blade's
+    margin, so left out of the cloud the check tested)."""
+    defaults = setup(config.load())
+    accounts: list[dict] = []
+    total = {}
+    for _, canopy, frame in scene_frames(defaults, range(20, 22)):
+        for k, v in judge_view(defaults, canopy, frame, accounts).items():
+            total[k] = total.get(k, 0) + v
+    assert total.get("collision", 0) > 0, "these seeds were chosen for their collisions"
+    # one or more accounts per collision (a move may hit several branches)
+    assert len({(a["seed"], a["leaf"]) for a in accounts}) == total["collision"]
+    for a in accounts:
+        assert a["move"] in ("out", "in", "out+in", "final"), a
+        assert a["hit_points"] > 0 and 0 <= a["seen"] <= a["hit_points"], a
+        assert a["seen_in_blade_mask"] + a["seen_in_margin"] <= a["seen"], a
+    # seed 21's branch: seen, and every seen pixel of it in a blade's margin (left out)
+    seen = [a for a in accounts if a["seen"] > 0]
+    assert any(a["seen_in_margin"] + a["seen_in_blade_mask"] == a["seen"] for a in seen)
+    # the same judgement without accounts
+    again = {}
+    for _, canopy, frame in scene_frames(defaults, range(20, 22)):
+        for k, v in judge_view(defaults, canopy, frame).items():
+            again[k] = again.get(k, 0) + v
+    assert again == total
