@@ -281,7 +281,7 @@ def explain_collision(
     from scipy.spatial.transform import Rotation
 
     from leafbot.services.arm.clearance import exclude_leaf
-    from leafbot.services.world.judge import CHAMBER, chamber_collisions
+    from leafbot.services.world.judge import chamber_collisions, touched_branch_points
 
     c = candidate
     phase = {name: set(chamber_collisions(canopy, sw)) for name, sw in sweeps.items()}
@@ -296,18 +296,11 @@ def explain_collision(
                               c.size_m, stem, cut.position_array())  # fmt: skip
     blade = None if leaves.blade_mask_bits is None else leaves.blade_mask_bits.to_mask(depth.shape)
     to_mask = None if blade is None else ndimage.distance_transform_cdt(~blade, "taxicab")
-    half = np.array([CHAMBER.width_m / 2, CHAMBER.height_m / 2, CHAMBER.depth_m / 2])
     poses = [*sweeps["out"], *sweeps["in"], (cut.position_array(), cut.quat_array())]
     out = []
     for bid in branch_ids:
         b = next(b for b in canopy.branches if b.branch_id == bid)
-        n = max(2, int(b.length_m / 0.002) + 1)
-        pts = b.start_m + np.linspace(0.0, 1.0, n)[:, None] * (b.end_m - b.start_m)
-        hit = np.zeros(n, bool)
-        for pos, q in poses:  # the branch's axis points the chamber box comes within reach of
-            local = (pts - pos) @ Rotation.from_quat(q).as_matrix() + [0, 0, CHAMBER.depth_m / 2]
-            hit |= (np.maximum(np.abs(local) - half, 0.0) ** 2).sum(1) < b.radius_m**2
-        hp = pts[hit]
+        hp = touched_branch_points(b, poses)  # the part of its axis the chamber hit
         cam = r_cam.inv().apply(hp - cam_pose.position_array())
         with np.errstate(divide="ignore", invalid="ignore"):
             u = np.round(cam[:, 0] / cam[:, 2] * k.fx + k.cx)
@@ -326,15 +319,20 @@ def explain_collision(
         out.append({
             "seed": frame.header.seq, "leaf": target.leaf_id, "branch": bid,
             "radius_mm": round(b.radius_m * 1000, 1), "move": move,
-            "hit_points": int(hit.sum()), "seen": int(seen.sum()),
+            "hit_points": len(hp), "seen": int(seen.sum()),
             "frame_cloud_near": _points_near(seen_cloud, hp, b.radius_m + 0.004),
             "tested_cloud_near": _points_near(tested, hp, b.radius_m + 0.004),
             "seen_in_blade_mask": in_mask, "seen_in_margin": in_margin,
-            "petiole_base_to_branch_mm": round(
-                1000 * float(np.linalg.norm(pts - target.petiole_base_m, axis=1).min())
-            ),
+            "petiole_base_to_branch_mm": round(1000 * _to_segment(target.petiole_base_m, b)),
         })  # fmt: skip
     return out
+
+
+def _to_segment(p: np.ndarray, branch) -> float:
+    """The distance from `p` to the branch's axis (a segment)."""
+    ab = branch.end_m - branch.start_m
+    t = float(np.clip((p - branch.start_m) @ ab / max(float(ab @ ab), 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(branch.start_m + t * ab - p))
 
 
 def _points_near(cloud: np.ndarray | None, axis_m: np.ndarray, within_m: float) -> int:

@@ -28,7 +28,7 @@ from typing import Literal
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from .canopy import Canopy, Leaf
+from .canopy import Branch, Canopy, Leaf
 from .errors import InvalidParameterError, UnknownLeafError
 
 Category = Literal["clean", "near_miss", "middle", "miss"]
@@ -168,19 +168,42 @@ def chamber_collisions(
         return ()
     positions, rotations = _interpolated_poses(parsed, rules)
     mats = rotations.as_matrix()  # (P, 3, 3)
+    return tuple(
+        b.branch_id
+        for b in canopy.branches
+        if _touched(_axis_samples(b, rules), b.radius_m, positions, mats, chamber).any()
+    )
+
+
+def touched_branch_points(
+    branch: Branch, poses: Sequence[Pose], chamber: Chamber = CHAMBER, rules: CutRules = RULES
+) -> np.ndarray:
+    """The samples of `branch`'s axis (as `chamber_collisions` takes them) that the chamber
+    box, swept along `poses`, comes within the branch's radius of: the part it hit."""
+    parsed = [checked_pose("swept_cutter_poses", p, q) for p, q in poses]
+    pts = _axis_samples(branch, rules)
+    if not parsed:
+        return pts[:0]
+    positions, rotations = _interpolated_poses(parsed, rules)
+    return pts[_touched(pts, branch.radius_m, positions, rotations.as_matrix(), chamber)]
+
+
+def _axis_samples(branch: Branch, rules: CutRules) -> np.ndarray:
+    n = max(2, math.ceil(branch.length_m / rules.branch_sample_step_m) + 1)
+    t = np.linspace(0.0, 1.0, n)
+    return branch.start_m + t[:, None] * (branch.end_m - branch.start_m)  # (N, 3)
+
+
+def _touched(
+    pts: np.ndarray, radius_m: float, positions: np.ndarray, mats: np.ndarray, chamber: Chamber
+) -> np.ndarray:
+    """Per point: whether the chamber box at any of the poses comes within `radius_m`."""
     half = np.array([chamber.width_m / 2, chamber.height_m / 2, chamber.depth_m / 2])
     box_centre_local = np.array([0.0, 0.0, -chamber.depth_m / 2])
-    hit: list[int] = []
-    for branch in canopy.branches:
-        n = max(2, math.ceil(branch.length_m / rules.branch_sample_step_m) + 1)
-        t = np.linspace(0.0, 1.0, n)
-        pts = branch.start_m + t[:, None] * (branch.end_m - branch.start_m)  # (N, 3)
-        rel = pts[None, :, :] - positions[:, None, :]  # (P, N, 3)
-        local = np.einsum("pnk,pkj->pnj", rel, mats) - box_centre_local
-        excess = np.maximum(np.abs(local) - half, 0.0)
-        if np.any(np.einsum("pnj,pnj->pn", excess, excess) < branch.radius_m**2):
-            hit.append(branch.branch_id)
-    return tuple(hit)
+    rel = pts[None, :, :] - positions[:, None, :]  # (P, N, 3)
+    local = np.einsum("pnk,pkj->pnj", rel, mats) - box_centre_local
+    excess = np.maximum(np.abs(local) - half, 0.0)
+    return (np.einsum("pnj,pnj->pn", excess, excess) < radius_m**2).any(axis=0)
 
 
 def judge_cut(

@@ -438,20 +438,21 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     assert not robot_side.garbled and not laptop_side.garbled
 
 
+def _orchestrator_log(hosts: TwoHosts) -> list[str]:
+    log = hosts.tmp / "orchestrator.log"
+    return log.read_text(errors="replace").splitlines() if log.exists() else []
+
+
 def _logged_transitions(hosts: TwoHosts, to_state: str) -> int:
     """How many transitions to `to_state` the orchestrator's log holds so far."""
-    log = hosts.tmp / "orchestrator.log"
-    text = log.read_text(errors="replace") if log.exists() else ""
-    return sum(f"-> {to_state} " in line or line.endswith(f"-> {to_state}") for line in
-               text.splitlines())  # fmt: skip
+    return sum(f"-> {to_state} " in line or line.endswith(f"-> {to_state}")
+               for line in _orchestrator_log(hosts))  # fmt: skip
 
 
 def _logged_resumes(hosts: TwoHosts) -> int:
     """How many resumes after a fault (FAULT -> HOME, "resumed") the orchestrator's log holds."""
-    log = hosts.tmp / "orchestrator.log"
-    text = log.read_text(errors="replace") if log.exists() else ""
-    return sum("FAULT" in line and "-> HOME" in line and "resumed" in line for line in
-               text.splitlines())  # fmt: skip
+    return sum("FAULT" in line and "-> HOME" in line and "resumed" in line
+               for line in _orchestrator_log(hosts))  # fmt: skip
 
 
 # Runs in the laptop namespace: garbage on every key, and garbage queries on every command

@@ -261,22 +261,41 @@ def test_reasons_for_not_viable_are_counted_by_kind() -> None:
     assert q.not_viable() == {"partly hidden": 1, "too small": 1}
 
 
+def _offline_orchestrator(published: list | None = None, all_alive: bool = False, **ctx_fields):
+    """An Orchestrator on a bus that only keeps what it publishes (in `published`), with no
+    arm or cutter to make safe; `all_alive`: every required service seen alive."""
+    import threading
+    from types import SimpleNamespace
+
+    from leafbot import config
+    from leafbot.services.orchestrator.service import REQUIRED, Orchestrator
+
+    put = published.append if published is not None else (lambda m: None)
+
+    class Bus:
+        def publisher(self, key):
+            return SimpleNamespace(put=put, header=lambda f="": None)
+
+    ctx = SimpleNamespace(
+        config=config.load(environ={}), bus=Bus(), stop=threading.Event(), **ctx_fields
+    )
+    orch = Orchestrator(ctx)
+    orch._safe_stop = lambda: None  # no arm or cutter here
+    if all_alive:
+        for name in REQUIRED:
+            orch.on_alive(name, True)
+    return orch
+
+
 @pytest.mark.parametrize("short", [True, False])
 def test_the_way_back_is_the_short_line_and_home_only_where_the_check_found_one(short: bool):
     """do_retreat from the cut pose: the line to the check's retreat pose, then home; without
     one, the line back to the offset pose, then home (the paper's way)."""
-    from types import SimpleNamespace
-
-    from leafbot import config
     from leafbot.schemas import ArmState, Header
     from leafbot.services.orchestrator.retrieval import Target
-    from leafbot.services.orchestrator.service import Orchestrator, TrialRun
+    from leafbot.services.orchestrator.service import TrialRun
 
-    class Bus:
-        def publisher(self, key):
-            return SimpleNamespace(put=lambda m: None, header=lambda f="": None)
-
-    orch = Orchestrator(SimpleNamespace(config=config.load(environ={}), bus=Bus()))
+    orch = _offline_orchestrator()
     c = leaf(1, (0.5, 0.0, 0.4), stem=(0.45, 0.0, 0.4))
     plan = plan_retrieval(c)
     back = Pose.from_arrays(plan.cut_pose.position_array() + [0.03, 0, 0], [0, 0, 0, 1])
@@ -302,21 +321,10 @@ def test_an_estop_during_a_step_is_not_called_an_internal_error():
     """An e-stop that lands while a step waits on a request (a viability check takes
     seconds) leaves the step's own transition no state to go from: that is the e-stop, not
     a bug, and the trial must not end as "internal error"."""
-    import threading
-    from types import SimpleNamespace
-
-    from leafbot import config
     from leafbot.services.orchestrator.service import Orchestrator, TrialRun
 
     published: list[object] = []
-
-    class Bus:
-        def publisher(self, key):
-            return SimpleNamespace(put=published.append, header=lambda f="": None)
-
-    ctx = SimpleNamespace(config=config.load(environ={}), bus=Bus(), stop=threading.Event())
-    orch = Orchestrator(ctx)
-    orch._safe_stop = lambda: None  # no arm or cutter here
+    orch = _offline_orchestrator(published)
     orch.run = TrialRun(trial=1, queue=CandidateQueue())
     orch.machine.current_state_value = "check"
 
@@ -341,28 +349,10 @@ def test_a_request_that_fails_after_a_lost_link_returned_is_still_a_resumable_lo
     names the services that went and resumes, rather than waiting `lost_grace_s` for a loss
     that has already happened and then ending the trial (a CI run's failure). Without a loss
     in the step, the unanswered request stays provisional, as before."""
-    import threading
-    from types import SimpleNamespace
-
-    from leafbot import config
-    from leafbot.services.orchestrator.service import (
-        REQUIRED,
-        Orchestrator,
-        StepFailed,
-        TrialRun,
-    )
+    from leafbot.services.orchestrator.service import Orchestrator, StepFailed, TrialRun
 
     published: list[object] = []
-
-    class Bus:
-        def publisher(self, key):
-            return SimpleNamespace(put=published.append, header=lambda f="": None)
-
-    ctx = SimpleNamespace(config=config.load(environ={}), bus=Bus(), stop=threading.Event())
-    orch = Orchestrator(ctx)
-    orch._safe_stop = lambda: None  # no arm or cutter here
-    for name in REQUIRED:
-        orch.on_alive(name, True)
+    orch = _offline_orchestrator(published, all_alive=True)
     orch.run = TrialRun(trial=1, queue=CandidateQueue())
     orch.machine.current_state_value = "check"
 
@@ -381,14 +371,14 @@ def test_a_request_that_fails_after_a_lost_link_returned_is_still_a_resumable_lo
     if lost_meanwhile:
         assert "lost arm, camera" in orch.run.ended_because
         assert orch._loss_deadline is None
-        orch._all_back_since -= ctx.config.orchestrator.resume_settle_s  # settled
+        orch._all_back_since -= orch.cfg.resume_settle_s  # settled
         assert orch._auto_resume_due()
     else:
         assert "a lost link?" in orch.run.ended_because
         assert orch._loss_deadline is not None and not orch._lost_in_step
-        orch._all_back_since -= ctx.config.orchestrator.resume_settle_s
+        orch._all_back_since -= orch.cfg.resume_settle_s
         assert not orch._auto_resume_due()  # waits to see a service go
-        orch._loss_deadline -= ctx.config.orchestrator.lost_grace_s + 1.0
+        orch._loss_deadline -= orch.cfg.lost_grace_s + 1.0
         before = len(published)
         orch._expire_provisional()
         assert not orch._resumable_fault  # none went: a real failure, the trial ends
@@ -401,27 +391,15 @@ def test_a_motion_the_arm_stopped_for_want_of_our_states_is_a_request_that_faile
     The orchestrator, seeing that, was cut off from the arm: the step fails as an unanswered
     request does (a fault that resumes if a service is seen gone), not as the arm's own
     failure would."""
-    import threading
     from types import SimpleNamespace
 
-    from leafbot import config
     from leafbot.schemas import ArmReply, ArmState, Header
     from leafbot.services.arm.heartbeat import SILENT
-    from leafbot.services.orchestrator.service import Orchestrator, StepFailed
+    from leafbot.services.orchestrator.service import StepFailed
 
-    class Bus:
-        def publisher(self, key):
-            return SimpleNamespace(put=lambda m: None, header=lambda f="": None)
-
-    ctx = SimpleNamespace(
-        config=config.load(environ={}),
-        bus=Bus(),
-        stop=threading.Event(),
-        clock=SimpleNamespace(time_scale=10.0),
-    )
-    orch = Orchestrator(ctx)
+    orch = _offline_orchestrator(clock=SimpleNamespace(time_scale=10.0))
     h = Header(stamp_ns=0, seq=1, frame_id="base", source="arm")
-    for reason, request_failed in ((f"{SILENT} for 1.0 s: stopped", True), ("stop command", None)):
+    for reason, request_failed in ((f"{SILENT} for 1.0 s: stopped", True), ("stop command", False)):
         orch.arm = lambda kind, **f: ArmReply(
             header=h, command_id="m1", accepted=True, planned_duration_s=1.0
         )
@@ -443,27 +421,9 @@ def test_a_resume_command_clears_a_provisional_faults_deadline():
     A `resume` out of it, then a lost service in the next step: that fault is a loss, and
     it resumes when the service is back; the old deadline, long past, must not end the
     trial (it did when a resume left it set and no loss fell in the new step's own set)."""
-    import threading
-    from types import SimpleNamespace
+    from leafbot.services.orchestrator.service import LOST, Orchestrator, StepFailed, TrialRun
 
-    from leafbot import config
-    from leafbot.services.orchestrator.service import (
-        LOST,
-        REQUIRED,
-        Orchestrator,
-        StepFailed,
-        TrialRun,
-    )
-
-    class Bus:
-        def publisher(self, key):
-            return SimpleNamespace(put=lambda m: None, header=lambda f="": None)
-
-    ctx = SimpleNamespace(config=config.load(environ={}), bus=Bus(), stop=threading.Event())
-    orch = Orchestrator(ctx)
-    orch._safe_stop = lambda: None
-    for name in REQUIRED:
-        orch.on_alive(name, True)
+    orch = _offline_orchestrator(all_alive=True)
     orch.run = TrialRun(trial=1, queue=CandidateQueue())
     orch.machine.current_state_value = "check"
 
@@ -482,7 +442,7 @@ def test_a_resume_command_clears_a_provisional_faults_deadline():
     assert orch.machine.state_id == "fault"
     assert f"{LOST}arm" in orch.run.ended_because and orch._resumable_fault
     orch.on_alive("arm", True)
-    orch._all_back_since -= ctx.config.orchestrator.resume_settle_s
+    orch._all_back_since -= orch.cfg.resume_settle_s
     orch._expire_provisional()
     assert orch._resumable_fault, "the old deadline ended a loss's fault"
     assert orch._auto_resume_due()
