@@ -151,6 +151,8 @@ class OrchestratorSection(_Section, frozen=True):
     resume_after_fault: bool = True
     resume_settle_s: NonNegative = 1.0
     lost_grace_s: NonNegative = 6.0
+    link_quiet_s: NonNegative = 1.0
+    max_resumes: Annotated[int, msgspec.Meta(ge=0)] = 10
 
 
 class RecorderSection(_Section, frozen=True):

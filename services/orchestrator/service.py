@@ -50,11 +50,14 @@ STATE_PERIOD_S = 0.2
 
 class StepFailed(Exception):
     """A step that cannot go on; the reason says why (the machine goes to FAULT).
-    `request_failed`: a request went unanswered (the service, or the link, may be gone)."""
+    `request_failed`: a request went unanswered (the service, or the link, may be gone).
+    `link_lost`: what the step heard says the link was down (the arm stopped the motion for
+    want of the orchestrator's states)."""
 
-    def __init__(self, reason: str, request_failed: bool = False) -> None:
+    def __init__(self, reason: str, request_failed: bool = False, link_lost: bool = False) -> None:
         super().__init__(reason)
-        self.request_failed = request_failed
+        self.request_failed = request_failed or link_lost
+        self.link_lost = link_lost
 
 
 class Stopped(Exception):
@@ -77,6 +80,7 @@ class TrialRun:
     attempt_phases_s: dict[str, float] = field(default_factory=dict)
     attempt_start_ns: int = 0
     ended_because: str = ""
+    auto_resumes: int = 0  # faults this trial resumed from by itself
 
 
 class Orchestrator:
@@ -115,6 +119,17 @@ class Orchestrator:
         # request): a step blocked in a request (a viability check waits up to
         # check_timeout_s) may fail after they are back, and its fault is still theirs
         self._lost_in_step: set[str] = set()
+        # The arm's states (25 Hz) as a sign of the link: when the last came (monotonic s),
+        # the longest gap between two since the step began, and since when they have come
+        # again after a gap of link_quiet_s. A link blip shorter than the Zenoh lease takes
+        # no service's liveliness, but it stops the states.
+        self._arm_lock = threading.Lock()
+        self._arm_seen_at: float | None = None
+        self._arm_quiet_in_step_s = 0.0
+        self._arm_back_since: float | None = None
+        # a fault of a lost link: it resumes once the arm's states have come again for
+        # resume_settle_s
+        self._awaiting_link = False
         self.home_position = np.zeros(3)
         self.machine = RetrievalMachine(model=self)
         self.machine.add_listener(self)
@@ -281,6 +296,38 @@ class Orchestrator:
     def missing(self) -> list[str]:
         return [s for s in REQUIRED if not self.alive.get(s)]
 
+    def on_arm_state(self, state: ArmState) -> None:
+        """Every arm state (Zenoh's thread): its arrival times are the link's pulse."""
+        now = time.monotonic()
+        with self._arm_lock:
+            last = self._arm_seen_at
+            gap = now - last if last is not None else 0.0
+            self._arm_quiet_in_step_s = max(self._arm_quiet_in_step_s, gap)
+            if last is None or gap >= (self.cfg.link_quiet_s or 1.0):
+                self._arm_back_since = now
+            self._arm_seen_at = now
+        self.arm_state.set(state)
+
+    def _arm_quiet_s(self) -> float:
+        """The longest the arm's states stayed away since the step began, counting a gap
+        that is still open."""
+        now = time.monotonic()
+        with self._arm_lock:
+            open_gap = now - self._arm_seen_at if self._arm_seen_at is not None else 0.0
+            return max(self._arm_quiet_in_step_s, open_gap)
+
+    def _link_settled(self) -> bool:
+        """The arm's states come again, and have for resume_settle_s."""
+        now = time.monotonic()
+        with self._arm_lock:
+            seen, back = self._arm_seen_at, self._arm_back_since
+        return (
+            seen is not None
+            and back is not None
+            and now - seen < (self.cfg.link_quiet_s or 1.0)
+            and now - back >= self.cfg.resume_settle_s
+        )
+
     def _auto_resume_due(self) -> bool:
         """A resumable fault, and every required service back for `resume_settle_s`."""
         since = self._all_back_since
@@ -288,6 +335,7 @@ class Orchestrator:
             self._resumable_fault
             and not self._estopped
             and (self._loss_deadline is None or bool(self._lost_in_step))
+            and (not self._awaiting_link or self._link_settled())
             and self.machine.state_id == "fault"
             and since is not None
             and not self.missing()
@@ -299,6 +347,7 @@ class Orchestrator:
         with self._lock:
             pending, self._resumable_fault = self._resumable_fault, False
             self._loss_deadline = None
+            self._awaiting_link = False
         if pending and self.run is not None:
             if why:
                 self.run.ended_because = f"{self.run.ended_because}; then {why}"
@@ -340,8 +389,8 @@ class Orchestrator:
             )
             if s is not None:
                 if s.phase == "aborted" and s.fault_reason.startswith(ARM_SILENT):
-                    # the arm stopped it: our states did not reach it (a lost link?)
-                    raise StepFailed(f"arm {kind}: {s.fault_reason}", request_failed=True)
+                    # the arm stopped it: our states did not reach it (a lost link)
+                    raise StepFailed(f"arm {kind}: {s.fault_reason}", link_lost=True)
                 ok = s.phase == "succeeded"
                 return (
                     ok,
@@ -670,6 +719,9 @@ class Orchestrator:
                         continue
                     self._resumable_fault = False  # consumed: one resume per fault
                     self._loss_deadline = None
+                    self._awaiting_link = False
+                    if self.run is not None:
+                        self.run.auto_resumes += 1
                     self._interrupt.clear()
                     self._interrupt_kind = ""
                     auto = True
@@ -698,6 +750,7 @@ class Orchestrator:
             with self._lock:
                 self._resumable_fault = False
                 self._loss_deadline = None  # a `resume` out of a provisional fault
+                self._awaiting_link = False
             if self.run is not None:
                 self.run.ended_because = ""
             self.send(
@@ -716,6 +769,8 @@ class Orchestrator:
                 return
             try:
                 self._lost_in_step.clear()  # not a new set: on_alive adds to this one
+                with self._arm_lock:
+                    self._arm_quiet_in_step_s = 0.0
                 self.check_interrupt()
                 action(self)
             except Stopped as why:
@@ -737,7 +792,7 @@ class Orchestrator:
             except StepFailed as why:
                 self._safe_stop()
                 self._interrupted(state, str(why))
-                self._fault_maybe_lost(str(why), why.request_failed)
+                self._fault_maybe_lost(str(why), why.request_failed, why.link_lost)
                 return
             except Exception as exc:  # a bug must still leave the robot safe
                 if self._estopped and self.machine.state_id == "estop":
@@ -765,18 +820,29 @@ class Orchestrator:
         run.target.tried = False  # not its own failure: after a resume it may be retried
         run.target = None
 
-    def _fault_maybe_lost(self, why: str, request_failed: bool) -> None:
+    def _fault_maybe_lost(self, why: str, request_failed: bool, link_lost: bool = False) -> None:
         """A step failed. With a required service already gone, that was the cause: the
-        fault is resumable like a lost one. A request that went unanswered may be the first
-        sign of a lost link, before liveliness says so: FAULT now, and the fault stays
-        resumable for `lost_grace_s` in case a service is then seen gone (else the trial
-        ends then, see `_expire_provisional`)."""
+        fault is resumable like a lost one. A request that went unanswered, or a motion the
+        arm stopped for want of our states, while the arm's states stayed away for
+        `link_quiet_s`: the link was down, if for less than the lease (no liveliness lost);
+        the fault resumes once the arm's states have come again for `resume_settle_s`.
+        Otherwise a request that went unanswered may be the first sign of a lost link,
+        before liveliness says so: FAULT now, and the fault stays resumable for
+        `lost_grace_s` in case a service is then seen gone (else the trial ends then, see
+        `_expire_provisional`)."""
         # gone now, or gone and back while the step waited on its request: either way the
         # request went unanswered because of them (a step that failed for a reason of its
         # own is not made resumable by a service that blinked meanwhile)
         missing = self.missing() or (sorted(self._lost_in_step) if request_failed else [])
+        quiet_s = self._arm_quiet_s()
+        quiet = self.cfg.link_quiet_s > 0 and quiet_s >= self.cfg.link_quiet_s
         if missing:
             self._fault(f"{why}; {LOST}{', '.join(missing)}", resumable=True)
+        elif request_failed and (link_lost or quiet):
+            heard = f"no arm state for {quiet_s:.1f} s" if quiet else "the arm heard none of ours"
+            with self._lock:
+                self._awaiting_link = True
+            self._fault(f"{why}; {LOST}link ({heard})", resumable=True)
         elif request_failed and self.cfg.resume_after_fault and self.cfg.lost_grace_s > 0:
             with self._lock:
                 self._loss_deadline = time.monotonic() + self.cfg.lost_grace_s
@@ -810,11 +876,16 @@ class Orchestrator:
         fault clears a deadline an earlier fault left."""
         run = self.run
         resumable = resumable and self.cfg.resume_after_fault and run is not None
+        if resumable and run is not None and run.auto_resumes >= self.cfg.max_resumes:
+            why += f" (resumed {run.auto_resumes} times this trial: no more)"
+            resumable = False
         if run is not None:
             run.ended_because = f"fault: {why}"  # cleared if it resumes
         with self._lock:
             if not provisional:
                 self._loss_deadline = None
+            if not resumable:
+                self._awaiting_link = False
             if self.machine.state_id in RetrievalMachineActive or self.machine.state_id == "paused":
                 self.send("fail", why + ("; resumes when all are back" if resumable else ""))
                 self._resumable_fault = resumable and not self._estopped
@@ -852,7 +923,7 @@ def _near(a: Pose, b: Pose, tol_m: float) -> bool:
 def run(ctx: ServiceContext) -> None:
     orch = Orchestrator(ctx)
     bus = ctx.bus
-    bus.subscribe(keys.ARM_STATE, ArmState, orch.arm_state.set)
+    bus.subscribe(keys.ARM_STATE, ArmState, orch.on_arm_state)
     bus.subscribe(keys.CUTTER_STATUS, CutterStatus, orch.cutter_status.set)
     bus.subscribe(keys.PERCEPTION_CANDIDATES, LeafCandidates, orch.candidates.set)
     bus.watch_alive(orch.on_alive)

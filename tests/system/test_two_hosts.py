@@ -136,6 +136,8 @@ class TwoHosts:
     robot_dev: str
     laptop_dev: str
     tmp: Path
+    time_scale: float = TIME_SCALE
+    sets: tuple[str, ...] = ()  # more configuration for every service
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
     helpers: list[subprocess.Popen[str]] = field(default_factory=list)
 
@@ -150,11 +152,12 @@ class TwoHosts:
         zcfg = REPO / "config" / "zenoh" / "laptop-client.json5"
         cmd = [*self.exec_prefix(ns), sys.executable, "-m", "leafbot", name]
         sets = [
-            f"sim.time_scale={TIME_SCALE}",
+            f"sim.time_scale={self.time_scale}",
             "camera.rate_hz=10",
             f'zenoh.connect=["{ENDPOINT}"]',
             f'zenoh.config_file="{zcfg}"',
             f'recorder.out="{self.tmp / "laptop.mcap"}"',
+            *self.sets,
         ]
         for s in sets:
             cmd += ["--set", s]
@@ -237,13 +240,24 @@ class TwoHosts:
 
 
 @pytest.fixture
-def hosts(tmp_path: Path) -> Iterator[TwoHosts]:
+def hosts(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[TwoHosts]:
+    """The two hosts, up; a test may ask for another time scale and more configuration
+    (`@pytest.mark.parametrize("hosts", [(1.0, ("key=value",))], indirect=True)`)."""
+    time_scale, sets = getattr(request, "param", (TIME_SCALE, ()))
     if os.geteuid() != 0:
         pytest.skip("needs root (ip netns)")
     if not shutil.which("ip"):
         pytest.skip("needs iproute2 (ip)")
     tag = f"{os.getpid() % 10000}{int(time.time() * 1000) % 1000}"
-    h = TwoHosts(f"lb-robot-{tag}", f"lb-laptop-{tag}", f"lbr{tag}", f"lbl{tag}", tmp_path)
+    h = TwoHosts(
+        f"lb-robot-{tag}",
+        f"lb-laptop-{tag}",
+        f"lbr{tag}",
+        f"lbl{tag}",
+        tmp_path,
+        time_scale,
+        tuple(sets),
+    )
     try:
         _sh("ip", "netns", "add", h.robot)
         _sh("ip", "netns", "add", h.laptop)
@@ -436,6 +450,59 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     summary = hosts.conduct(trial=2, seed=8)
     assert summary["trial"] == 2
     assert not robot_side.garbled and not laptop_side.garbled
+
+
+# At time scale 1 (the arm's heartbeat is in real seconds: at 10x a motion ends before it
+# fires), the first leaf cut ends the trial.
+@pytest.mark.parametrize("hosts", [(1.0, ("orchestrator.leaves_per_trial=1",))], indirect=True)
+def test_a_link_blip_under_the_lease_stops_the_arm_and_the_trial_resumes(
+    hosts: TwoHosts, record_property: object
+) -> None:
+    """A blip of 1.5 s, under the 3 s lease: the arm stops the motion the orchestrator
+    commanded once no orchestrator state has come for 1 s; the orchestrator, its states
+    back, sees the stop and the gap in the arm's states, faults as a lost link's fault and
+    resumes the trial by itself, which then ends as trials do."""
+    robot_side = hosts.observer(hosts.robot)
+    laptop_side = hosts.observer(hosts.laptop)
+    result: list[dict | Exception] = []
+    trial = threading.Thread(target=lambda: result.append(_try_conduct(hosts)), daemon=True)
+    trial.start()
+    offset = laptop_side.wait(150.0, kind="orch", value="OFFSET")
+    assert offset, f"the trial never reached an offset move: {result}\n{hosts.logs(20)}"
+    moving = robot_side.wait(3.0, after=offset["t"] - 0.5, kind="moving", value=True)
+    assert moving, f"the arm did not move to the offset pose\n{hosts.logs(20)}"
+    faults_before = _logged_transitions(hosts, "FAULT")
+    resumes_before = _logged_resumes(hosts)
+    down = time.time()
+    _sh("ip", "-n", hosts.robot, "link", "set", hosts.robot_dev, "down")
+    time.sleep(1.5)
+    _sh("ip", "-n", hosts.robot, "link", "set", hosts.robot_dev, "up")
+    up = time.time()
+    still = robot_side.wait(1.0, after=down, kind="moving", value=False)
+    assert still and still["t"] - down < 2.0, (
+        f"the arm went on moving with no orchestrator state coming\n{hosts.logs(20)}"
+    )
+    report(record_property, "blip_arm_still_after_s", round(still["t"] - down, 2))
+    deadline = time.monotonic() + 30.0
+    while _logged_resumes(hosts) == resumes_before and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _logged_transitions(hosts, "FAULT") > faults_before, (
+        f"the orchestrator did not fault\n{hosts.logs(40)}"
+    )
+    assert _logged_resumes(hosts) > resumes_before, (
+        f"the trial did not resume after the blip\n{hosts.logs(40)}"
+    )
+    fault = [line for line in _orchestrator_log(hosts) if "-> FAULT" in line][faults_before]
+    report(record_property, "blip_fault", fault.split("-> FAULT", 1)[1].strip()[:200])
+    with laptop_side.lock:
+        lost = [e["name"] for e in laptop_side.events if e["kind"] == "alive" and not e["up"]
+                and e["t"] >= down]  # fmt: skip
+    report(record_property, "blip_liveliness_lost", ",".join(lost) or "none")
+    trial.join(200.0)
+    assert result and isinstance(result[0], dict), f"the trial did not end: {result}"
+    assert not result[0]["ended_because"].startswith("fault"), result[0]
+    report(record_property, "blip_trial_ended_because", result[0]["ended_because"])
+    assert up - down < 3.0
 
 
 def _orchestrator_log(hosts: TwoHosts) -> list[str]:

@@ -410,7 +410,8 @@ def test_a_motion_the_arm_stopped_for_want_of_our_states_is_a_request_that_faile
         if request_failed:
             with pytest.raises(StepFailed) as failed:
                 orch.move("move_linear", pose=Pose(position=(0.4, 0.0, 0.3)))
-            assert failed.value.request_failed and SILENT in str(failed.value)
+            assert failed.value.request_failed and failed.value.link_lost
+            assert SILENT in str(failed.value)
         else:  # any other stop: the motion failed, the step decides
             ok, why, _ = orch.move("move_linear", pose=Pose(position=(0.4, 0.0, 0.3)))
             assert not ok and "aborted: stop command" in why
@@ -446,3 +447,92 @@ def test_a_resume_command_clears_a_provisional_faults_deadline():
     orch._expire_provisional()
     assert orch._resumable_fault, "the old deadline ended a loss's fault"
     assert orch._auto_resume_due()
+
+
+def _arm_state_now():
+    from leafbot.schemas import ArmState, Header
+
+    h = Header(stamp_ns=0, seq=1, frame_id="base", source="arm")
+    return ArmState(header=h, joints_rad=[0.0] * 6, tool_pose=Pose(position=(0.0, 0.0, 0.0)),
+                    moving=False)  # fmt: skip
+
+
+@pytest.mark.parametrize("sign", ["quiet", "arm_stopped"])
+def test_a_link_blip_under_the_lease_is_a_lost_links_fault_that_resumes_once_the_arm_is_heard(
+    sign: str,
+):
+    """A blip shorter than the Zenoh lease takes no service's liveliness. Its signs: a
+    request goes unanswered while the arm's states stay away (quiet), or the arm stops the
+    motion for want of our states. Either way the fault is a lost link's, not provisional:
+    it resumes, but only once the arm's states have come again for resume_settle_s."""
+    from leafbot.services.arm.heartbeat import SILENT
+    from leafbot.services.orchestrator.service import LOST, Orchestrator, StepFailed, TrialRun
+
+    orch = _offline_orchestrator(all_alive=True)
+    orch._all_back_since -= orch.cfg.resume_settle_s  # everything up for long
+    orch.run = TrialRun(trial=1, queue=CandidateQueue())
+    orch.machine.current_state_value = "offset"
+    orch.on_arm_state(_arm_state_now())
+
+    def blip(self) -> None:
+        if sign == "quiet":
+            with self._arm_lock:  # the last arm state came 2 s ago, none since
+                self._arm_seen_at -= 2.0
+            raise StepFailed("arm move_joints: request failed: Timeout", request_failed=True)
+        self.on_arm_state(_arm_state_now())  # states come; ours did not reach the arm
+        raise StepFailed(f"arm move_joints: {SILENT} for 1.0 s: stopped", link_lost=True)
+
+    orch.ACTIONS = {**Orchestrator.ACTIONS, "offset": blip}
+    orch._run_until_rest()
+    assert orch.machine.state_id == "fault" and orch._resumable_fault
+    assert orch._loss_deadline is None  # not provisional: the trial does not end on a timer
+    heard = "no arm state for 2.0 s" if sign == "quiet" else "the arm heard none of ours"
+    assert f"{LOST}link ({heard})" in orch.run.ended_because
+    if sign == "quiet":
+        assert not orch._auto_resume_due()  # the link is still quiet
+        orch.on_arm_state(_arm_state_now())  # back
+    assert not orch._auto_resume_due()  # heard again only just now: not yet settled
+    with orch._arm_lock:
+        orch._arm_back_since -= orch.cfg.resume_settle_s
+    assert orch._auto_resume_due()
+
+
+def test_an_unanswered_request_while_the_arm_is_heard_stays_provisional():
+    """States coming all along: an unanswered request is no sign of a lost link by itself."""
+    from leafbot.services.orchestrator.service import Orchestrator, StepFailed, TrialRun
+
+    orch = _offline_orchestrator(all_alive=True)
+    orch.run = TrialRun(trial=1, queue=CandidateQueue())
+    orch.machine.current_state_value = "check"
+
+    def unanswered(self) -> None:
+        self.on_arm_state(_arm_state_now())
+        raise StepFailed("arm check: request failed: Timeout", request_failed=True)
+
+    orch.ACTIONS = {**Orchestrator.ACTIONS, "check": unanswered}
+    orch._run_until_rest()
+    assert "a lost link?" in orch.run.ended_because
+    assert orch._loss_deadline is not None and not orch._awaiting_link
+
+
+def test_a_trial_resumes_by_itself_at_most_max_resumes_times():
+    """A link that keeps failing (or a service that keeps flapping) must not keep a trial
+    going round for ever: past max_resumes the next fault ends it."""
+    from leafbot.services.orchestrator.service import LOST, Orchestrator, TrialRun
+
+    published: list[object] = []
+    orch = _offline_orchestrator(published, all_alive=True)
+    orch.run = TrialRun(trial=1, queue=CandidateQueue())
+    orch.run.auto_resumes = orch.cfg.max_resumes
+    orch.machine.current_state_value = "home"
+
+    def lost(self) -> None:
+        self.on_alive("arm", False)
+        self.check_interrupt()
+
+    orch.ACTIONS = {**Orchestrator.ACTIONS, "home": lost}
+    orch._run_until_rest()
+    assert orch.machine.state_id == "fault" and not orch._resumable_fault
+    assert f"{LOST}arm" in orch.run.ended_because and "no more" in orch.run.ended_because
+    summaries = [m for m in published if type(m).__name__ == "TrialSummary"]
+    assert len(summaries) == 1
