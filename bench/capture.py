@@ -12,9 +12,10 @@ not a demo's (on seeds 41-80 it ran above the demo's on 11-40: a trial's later a
 a canopy already pushed and cut, do worse), so compare settings with it and check the
 winner with `leafbot demo`.
 
-Each `--set` (repeatable, `key=value`) is run against the defaults on the same scenes
-(the baseline); it prints viable, captured (and the rate), cut clean, collisions, and why
-the others failed: a collision, the blade not in the chamber past its side ("width"),
+Each `--set` (repeatable, `key=value`, or several separated by spaces) is run against the
+defaults on the same scenes (the baseline); it prints viable, captured (and the rate), cut
+clean, collisions, and why the others failed: a collision, the blade not in the chamber past
+its side ("width"),
 through its slot ("slot") or out of its opening ("base out": the cut pose lies inside the
 blade), or a reversed midrib ("flip"); and the mean robot seconds of a viable leaf's moves,
 as the orchestrator makes them: out to the offset pose, in along the line, back home.
@@ -68,7 +69,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=[],
         metavar="KEY=VALUE",
         help="a configuration to compare with the defaults, e.g. arm.capture_margin_m=0.005 "
-        "(repeatable: each is one configuration)",
+        "(repeatable: each is one configuration; several KEY=VALUE separated by spaces in "
+        "one --set are one configuration)",
     )
     p.add_argument(
         "--collisions",
@@ -348,7 +350,8 @@ def run(args: argparse.Namespace) -> int:
 
     setups = {"defaults": setup(config.load(), args.bound)}
     for item in args.set:
-        setups[item] = setup(config.load(overrides=[item]), args.bound)
+        # several keys in one: named without the spaces, so the table keeps its columns
+        setups[",".join(item.split())] = setup(config.load(overrides=item.split()), args.bound)
     columns = MOVES + (BOUNDS if args.bound else ())
     seeds = range(args.seed, args.seed + args.count)
     totals = {name: Counter() for name in setups}

@@ -51,16 +51,22 @@ def test_the_moves_robot_seconds_follow_the_speeds_and_the_way_back() -> None:
 def test_the_command_compares_a_setting_with_the_defaults() -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "leafbot", "bench", "capture", "--count", "1",
-         "--set", "orchestrator.max_hidden_outline=1.0"],
+         "--set", "orchestrator.max_hidden_outline=1.0",
+         "--set", "orchestrator.max_hidden_outline=1.0 arm.speed=driver_default"],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
     assert lines[0].startswith("first views of seeds 41-41")
     rows = {line.split()[0]: line.split() for line in lines[2:]}
-    assert set(rows) == {"defaults", "orchestrator.max_hidden_outline=1.0"}
+    both = "orchestrator.max_hidden_outline=1.0,arm.speed=driver_default"
+    assert set(rows) == {"defaults", "orchestrator.max_hidden_outline=1.0", both}
     # without the hidden-outline filter nothing is left out as partly hidden
     assert rows["orchestrator.max_hidden_outline=1.0"][5] == "0"
+    # both keys of one --set took effect: nothing partly hidden, and slower moves out
+    one = rows["orchestrator.max_hidden_outline=1.0"]
+    assert rows[both][5] == "0" and int(one[1]) > 0
+    assert float(rows[both][12]) > 1.5 * float(one[12])
     assert "scene 1/1" in proc.stderr
 
 
