@@ -127,9 +127,11 @@ class Orchestrator:
         self._arm_seen_at: float | None = None
         self._arm_quiet_in_step_s = 0.0
         self._arm_back_since: float | None = None
-        # a fault of a lost link: it resumes once the arm's states have come again for
-        # resume_settle_s
+        # a fault of a lost link (since `_link_fault_at`, monotonic s): it resumes once the
+        # arm's states have come again for resume_settle_s after it, or a lost service's
+        # return; if the arm is not heard again by `_loss_deadline`, the trial ends
         self._awaiting_link = False
+        self._link_fault_at = 0.0
         self.home_position = np.zeros(3)
         self.machine = RetrievalMachine(model=self)
         self.machine.add_listener(self)
@@ -317,7 +319,9 @@ class Orchestrator:
             return max(self._arm_quiet_in_step_s, open_gap)
 
     def _link_settled(self) -> bool:
-        """The arm's states come again, and have for resume_settle_s."""
+        """The arm's states come, and have come for resume_settle_s since the link's fault
+        (or since they came back after a gap, if that was later): a one-way loss, where
+        they never stopped, waits the same."""
         now = time.monotonic()
         with self._arm_lock:
             seen, back = self._arm_seen_at, self._arm_back_since
@@ -325,8 +329,12 @@ class Orchestrator:
             seen is not None
             and back is not None
             and now - seen < (self.cfg.link_quiet_s or 1.0)
-            and now - back >= self.cfg.resume_settle_s
+            and now - max(back, self._link_fault_at) >= self.cfg.resume_settle_s
         )
+
+    def _arm_heard_since(self, t: float) -> bool:
+        with self._arm_lock:
+            return self._arm_seen_at is not None and self._arm_seen_at > t
 
     def _auto_resume_due(self) -> bool:
         """A resumable fault, and every required service back for `resume_settle_s`."""
@@ -334,7 +342,7 @@ class Orchestrator:
         return (
             self._resumable_fault
             and not self._estopped
-            and (self._loss_deadline is None or bool(self._lost_in_step))
+            and (self._loss_deadline is None or bool(self._lost_in_step) or self._awaiting_link)
             and (not self._awaiting_link or self._link_settled())
             and self.machine.state_id == "fault"
             and since is not None
@@ -842,7 +850,11 @@ class Orchestrator:
             heard = f"no arm state for {quiet_s:.1f} s" if quiet else "the arm heard none of ours"
             with self._lock:
                 self._awaiting_link = True
-            self._fault(f"{why}; {LOST}link ({heard})", resumable=True)
+                self._link_fault_at = time.monotonic()
+                # the arm not heard again by then (its process hung, its link gone for
+                # good) and no service seen gone: the trial ends
+                self._loss_deadline = self._link_fault_at + self.cfg.lost_grace_s
+            self._fault(f"{why}; {LOST}link ({heard})", resumable=True, provisional=True)
         elif request_failed and self.cfg.resume_after_fault and self.cfg.lost_grace_s > 0:
             with self._lock:
                 self._loss_deadline = time.monotonic() + self.cfg.lost_grace_s
@@ -852,19 +864,27 @@ class Orchestrator:
 
     def _expire_provisional(self) -> None:
         """A fault kept resumable after an unanswered request, with no service seen gone
-        within `lost_grace_s`: a real failure, and the trial ends here."""
+        within `lost_grace_s` (and, for a lost link's, the arm not heard again): a real
+        failure, and the trial ends here."""
         with self._lock:
+            link = self._awaiting_link
             due = (
                 self._resumable_fault
                 and self._loss_deadline is not None
                 and not self._lost_in_step
                 and time.monotonic() > self._loss_deadline
+                and not (link and self._arm_heard_since(self._link_fault_at))
             )
             if not due:
                 return
             self._resumable_fault = False
             self._loss_deadline = None
-        log.info("no service went away within %.0f s: the trial ends", self.cfg.lost_grace_s)
+            self._awaiting_link = False
+        log.info(
+            "%s within %.0f s: the trial ends",
+            "the arm was not heard again" if link else "no service went away",
+            self.cfg.lost_grace_s,
+        )
         if self.run is not None:
             self.trial_pub.put(self.summary())
 
@@ -882,15 +902,16 @@ class Orchestrator:
         if run is not None:
             run.ended_because = f"fault: {why}"  # cleared if it resumes
         with self._lock:
-            if not provisional:
+            if self.machine.state_id in RetrievalMachineActive or self.machine.state_id == "paused":
+                self.send("fail", why + ("; resumes when all are back" if resumable else ""))
+                resumable = resumable and not self._estopped
+                self._resumable_fault = resumable
+            else:  # an e-stop got there first
+                resumable = False
+            if not provisional or not resumable:
                 self._loss_deadline = None
             if not resumable:
                 self._awaiting_link = False
-            if self.machine.state_id in RetrievalMachineActive or self.machine.state_id == "paused":
-                self.send("fail", why + ("; resumes when all are back" if resumable else ""))
-                self._resumable_fault = resumable and not self._estopped
-            else:  # an e-stop got there first
-                resumable = False
         if run is not None and not resumable:
             self.trial_pub.put(self.summary())
 

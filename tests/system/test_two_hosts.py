@@ -478,6 +478,7 @@ def test_a_link_blip_under_the_lease_stops_the_arm_and_the_trial_resumes(
     time.sleep(1.5)
     _sh("ip", "-n", hosts.robot, "link", "set", hosts.robot_dev, "up")
     up = time.time()
+    assert up - down < 2.5, f"the blip took {up - down:.1f} s: not under the 3 s lease"
     still = robot_side.wait(1.0, after=down, kind="moving", value=False)
     assert still and still["t"] - down < 2.0, (
         f"the arm went on moving with no orchestrator state coming\n{hosts.logs(20)}"
@@ -498,11 +499,16 @@ def test_a_link_blip_under_the_lease_stops_the_arm_and_the_trial_resumes(
         lost = [e["name"] for e in laptop_side.events if e["kind"] == "alive" and not e["up"]
                 and e["t"] >= down]  # fmt: skip
     report(record_property, "blip_liveliness_lost", ",".join(lost) or "none")
+    # Under the lease no token goes, and the fault is the lost link's. (Were TCP's
+    # retransmission back-off after the link's return to outlast the lease on a slow host,
+    # the tokens would go and the fault would be a lost service's, resumed the older way:
+    # not seen here in 5 runs; the test then says so rather than passing on that path.)
+    assert not lost, f"liveliness lost in a 1.5 s blip: {lost}\n{hosts.logs(40)}"
+    assert "lost link (" in fault, fault
     trial.join(200.0)
     assert result and isinstance(result[0], dict), f"the trial did not end: {result}"
     assert not result[0]["ended_because"].startswith("fault"), result[0]
     report(record_property, "blip_trial_ended_because", result[0]["ended_because"])
-    assert up - down < 3.0
 
 
 def _orchestrator_log(hosts: TwoHosts) -> list[str]:

@@ -457,44 +457,85 @@ def _arm_state_now():
                     moving=False)  # fmt: skip
 
 
-@pytest.mark.parametrize("sign", ["quiet", "arm_stopped"])
+@pytest.mark.parametrize("sign", ["quiet", "arm_stopped", "arm_hung"])
 def test_a_link_blip_under_the_lease_is_a_lost_links_fault_that_resumes_once_the_arm_is_heard(
     sign: str,
 ):
     """A blip shorter than the Zenoh lease takes no service's liveliness. Its signs: a
     request goes unanswered while the arm's states stay away (quiet), or the arm stops the
-    motion for want of our states. Either way the fault is a lost link's, not provisional:
-    it resumes, but only once the arm's states have come again for resume_settle_s."""
+    motion for want of our states. Either way the fault is a lost link's: it resumes once
+    the arm's states have come for resume_settle_s after the fault (also where they never
+    stopped: a one-way loss). An arm never heard again within lost_grace_s (its process
+    hung while its session lives on) ends the trial, as an unanswered request does."""
     from leafbot.services.arm.heartbeat import SILENT
     from leafbot.services.orchestrator.service import LOST, Orchestrator, StepFailed, TrialRun
 
-    orch = _offline_orchestrator(all_alive=True)
+    published: list[object] = []
+    orch = _offline_orchestrator(published, all_alive=True)
     orch._all_back_since -= orch.cfg.resume_settle_s  # everything up for long
     orch.run = TrialRun(trial=1, queue=CandidateQueue())
     orch.machine.current_state_value = "offset"
     orch.on_arm_state(_arm_state_now())
+    with orch._arm_lock:  # the arm's states have come for long
+        orch._arm_back_since -= 100.0
 
     def blip(self) -> None:
-        if sign == "quiet":
-            with self._arm_lock:  # the last arm state came 2 s ago, none since
-                self._arm_seen_at -= 2.0
-            raise StepFailed("arm move_joints: request failed: Timeout", request_failed=True)
-        self.on_arm_state(_arm_state_now())  # states come; ours did not reach the arm
-        raise StepFailed(f"arm move_joints: {SILENT} for 1.0 s: stopped", link_lost=True)
+        if sign == "arm_stopped":  # states come; ours did not reach the arm
+            self.on_arm_state(_arm_state_now())
+            raise StepFailed(f"arm move_joints: {SILENT} for 1.0 s: stopped", link_lost=True)
+        with self._arm_lock:  # the last arm state came 2 s ago, none since
+            self._arm_seen_at -= 2.0
+        raise StepFailed("arm move_joints: request failed: Timeout", request_failed=True)
+
+    def settle() -> None:
+        with orch._arm_lock:
+            orch._arm_back_since -= orch.cfg.resume_settle_s
+        orch._link_fault_at -= orch.cfg.resume_settle_s
 
     orch.ACTIONS = {**Orchestrator.ACTIONS, "offset": blip}
     orch._run_until_rest()
     assert orch.machine.state_id == "fault" and orch._resumable_fault
-    assert orch._loss_deadline is None  # not provisional: the trial does not end on a timer
-    heard = "no arm state for 2.0 s" if sign == "quiet" else "the arm heard none of ours"
+    heard = "the arm heard none of ours" if sign == "arm_stopped" else "no arm state for 2.0 s"
     assert f"{LOST}link ({heard})" in orch.run.ended_because
+    if sign == "arm_hung":
+        assert not orch._auto_resume_due()
+        orch._loss_deadline -= orch.cfg.lost_grace_s + 1.0
+        orch._expire_provisional()
+        assert not orch._resumable_fault and not orch._awaiting_link
+        summaries = [m for m in published if type(m).__name__ == "TrialSummary"]
+        assert len(summaries) == 1 and "lost link" in summaries[0].ended_because
+        return
     if sign == "quiet":
         assert not orch._auto_resume_due()  # the link is still quiet
         orch.on_arm_state(_arm_state_now())  # back
-    assert not orch._auto_resume_due()  # heard again only just now: not yet settled
-    with orch._arm_lock:
-        orch._arm_back_since -= orch.cfg.resume_settle_s
+    assert not orch._auto_resume_due()  # heard, but not for resume_settle_s since the fault
+    settle()
     assert orch._auto_resume_due()
+    orch._loss_deadline -= orch.cfg.lost_grace_s + 1.0  # heard again: no deadline ends it
+    orch._expire_provisional()
+    assert orch._resumable_fault and orch._auto_resume_due()
+
+
+def test_the_loop_counts_the_faults_a_trial_resumed_from_by_itself():
+    """Each resume the loop makes by itself counts towards max_resumes."""
+    import threading
+
+    from leafbot.services.orchestrator.service import TrialRun
+
+    orch = _offline_orchestrator(all_alive=True)
+    orch.run = TrialRun(trial=1, queue=CandidateQueue())
+    calls: list[bool] = []
+    orch._auto_resume_due = lambda: not calls  # one fault, due now
+
+    def begin(resume_only: bool = False) -> None:
+        calls.append(resume_only)
+        orch.ctx.stop.set()
+
+    orch._begin = begin
+    worker = threading.Thread(target=orch.loop, daemon=True)
+    worker.start()
+    worker.join(5.0)
+    assert calls == [True] and orch.run.auto_resumes == 1
 
 
 def test_an_unanswered_request_while_the_arm_is_heard_stays_provisional():
