@@ -152,6 +152,7 @@ class OrchestratorSection(_Section, frozen=True):
     resume_settle_s: NonNegative = 1.0
     lost_grace_s: NonNegative = 6.0
     link_quiet_s: NonNegative = 1.0
+    request_retries: Annotated[int, msgspec.Meta(ge=0)] = 1
     max_resumes: Annotated[int, msgspec.Meta(ge=0)] = 10
 
 

@@ -731,6 +731,9 @@ def run(ctx: ServiceContext) -> None:
         )
 
     cloud = CloudCache.from_config(cfg)
+    # the motion last started: a command sent again with its id (the orchestrator repeats
+    # one it got no reply to) is answered as the first was, and nothing starts twice
+    started = {"planned_s": 0.0}
 
     def handle(cmd: ArmCommand) -> ArmReply:
         if cmd.kind == "check":
@@ -743,6 +746,9 @@ def run(ctx: ServiceContext) -> None:
             if cmd.kind == "stop":
                 sim.stop(now)
                 return reply(cmd, True)
+            if cmd.command_id and cmd.command_id == sim.command_id:
+                log.info("%s %s again: answered as before", cmd.kind, cmd.command_id)
+                return reply(cmd, True, planned_duration_s=started["planned_s"])
             if sim.moving:
                 return reply(cmd, False, f"busy with {sim.command_id}")
             try:
@@ -763,6 +769,7 @@ def run(ctx: ServiceContext) -> None:
                 return reply(cmd, False, str(exc))
             ok, why = sim.start(traj, cmd.command_id, now)
             if ok:
+                started["planned_s"] = float(traj.duration_s)
                 heartbeat.motion_started(cmd.header.source, time.monotonic())
             return reply(cmd, ok, why, planned_duration_s=float(traj.duration_s))
 

@@ -104,12 +104,23 @@ def run(ctx: ServiceContext) -> None:
     period_s = 1.0 / ctx.config.cutter.status_rate_hz  # real time: the rate on the wire
     last: dict[str, object] = {"status": None, "command_id": "", "next_due": 0.0}
     lock = threading.Lock()
+    # the last command's answer: one sent again with its id (the orchestrator repeats one it
+    # got no reply to) is answered the same, and not done twice (a second cut, refused)
+    answered: dict[str, tuple[bool, str]] = {}
 
     def handle(cmd: CutterCommand) -> CutterReply:
-        accepted, reason = backend.command(cmd.kind)
-        if not accepted:
-            log.info("refused %s: %s", cmd.kind, reason)
         with lock:
+            again = answered.get(cmd.command_id) if cmd.command_id else None
+        if again is not None:
+            log.info("%s %s again: answered as before", cmd.kind, cmd.command_id)
+            accepted, reason = again
+        else:
+            accepted, reason = backend.command(cmd.kind)
+            if not accepted:
+                log.info("refused %s: %s", cmd.kind, reason)
+        with lock:
+            answered.clear()
+            answered[cmd.command_id] = (accepted, reason)
             last["command_id"] = cmd.command_id
         publish(force=True)
         return CutterReply(

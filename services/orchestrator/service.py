@@ -259,7 +259,8 @@ class Orchestrator:
                 self.send("emergency_stop", why)
 
     def _safe_stop(self) -> None:
-        for fn in (self._stop_arm, self._disarm):
+        # no retries: the stop and the disarm go out at once, each waits 0.5 s at most
+        for fn in (self._stop_arm, lambda: self.cutter("disarm", timeout_s=0.5, retries=0)):
             try:
                 fn()
             except Exception as exc:
@@ -368,16 +369,30 @@ class Orchestrator:
         if self._interrupt.is_set() or self.ctx.stop.is_set():
             raise Stopped(self._interrupt_kind or "service stopping")
 
+    def _request(self, who: str, key: str, cmd, reply_type, timeout_s: float, retries: int):
+        """A request, sent again (the same command, the same id: the services answer a
+        repeat without doing it twice) up to `retries` times while it goes unanswered;
+        then the step fails as an unanswered request."""
+        for attempt in range(retries + 1):
+            try:
+                return self.ctx.bus.request(key, cmd, reply_type, timeout_s=timeout_s)
+            except RequestError as exc:
+                if attempt == retries:
+                    raise StepFailed(f"{who} {cmd.kind}: {exc}", request_failed=True) from exc
+                log.warning("%s %s: %s; sending it again", who, cmd.kind, exc)
+                self.check_interrupt()
+        raise AssertionError("unreachable")
+
     def arm(self, kind: str, **fields) -> ArmReply:
         cid = _cid(kind)
         cmd = ArmCommand(header=self.state_pub.header("base"), command_id=cid, kind=kind, **fields)
-        # a motion command is answered at once; a check plans, which takes longer
-        timeout_s = self.cfg.check_timeout_s if kind == "check" else 2.0
-        try:
-            reply = self.ctx.bus.request(keys.ARM_CMD, cmd, ArmReply, timeout_s=timeout_s)
-        except RequestError as exc:
-            raise StepFailed(f"arm {kind}: {exc}", request_failed=True) from exc
-        return reply
+        # a motion command is answered at once and is sent again while unanswered; a check
+        # plans, which takes longer, and is not (it already waits check_timeout_s)
+        if kind == "check":
+            timeout_s, retries = self.cfg.check_timeout_s, 0
+        else:
+            timeout_s, retries = 2.0, self.cfg.request_retries
+        return self._request("arm", keys.ARM_CMD, cmd, ArmReply, timeout_s, retries)
 
     def move(self, kind: str, **fields) -> tuple[bool, str, float]:
         """Command a motion and wait for its end; (succeeded, reason, robot seconds)."""
@@ -408,12 +423,10 @@ class Orchestrator:
             if time.monotonic() > deadline:
                 raise StepFailed(f"arm {kind} did not finish within {timeout:.1f} s")
 
-    def cutter(self, kind: str, timeout_s: float = 2.0) -> CutterReply:
+    def cutter(self, kind: str, timeout_s: float = 2.0, retries: int | None = None) -> CutterReply:
         cmd = CutterCommand(header=self.state_pub.header("base"), command_id=_cid(kind), kind=kind)
-        try:
-            return self.ctx.bus.request(keys.CUTTER_CMD, cmd, CutterReply, timeout_s=timeout_s)
-        except RequestError as exc:
-            raise StepFailed(f"cutter {kind}: {exc}", request_failed=True) from exc
+        n = self.cfg.request_retries if retries is None else retries
+        return self._request("cutter", keys.CUTTER_CMD, cmd, CutterReply, timeout_s, n)
 
     def perceive_fresh(self) -> LeafCandidates:
         """Candidates from a frame taken after now (the arm is still)."""

@@ -66,6 +66,10 @@ def test_arm_service_moves_stops_and_refuses(tmp_path: Path) -> None:
         _wait(lambda: latest().moving and latest().command_id == "m1", 5, "moving")
         busy = cmd("move_joints", "m2", joints_rad=[float(v) for v in home])
         assert not busy.accepted and busy.reason
+        # the same command sent again (its reply lost): answered as the first, not restarted
+        again = cmd("move_joints", "m1", joints_rad=[float(v) for v in goal])
+        assert again.accepted and again.planned_duration_s == r.planned_duration_s
+        assert latest().moving and latest().command_id == "m1"
         # stop halts within about one control cycle (40 ms at 25 Hz), here within 3 states
         sent = time.monotonic()
         assert cmd("stop", "s1").accepted

@@ -94,10 +94,15 @@ def test_service_over_the_firmware_pty(tmp_path: Path) -> None:
         procs.append(svc)
         _wait(lambda: statuses and statuses[-1].link_ok, 30, "status from the service")
 
-        def cmd(kind: str) -> CutterReply:
+        sent = [0]
+
+        def cmd(kind: str, command_id: str = "") -> CutterReply:
+            sent[0] += 1  # a new id per command: a repeated id is a repeat of its command
             return bus.request(
                 keys.CUTTER_CMD,
-                CutterCommand(header=bus.header(), command_id=kind, kind=kind),
+                CutterCommand(
+                    header=bus.header(), command_id=command_id or f"{kind}-{sent[0]}", kind=kind
+                ),
                 CutterReply,
                 timeout_s=3.0,
             )
@@ -118,6 +123,17 @@ def test_service_over_the_firmware_pty(tmp_path: Path) -> None:
             "the gates closed",
         )
         assert done.state == "ARMED"
+        # a command sent again with its id (a reply lost on the way) is answered as the
+        # first was and not done twice: one more cut, not two
+        assert cmd("open").accepted
+        _wait(lambda: not statuses[-1].gates_closed and statuses[-1], 5, "the gates open")
+        time.sleep(0.4)
+        once = cmd("cut", "cut-again")
+        twice = cmd("cut", "cut-again")
+        assert once.accepted and (twice.accepted, twice.reason) == (once.accepted, once.reason)
+        _wait(lambda: statuses[-1].cut_count == 2 and statuses[-1].gates_closed, 5, "closed")
+        time.sleep(0.5)
+        assert statuses[-1].cut_count == 2
         # status at >= 10 Hz
         n0, t0 = len(statuses), time.monotonic()
         time.sleep(1.0)

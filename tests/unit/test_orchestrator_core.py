@@ -577,3 +577,52 @@ def test_a_trial_resumes_by_itself_at_most_max_resumes_times():
     assert f"{LOST}arm" in orch.run.ended_because and "no more" in orch.run.ended_because
     summaries = [m for m in published if type(m).__name__ == "TrialSummary"]
     assert len(summaries) == 1
+
+
+def test_an_unanswered_command_is_sent_again_with_its_id_then_the_step_fails():
+    """A motion or cutter command unanswered in time is sent again, the same command with
+    the same id (the services answer a repeat as the first), request_retries times; then
+    the step fails as an unanswered request. A viability check and the safe stop are sent
+    once."""
+    from leafbot.schemas import CutterReply, Header
+    from leafbot.services.bus.errors import RequestTimeout
+    from leafbot.services.orchestrator.service import StepFailed
+
+    orch = _offline_orchestrator()
+    sent: list[object] = []
+    failures = [0]
+    h = Header(stamp_ns=0, seq=1, frame_id="base", source="t")
+
+    def request(key, cmd, reply_type, timeout_s):
+        sent.append(cmd)
+        if failures[0] > 0:
+            failures[0] -= 1
+            raise RequestTimeout(key, "no reply")
+        return reply_type(header=h, command_id=cmd.command_id, accepted=True)
+
+    orch.ctx.bus.request = request
+    assert orch.cfg.request_retries == 1
+    failures[0] = 1  # the first goes unanswered, the second is answered
+    assert orch.arm("home").accepted
+    assert len(sent) == 2 and sent[0] is sent[1]  # the same command, the same id
+    sent.clear()
+    failures[0] = 1
+    assert isinstance(orch.cutter("arm"), CutterReply) and len(sent) == 2
+    sent.clear()
+    failures[0] = 2  # unanswered twice: the step fails
+    with pytest.raises(StepFailed) as failed:
+        orch.arm("move_linear", pose=Pose(position=(0.4, 0.0, 0.3)))
+    assert failed.value.request_failed and "arm move_linear" in str(failed.value)
+    assert len(sent) == 2
+    sent.clear()
+    failures[0] = 1
+    with pytest.raises(StepFailed):
+        orch.arm("check", pose=Pose(position=(0.4, 0.0, 0.3)))
+    assert len(sent) == 1
+    orch = _offline_orchestrator()  # its own safe stop, not the test's stand-in
+    orch.ctx.bus.request = request
+    del orch._safe_stop
+    sent.clear()
+    failures[0] = 4
+    orch._safe_stop()  # a stop and a disarm, each once, both unanswered: no exception
+    assert [c.kind for c in sent] == ["stop", "disarm"]
