@@ -98,8 +98,9 @@ class ArmState(Message, frozen=True, kw_only=True):
 
 class ArmCommand(Message, frozen=True, kw_only=True):
     """A motion or a check. `pose` targets the frame `frame` (default the cutter).
-    `command_id`: new for every command; a motion sent again with the id of the one last
-    started (its reply was lost) is answered as that one was, and nothing starts twice."""
+    `command_id`: new for every command; a motion sent again with the id and kind of one
+    of the last 32 started (its reply was lost) is answered as that one was, and nothing
+    starts twice."""
 
     command_id: str
     kind: ArmCommandKind
@@ -153,8 +154,9 @@ class CutterStatus(Message, frozen=True, kw_only=True):
 
 
 class CutterCommand(Message, frozen=True, kw_only=True):
-    """`command_id`: new for every command; one sent again with the last command's id (its
-    reply was lost) is answered as that one was, and not done twice."""
+    """`command_id`: new for every command; a cut sent again with the id of one of the last
+    32 cuts (its reply was lost) is answered as that one was, and not done twice; the
+    other kinds are idempotent, and a repeat is done again."""
 
     command_id: str
     kind: Literal["arm", "disarm", "open", "cut", "clear_fault"]

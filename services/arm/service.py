@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -731,9 +731,10 @@ def run(ctx: ServiceContext) -> None:
         )
 
     cloud = CloudCache.from_config(cfg)
-    # the motion last started: a command sent again with its id (the orchestrator repeats
-    # one it got no reply to) is answered as the first was, and nothing starts twice
-    started = {"planned_s": 0.0}
+    # the motions last started, by id: one sent again with its id and kind (the
+    # orchestrator repeats one it got no reply to) is answered as the first was, and
+    # nothing starts twice, even after later commands
+    started: OrderedDict[str, tuple[str, float]] = OrderedDict()
 
     def handle(cmd: ArmCommand) -> ArmReply:
         if cmd.kind == "check":
@@ -746,9 +747,10 @@ def run(ctx: ServiceContext) -> None:
             if cmd.kind == "stop":
                 sim.stop(now)
                 return reply(cmd, True)
-            if cmd.command_id and cmd.command_id == sim.command_id:
+            first = started.get(cmd.command_id) if cmd.command_id else None
+            if first is not None and first[0] == cmd.kind:
                 log.info("%s %s again: answered as before", cmd.kind, cmd.command_id)
-                return reply(cmd, True, planned_duration_s=started["planned_s"])
+                return reply(cmd, True, planned_duration_s=first[1])
             if sim.moving:
                 return reply(cmd, False, f"busy with {sim.command_id}")
             try:
@@ -769,7 +771,9 @@ def run(ctx: ServiceContext) -> None:
                 return reply(cmd, False, str(exc))
             ok, why = sim.start(traj, cmd.command_id, now)
             if ok:
-                started["planned_s"] = float(traj.duration_s)
+                started[cmd.command_id] = (cmd.kind, float(traj.duration_s))
+                while len(started) > 32:
+                    started.popitem(last=False)
                 heartbeat.motion_started(cmd.header.source, time.monotonic())
             return reply(cmd, ok, why, planned_duration_s=float(traj.duration_s))
 

@@ -258,6 +258,8 @@ class Bus:
                     raise RequestError(full, str(exc)) from exc
             err = reply.err
             text = err.payload.to_string() if err is not None else "unknown error"
+            if text == "Timeout":  # Zenoh's own answer to a query nobody answered in time
+                raise RequestTimeout(full, f"no reply within {timeout_s:.2f} s (Timeout)")
             raise RequestError(full, text)
         raise RequestTimeout(full, f"no reply within {timeout_s:.2f} s (is the service running?)")
 

@@ -37,7 +37,7 @@ from leafbot.schemas import (
     keys,
 )
 from leafbot.services.arm.heartbeat import SILENT as ARM_SILENT
-from leafbot.services.bus import Latest, RequestError
+from leafbot.services.bus import Latest, RequestError, RequestTimeout
 
 from .machine import RetrievalMachine
 from .retrieval import CandidateQueue, Target, outline_ok, size_ok
@@ -260,7 +260,10 @@ class Orchestrator:
 
     def _safe_stop(self) -> None:
         # no retries: the stop and the disarm go out at once, each waits 0.5 s at most
-        for fn in (self._stop_arm, lambda: self.cutter("disarm", timeout_s=0.5, retries=0)):
+        for fn in (
+            self._stop_arm,
+            lambda: self.cutter("disarm", timeout_s=0.5, retries=0, interruptible=False),
+        ):
             try:
                 fn()
             except Exception as exc:
@@ -369,18 +372,36 @@ class Orchestrator:
         if self._interrupt.is_set() or self.ctx.stop.is_set():
             raise Stopped(self._interrupt_kind or "service stopping")
 
-    def _request(self, who: str, key: str, cmd, reply_type, timeout_s: float, retries: int):
+    def _request(
+        self,
+        who: str,
+        key: str,
+        cmd,
+        reply_type,
+        timeout_s: float,
+        retries: int,
+        interruptible: bool = True,
+    ):
         """A request, sent again (the same command, the same id: the services answer a
-        repeat without doing it twice) up to `retries` times while it goes unanswered;
-        then the step fails as an unanswered request."""
+        repeat without doing it twice) up to `retries` times while it goes unanswered (an
+        error reply is not sent again); then the step fails as an unanswered request.
+        `interruptible`: nothing goes out, and no reply is acted on, once an e-stop, a pause
+        or a lost service has interrupted the step (the safe stop's own disarm is not)."""
         for attempt in range(retries + 1):
+            if interruptible:
+                self.check_interrupt()
             try:
-                return self.ctx.bus.request(key, cmd, reply_type, timeout_s=timeout_s)
-            except RequestError as exc:
+                reply = self.ctx.bus.request(key, cmd, reply_type, timeout_s=timeout_s)
+            except RequestTimeout as exc:
                 if attempt == retries:
                     raise StepFailed(f"{who} {cmd.kind}: {exc}", request_failed=True) from exc
                 log.warning("%s %s: %s; sending it again", who, cmd.kind, exc)
+                continue
+            except RequestError as exc:
+                raise StepFailed(f"{who} {cmd.kind}: {exc}", request_failed=True) from exc
+            if interruptible:
                 self.check_interrupt()
+            return reply
         raise AssertionError("unreachable")
 
     def arm(self, kind: str, **fields) -> ArmReply:
@@ -423,10 +444,18 @@ class Orchestrator:
             if time.monotonic() > deadline:
                 raise StepFailed(f"arm {kind} did not finish within {timeout:.1f} s")
 
-    def cutter(self, kind: str, timeout_s: float = 2.0, retries: int | None = None) -> CutterReply:
+    def cutter(
+        self,
+        kind: str,
+        timeout_s: float = 2.0,
+        retries: int | None = None,
+        interruptible: bool = True,
+    ) -> CutterReply:
         cmd = CutterCommand(header=self.state_pub.header("base"), command_id=_cid(kind), kind=kind)
         n = self.cfg.request_retries if retries is None else retries
-        return self._request("cutter", keys.CUTTER_CMD, cmd, CutterReply, timeout_s, n)
+        return self._request(
+            "cutter", keys.CUTTER_CMD, cmd, CutterReply, timeout_s, n, interruptible
+        )
 
     def perceive_fresh(self) -> LeafCandidates:
         """Candidates from a frame taken after now (the arm is still)."""

@@ -63,6 +63,7 @@ def test_arm_service_moves_stops_and_refuses(tmp_path: Path) -> None:
         goal = home + np.array([0.6, 0.0, 0.0, 0.0, 0.0, 0.0])
         r = cmd("move_joints", "m1", joints_rad=[float(v) for v in goal])
         assert r.accepted and r.planned_duration_s > 1.0, r.reason
+        m1_planned_s = r.planned_duration_s
         _wait(lambda: latest().moving and latest().command_id == "m1", 5, "moving")
         busy = cmd("move_joints", "m2", joints_rad=[float(v) for v in home])
         assert not busy.accepted and busy.reason
@@ -100,6 +101,17 @@ def test_arm_service_moves_stops_and_refuses(tmp_path: Path) -> None:
         time.sleep(0.2)
         assert not latest().moving
         np.testing.assert_allclose(latest().joints_rad, q_stop, atol=1e-9)
+
+        # m1 again, late, after the stop and another motion (m3, done): answered as before,
+        # and nothing moves
+        back = q_stop + np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0])
+        assert cmd("move_joints", "m3", joints_rad=[float(v) for v in back]).accepted
+        _wait(lambda: latest().command_id == "m3" and latest().phase == "succeeded", 5, "m3")
+        late = cmd("move_joints", "m1", joints_rad=[float(v) for v in goal])
+        assert late.accepted and late.planned_duration_s == m1_planned_s
+        time.sleep(0.3)
+        assert not latest().moving and latest().command_id == "m3"
+        np.testing.assert_allclose(latest().joints_rad, back, atol=1e-9)
     finally:
         cluster.stop_all()
         bus.close()

@@ -134,6 +134,14 @@ def test_service_over_the_firmware_pty(tmp_path: Path) -> None:
         _wait(lambda: statuses[-1].cut_count == 2 and statuses[-1].gates_closed, 5, "closed")
         time.sleep(0.5)
         assert statuses[-1].cut_count == 2
+        # ... also when it comes late, after another command
+        assert cmd("open").accepted
+        _wait(lambda: not statuses[-1].gates_closed and statuses[-1], 5, "the gates open")
+        time.sleep(0.4)
+        late = cmd("cut", "cut-again")
+        assert (late.accepted, late.reason) == (once.accepted, once.reason)
+        time.sleep(0.5)
+        assert statuses[-1].cut_count == 2 and not statuses[-1].gates_closed
         # status at >= 10 Hz
         n0, t0 = len(statuses), time.monotonic()
         time.sleep(1.0)

@@ -582,11 +582,11 @@ def test_a_trial_resumes_by_itself_at_most_max_resumes_times():
 def test_an_unanswered_command_is_sent_again_with_its_id_then_the_step_fails():
     """A motion or cutter command unanswered in time is sent again, the same command with
     the same id (the services answer a repeat as the first), request_retries times; then
-    the step fails as an unanswered request. A viability check and the safe stop are sent
-    once."""
+    the step fails as an unanswered request. An error reply, a viability check and the
+    safe stop are sent once; after an e-stop nothing but the safe stop goes out."""
     from leafbot.schemas import CutterReply, Header
-    from leafbot.services.bus.errors import RequestTimeout
-    from leafbot.services.orchestrator.service import StepFailed
+    from leafbot.services.bus.errors import RequestError, RequestTimeout
+    from leafbot.services.orchestrator.service import StepFailed, Stopped
 
     orch = _offline_orchestrator()
     sent: list[object] = []
@@ -619,10 +619,23 @@ def test_an_unanswered_command_is_sent_again_with_its_id_then_the_step_fails():
     with pytest.raises(StepFailed):
         orch.arm("check", pose=Pose(position=(0.4, 0.0, 0.3)))
     assert len(sent) == 1
+    sent.clear()
+    orch.ctx.bus.request = lambda *a, **k: (sent.append(a), raise_(RequestError(a[0], "boom")))
+    with pytest.raises(StepFailed):  # an error reply: the service answered, no repeat
+        orch.cutter("cut")
+    assert len(sent) == 1
     orch = _offline_orchestrator()  # its own safe stop, not the test's stand-in
     orch.ctx.bus.request = request
     del orch._safe_stop
     sent.clear()
     failures[0] = 4
+    orch._estopped = True
+    with pytest.raises(Stopped):  # nothing goes out once an e-stop has come
+        orch.arm("move_linear", pose=Pose(position=(0.4, 0.0, 0.3)))
+    assert sent == []
     orch._safe_stop()  # a stop and a disarm, each once, both unanswered: no exception
     assert [c.kind for c in sent] == ["stop", "disarm"]
+
+
+def raise_(exc: Exception):
+    raise exc
