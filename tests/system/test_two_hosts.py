@@ -220,6 +220,14 @@ class TwoHosts:
         assert done.returncode == 0, done.stderr[-3000:] + self.logs()
         return json.loads(done.stdout.strip().splitlines()[-1])
 
+    def cut_link(self, seconds: float) -> tuple[float, float]:
+        """The link between the hosts down for `seconds`; (down, up) in time.time()."""
+        down = time.time()
+        _sh("ip", "-n", self.robot, "link", "set", self.robot_dev, "down")
+        time.sleep(seconds)
+        _sh("ip", "-n", self.robot, "link", "set", self.robot_dev, "up")
+        return down, time.time()
+
     def logs(self, n: int = 8) -> str:
         out = []
         for name in self.procs:
@@ -373,11 +381,7 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     assert moving, f"the trial never reached an approach: {result}\n{hosts.logs(20)}"
     faults_before = _logged_transitions(hosts, "FAULT")
     resumes_before = _logged_resumes(hosts)
-    down = time.time()
-    _sh("ip", "-n", hosts.robot, "link", "set", hosts.robot_dev, "down")
-    time.sleep(5.0)
-    _sh("ip", "-n", hosts.robot, "link", "set", hosts.robot_dev, "up")
-    up = time.time()
+    down, up = hosts.cut_link(5.0)
     # The robot side must not rely on liveliness to learn of the loss in time. Its router
     # keeps the laptop's sessions until the link carries again: its sends to the laptop
     # (depth frames) fill the socket within the lease, and Zenoh's close of an expired
@@ -473,11 +477,7 @@ def test_a_link_blip_under_the_lease_stops_the_arm_and_the_trial_resumes(
     assert moving, f"the arm did not move to the offset pose\n{hosts.logs(20)}"
     faults_before = _logged_transitions(hosts, "FAULT")
     resumes_before = _logged_resumes(hosts)
-    down = time.time()
-    _sh("ip", "-n", hosts.robot, "link", "set", hosts.robot_dev, "down")
-    time.sleep(1.5)
-    _sh("ip", "-n", hosts.robot, "link", "set", hosts.robot_dev, "up")
-    up = time.time()
+    down, up = hosts.cut_link(1.5)
     assert up - down < 2.5, f"the blip took {up - down:.1f} s: not under the 3 s lease"
     still = robot_side.wait(1.0, after=down, kind="moving", value=False)
     assert still and still["t"] - down < 2.0, (
