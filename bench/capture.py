@@ -14,10 +14,11 @@ winner with `leafbot demo`.
 
 Each `--set` (repeatable, `key=value`, or several separated by spaces) is run against the
 defaults on the same scenes (the baseline); it prints viable, captured (and the rate), cut
-clean, collisions, and why the others failed: a collision, the blade not in the chamber past
-its side ("width"),
-through its slot ("slot") or out of its opening ("base out": the cut pose lies inside the
-blade), or a reversed midrib ("flip"); and the mean robot seconds of a viable leaf's moves,
+clean, the reachable leaves left out as partly hidden ("hidden") or for an unsure stem end
+("unsure", orchestrator.min_stem_confidence), collisions, and why the others failed: a
+collision, the blade not in the chamber past its side ("width"), through its slot ("slot")
+or out of its opening ("base out": the cut pose lies inside the blade), or a reversed
+midrib ("flip"); and the mean robot seconds of a viable leaf's moves,
 as the orchestrator makes them: out to the offset pose, in along the line, back home.
 
 `--collisions` also prints a line per collision of the defaults: the branch hit (its radius),
@@ -170,7 +171,12 @@ def judge_view(s: Setup, canopy, frame, collisions: list[dict] | None = None) ->
 
     from leafbot.schemas import Header, Pose
     from leafbot.services.arm.service import CloudCache, check_leaf
-    from leafbot.services.orchestrator.retrieval import outline_ok, plan_retrieval, size_ok
+    from leafbot.services.orchestrator.retrieval import (
+        outline_ok,
+        plan_retrieval,
+        size_ok,
+        stem_ok,
+    )
     from leafbot.services.perception.service import process
     from leafbot.services.world.judge import judge_cut
 
@@ -201,6 +207,9 @@ def judge_view(s: Setup, canopy, frame, collisions: list[dict] | None = None) ->
             continue
         if not outline_ok(c, o.max_hidden_outline)[0]:
             out["partly hidden"] += 1
+            continue
+        if not stem_ok(c, o.min_stem_confidence)[0]:
+            out["unsure stem"] += 1
             continue
         out["viable"] += 1
         to_offset = planner.joint_move(model.home_q, np.asarray(res.offset_joints_rad))
@@ -372,14 +381,14 @@ def run(args: argparse.Namespace) -> int:
         "viable, judged at the cut pose it chose"
     )
     wn = max(len(name) for name in totals) + 2
-    head = f"{'':{wn}}{'viable':>7}{'captured':>9}{'rate':>7}{'clean':>6}{'hidden':>7}"
+    head = f"{'':{wn}}{'viable':>7}{'captured':>9}{'rate':>7}{'clean':>6}{'hidden':>7}{'unsure':>7}"
     print(head + "".join(f"{f:>10}" for f in FAILURES) + "".join(f"{k:>11}" for k in columns))
     ref = totals["defaults"]
     for name, t in totals.items():
         rate = t["captured"] / t["viable"] if t["viable"] else float("nan")
         line = (
             f"{name:{wn}}{t['viable']:7d}{t['captured']:9d}{rate:7.2f}{t['clean']:6d}"
-            f"{t['partly hidden']:7d}"
+            f"{t['partly hidden']:7d}{t['unsure stem']:7d}"
             + "".join(f"{t[f]:10d}" for f in FAILURES)
             + "".join(
                 f"{t[k] / t['viable'] if t['viable'] else float('nan'):11.2f}" for k in columns

@@ -147,6 +147,8 @@ class OrchestratorSection(_Section, frozen=True):
     # a leaf whose outline runs along nearer surfaces more than this (a fraction) is not
     # viable: it may go on under them (1.0: off)
     max_hidden_outline: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.05
+    # a leaf whose stem end perception is less sure of (stem_confidence) is not viable
+    min_stem_confidence: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.9
     verify: bool = True
     resume_after_fault: bool = True
     resume_settle_s: NonNegative = 1.0

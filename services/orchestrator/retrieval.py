@@ -132,6 +132,7 @@ REASON_KINDS = (
     ("is shorter than", "too small"),
     ("long does not fit the chamber", "too long"),
     ("partly hidden", "partly hidden"),
+    ("stem end unsure", "stem end unsure"),
     ("the leaf does not fit the chamber", "does not fit the chamber turned"),
     ("cut pose unreachable", "cut pose unreachable"),
     ("offset pose unreachable", "offset pose unreachable"),
@@ -161,6 +162,18 @@ def outline_ok(candidate: LeafCandidate, max_hidden: float) -> tuple[bool, str]:
     return False, (
         f"partly hidden: {hidden * 100:.0f} % of its outline runs along nearer surfaces "
         f"(at most {max_hidden * 100:.0f} %)"
+    )
+
+
+def stem_ok(candidate: LeafCandidate, min_confidence: float) -> tuple[bool, str]:
+    """Whether perception is sure enough which end is the stem (its `stem_confidence`, the
+    chance that the midrib points the right way): a leaf approached from the wrong end, or
+    cut at a stem point inside its blade, is not captured."""
+    if candidate.stem_confidence >= min_confidence:
+        return True, ""
+    return False, (
+        f"stem end unsure: {candidate.stem_confidence:.2f} that it is the right end "
+        f"(at least {min_confidence:.2f})"
     )
 
 

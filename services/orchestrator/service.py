@@ -40,7 +40,7 @@ from leafbot.services.arm.heartbeat import SILENT as ARM_SILENT
 from leafbot.services.bus import Latest, RequestError, RequestTimeout
 
 from .machine import RetrievalMachine
-from .retrieval import CandidateQueue, Target, outline_ok, size_ok
+from .retrieval import CandidateQueue, Target, outline_ok, size_ok, stem_ok
 
 log = logging.getLogger("leafbot.orchestrator")
 
@@ -539,6 +539,10 @@ class Orchestrator:
             t.label = "candidate"
         whole, why = outline_ok(c, self.cfg.max_hidden_outline)
         if reply.viable and not whole:  # reachable, but not seen whole: a candidate
+            t.label, t.reason = "candidate", why
+            return
+        sure, why = stem_ok(c, self.cfg.min_stem_confidence)
+        if reply.viable and not sure:  # reachable, but which end is the stem?
             t.label, t.reason = "candidate", why
             return
         if reply.viable:

@@ -66,7 +66,7 @@ def test_the_command_compares_a_setting_with_the_defaults() -> None:
     # both keys of one --set took effect: nothing partly hidden, and slower moves out
     one = rows["orchestrator.max_hidden_outline=1.0"]
     assert rows[both][5] == "0" and int(one[1]) > 0
-    assert float(rows[both][12]) > 1.5 * float(one[12])
+    assert float(rows[both][13]) > 1.5 * float(one[13])
     assert "scene 1/1" in proc.stderr
 
 
@@ -89,8 +89,9 @@ def test_the_bound_is_no_slower_than_the_moves_the_check_chose() -> None:
 def test_each_collision_is_explained_branch_by_branch() -> None:
     """--collisions: every collision of a viable leaf gets an account of each branch hit
     (seeds 20-21 have two: one with the branch unseen, one with it seen only in a blade's
-    margin, so left out of the cloud the check tested)."""
-    defaults = setup(config.load())
+    margin, so left out of the cloud the check tested), with the stem-confidence filter
+    off: it leaves out one of their leaves (viable 7 -> 4, collisions 2 -> 1)."""
+    defaults = setup(config.load(overrides=["orchestrator.min_stem_confidence=0"]))
     accounts: list[dict] = []
     total = {}
     for _, canopy, frame in scene_frames(defaults, range(20, 22)):

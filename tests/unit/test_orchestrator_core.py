@@ -240,6 +240,18 @@ def test_a_leaf_seen_partly_hidden_is_not_viable() -> None:
     assert outline_ok(msgspec.structs.replace(whole, hidden_outline=0.2), 1.0)[0]
 
 
+def test_a_leaf_whose_stem_end_perception_is_unsure_of_is_not_viable() -> None:
+    import msgspec
+
+    from leafbot.services.orchestrator.retrieval import reason_kind, stem_ok
+
+    sure = msgspec.structs.replace(leaf(1, (0, 0, 0)), stem_confidence=0.95)
+    assert stem_ok(sure, 0.9) == (True, "")
+    ok, why = stem_ok(msgspec.structs.replace(sure, stem_confidence=0.83), 0.9)
+    assert not ok and "0.83" in why and reason_kind(why) == "stem end unsure"
+    assert stem_ok(msgspec.structs.replace(sure, stem_confidence=0.5), 0.0)[0]  # off
+
+
 def test_reasons_for_not_viable_are_counted_by_kind() -> None:
     from leafbot.services.orchestrator.retrieval import reason_kind
 
@@ -639,3 +651,29 @@ def test_an_unanswered_command_is_sent_again_with_its_id_then_the_step_fails():
 
 def raise_(exc: Exception):
     raise exc
+
+
+def test_the_check_calls_a_reachable_leaf_with_an_unsure_stem_end_a_candidate():
+    """orchestrator.min_stem_confidence: reachable, but perception unsure which end is the
+    stem: a candidate with the reason, not viable (as a partly hidden leaf)."""
+    import msgspec
+
+    from leafbot.schemas import ArmReply, Header
+
+    orch = _offline_orchestrator()
+    orch.cfg = msgspec.structs.replace(orch.cfg, min_stem_confidence=0.9)
+    h = Header(stamp_ns=0, seq=1, frame_id="base", source="arm")
+    orch.arm = lambda kind, **f: ArmReply(
+        header=h, command_id="c1", accepted=True, viable=True, detail={"candidate": True}
+    )
+    q = CandidateQueue()
+    one = leaf(1, (0.5, 0.0, 0.4), stem=(0.45, 0.0, 0.4))
+    two = leaf(2, (0.5, 0.2, 0.4), stem=(0.45, 0.2, 0.4))
+    q.refresh([msgspec.structs.replace(one, stem_confidence=0.8),
+               msgspec.structs.replace(two, stem_confidence=0.97)])  # fmt: skip
+    by_id = {t.candidate.candidate_id: t for t in q.targets}
+    unsure, sure = by_id[1], by_id[2]
+    orch.assess(unsure)
+    orch.assess(sure)
+    assert unsure.label == "candidate" and "stem end unsure" in unsure.reason
+    assert sure.label == "viable"
