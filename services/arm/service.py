@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import OrderedDict, deque
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -32,6 +32,7 @@ from leafbot.schemas import (
     Pose,
     keys,
 )
+from leafbot.services.bus import RecentAnswers
 
 from .backend import ArmBackend
 from .clearance import (
@@ -731,10 +732,9 @@ def run(ctx: ServiceContext) -> None:
         )
 
     cloud = CloudCache.from_config(cfg)
-    # the motions last started, by id: one sent again with its id and kind (the
-    # orchestrator repeats one it got no reply to) is answered as the first was, and
-    # nothing starts twice, even after later commands
-    started: OrderedDict[str, tuple[str, float]] = OrderedDict()
+    # the motions last started, by id (kind, planned s): one sent again with its id and
+    # kind is answered as the first was, and nothing starts twice
+    started: RecentAnswers[tuple[str, float]] = RecentAnswers()
 
     def handle(cmd: ArmCommand) -> ArmReply:
         if cmd.kind == "check":
@@ -747,7 +747,7 @@ def run(ctx: ServiceContext) -> None:
             if cmd.kind == "stop":
                 sim.stop(now)
                 return reply(cmd, True)
-            first = started.get(cmd.command_id) if cmd.command_id else None
+            first = started.get(cmd.command_id)
             if first is not None and first[0] == cmd.kind:
                 log.info("%s %s again: answered as before", cmd.kind, cmd.command_id)
                 return reply(cmd, True, planned_duration_s=first[1])
@@ -771,9 +771,7 @@ def run(ctx: ServiceContext) -> None:
                 return reply(cmd, False, str(exc))
             ok, why = sim.start(traj, cmd.command_id, now)
             if ok:
-                started[cmd.command_id] = (cmd.kind, float(traj.duration_s))
-                while len(started) > 32:
-                    started.popitem(last=False)
+                started.put(cmd.command_id, (cmd.kind, float(traj.duration_s)))
                 heartbeat.motion_started(cmd.header.source, time.monotonic())
             return reply(cmd, ok, why, planned_duration_s=float(traj.duration_s))
 

@@ -1,6 +1,6 @@
 """Zenoh session, typed pub/sub, request/reply and liveliness for every service."""
 
-from .bus import Bus, BusStats, Latest, TypedPublisher
+from .bus import Bus, BusStats, Latest, RecentAnswers, TypedPublisher
 from .errors import BusConfigError, BusError, RequestError, RequestTimeout
 from .session import ZenohSettings, open_session, zenoh_config
 
@@ -10,6 +10,7 @@ __all__ = [
     "BusError",
     "BusStats",
     "Latest",
+    "RecentAnswers",
     "RequestError",
     "RequestTimeout",
     "TypedPublisher",

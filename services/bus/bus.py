@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
@@ -354,6 +354,27 @@ class AliveWatcher:
     def undeclare(self) -> None:
         self._stop.set()
         self._sub.undeclare()
+
+
+class RecentAnswers(Generic[T]):
+    """What a service answered to its last `size` commands of a kind that must not be done
+    twice, by command id: a requester that got no reply sends the same command again (the
+    orchestrator's request retries), and the repeat gets the first answer. Not locked: the
+    service calls it under the lock that orders its commands."""
+
+    def __init__(self, size: int = 32) -> None:
+        self._size = size
+        self._answers: OrderedDict[str, T] = OrderedDict()
+
+    def get(self, command_id: str) -> T | None:
+        return self._answers.get(command_id) if command_id else None
+
+    def put(self, command_id: str, answer: T) -> None:
+        if not command_id:
+            return
+        self._answers[command_id] = answer
+        while len(self._answers) > self._size:
+            self._answers.popitem(last=False)
 
 
 class Latest(Generic[T]):

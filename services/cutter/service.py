@@ -10,11 +10,11 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import OrderedDict
 from typing import Protocol
 
 from leafbot.runtime import RateLoop, ServiceContext
 from leafbot.schemas import CutterCommand, CutterReply, CutterStatus, OrchestratorState, keys
+from leafbot.services.bus import RecentAnswers
 
 from .core import CoreStatus, CutterCore, CutterState, ServoConfig
 
@@ -105,16 +105,16 @@ def run(ctx: ServiceContext) -> None:
     period_s = 1.0 / ctx.config.cutter.status_rate_hz  # real time: the rate on the wire
     last: dict[str, object] = {"status": None, "command_id": "", "next_due": 0.0}
     lock = threading.Lock()
-    # The answers to the last cuts, by id: a cut sent again with its id (the orchestrator
-    # repeats a command it got no reply to) is answered the same and not done twice. The
-    # other commands are idempotent (arm, disarm, open, clear_fault): a repeat is done
-    # again, which also answers for what happened since (a disarm by the heartbeat).
-    cuts: OrderedDict[str, tuple[bool, str]] = OrderedDict()
+    # The answers to the last cuts, by id: a cut sent again with its id is answered the
+    # same and not done twice. The other commands are idempotent (arm, disarm, open,
+    # clear_fault): a repeat is done again, which also answers for what happened since (a
+    # disarm by the heartbeat).
+    cuts: RecentAnswers[tuple[bool, str]] = RecentAnswers()
     handling = threading.Lock()  # one command at a time: a repeat's lookup and the cut
 
     def handle(cmd: CutterCommand) -> CutterReply:
         with handling:
-            again = cuts.get(cmd.command_id) if cmd.kind == "cut" and cmd.command_id else None
+            again = cuts.get(cmd.command_id) if cmd.kind == "cut" else None
             if again is not None:
                 log.info("cut %s again: answered as before", cmd.command_id)
                 accepted, reason = again
@@ -122,10 +122,8 @@ def run(ctx: ServiceContext) -> None:
                 accepted, reason = backend.command(cmd.kind)
                 if not accepted:
                     log.info("refused %s: %s", cmd.kind, reason)
-                if cmd.kind == "cut" and cmd.command_id:
-                    cuts[cmd.command_id] = (accepted, reason)
-                    while len(cuts) > 32:
-                        cuts.popitem(last=False)
+                if cmd.kind == "cut":
+                    cuts.put(cmd.command_id, (accepted, reason))
         with lock:
             last["command_id"] = cmd.command_id
         publish(force=True)

@@ -302,6 +302,12 @@ class Orchestrator:
     def missing(self) -> list[str]:
         return [s for s in REQUIRED if not self.alive.get(s)]
 
+    @property
+    def _quiet_limit_s(self) -> float:
+        """The gap in the arm's states that ends their flow (link_quiet_s; 1 s where that
+        sign is off, for the settling after a lost link's fault)."""
+        return self.cfg.link_quiet_s or 1.0
+
     def on_arm_state(self, state: ArmState) -> None:
         """Every arm state (Zenoh's thread): its arrival times are the link's pulse."""
         now = time.monotonic()
@@ -309,7 +315,7 @@ class Orchestrator:
             last = self._arm_seen_at
             gap = now - last if last is not None else 0.0
             self._arm_quiet_in_step_s = max(self._arm_quiet_in_step_s, gap)
-            if last is None or gap >= (self.cfg.link_quiet_s or 1.0):
+            if last is None or gap >= self._quiet_limit_s:
                 self._arm_back_since = now
             self._arm_seen_at = now
         self.arm_state.set(state)
@@ -332,7 +338,7 @@ class Orchestrator:
         return (
             seen is not None
             and back is not None
-            and now - seen < (self.cfg.link_quiet_s or 1.0)
+            and now - seen < self._quiet_limit_s
             and now - max(back, self._link_fault_at) >= self.cfg.resume_settle_s
         )
 
@@ -387,22 +393,21 @@ class Orchestrator:
         error reply is not sent again); then the step fails as an unanswered request.
         `interruptible`: nothing goes out, and no reply is acted on, once an e-stop, a pause
         or a lost service has interrupted the step (the safe stop's own disarm is not)."""
-        for attempt in range(retries + 1):
+        sent = 0
+        while True:
             if interruptible:
                 self.check_interrupt()
             try:
                 reply = self.ctx.bus.request(key, cmd, reply_type, timeout_s=timeout_s)
-            except RequestTimeout as exc:
-                if attempt == retries:
-                    raise StepFailed(f"{who} {cmd.kind}: {exc}", request_failed=True) from exc
-                log.warning("%s %s: %s; sending it again", who, cmd.kind, exc)
-                continue
             except RequestError as exc:
+                if isinstance(exc, RequestTimeout) and sent < retries:
+                    sent += 1
+                    log.warning("%s %s: %s; sending it again", who, cmd.kind, exc)
+                    continue
                 raise StepFailed(f"{who} {cmd.kind}: {exc}", request_failed=True) from exc
             if interruptible:
                 self.check_interrupt()
             return reply
-        raise AssertionError("unreachable")
 
     def arm(self, kind: str, **fields) -> ArmReply:
         cid = _cid(kind)

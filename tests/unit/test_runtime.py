@@ -74,3 +74,17 @@ def test_system_exit_still_ends_the_loop() -> None:
 
     with pytest.raises(SystemExit):
         RateLoop(1000.0, threading.Event()).run(tick)
+
+
+def test_recent_answers_keep_the_last_few_by_id() -> None:
+    """A service answers a repeated command id with the first answer, for its last `size`
+    commands; an empty id is never remembered."""
+    from leafbot.services.bus import RecentAnswers
+
+    answers: RecentAnswers[int] = RecentAnswers(size=3)
+    for i in range(4):
+        answers.put(f"c{i}", i)
+    answers.put("", 99)
+    assert answers.get("c0") is None  # the oldest went
+    assert [answers.get(f"c{i}") for i in (1, 2, 3)] == [1, 2, 3]
+    assert answers.get("") is None
