@@ -303,8 +303,16 @@ def explain_collision(
     tested = cache.obstacles()
     if tested is not None:
         stem = None if c.stem_base is None else np.asarray(c.stem_base)
-        tested = exclude_leaf(tested, c.pose_base.position_array(), c.pose_base.quat_array(),
-                              c.size_m, stem, cut.position_array())  # fmt: skip
+        tested = exclude_leaf(
+            tested,
+            c.pose_base.position_array(),
+            c.pose_base.quat_array(),
+            c.size_m,
+            stem,
+            cut.position_array(),
+            margin_m=cache.target_margin_m,
+            band_m=cache.target_band_m,
+        )
     blade = None if leaves.blade_mask_bits is None else leaves.blade_mask_bits.to_mask(depth.shape)
     to_mask = None if blade is None else ndimage.distance_transform_cdt(~blade, "taxicab")
     poses = [*sweeps["out"], *sweeps["in"], (cut.position_array(), cut.quat_array())]

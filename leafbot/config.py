@@ -98,6 +98,10 @@ class ArmSection(_Section, frozen=True):
     # pixels, grown by blade_margin_px ("pixels"), or as each blade's bounding box ("boxes")
     clearance_blades: Literal["pixels", "boxes"] = "pixels"
     blade_margin_px: Annotated[int, msgspec.Meta(ge=0, le=20)] = 10
+    # The target leaf's own blade and petiole are left out of its check: its box grown by
+    # target_margin_m (and across the blade by target_band_m more) and its petiole's segment
+    target_margin_m: Annotated[float, msgspec.Meta(ge=0, le=0.05)] = 0.012
+    target_band_m: Annotated[float, msgspec.Meta(ge=0, le=0.05)] = 0.01
     # The viability check solves IK for at most this many clear approaches (of the 50 about
     # the nominal one) and validates the quickest retrieval first ("quickest") or the one
     # nearest the nominal approach first ("nearest")

@@ -50,16 +50,17 @@ def exclude_leaf(
     stem_m: np.ndarray | None,
     cut_position_m: np.ndarray,
     margin_m: float = 0.012,
+    band_m: float = 0.01,
 ) -> np.ndarray:
-    """The cloud without the target leaf's blade (its box, grown by `margin_m`) and its
-    petiole (points within `margin_m` of the segment from the stem to the cut point)."""
+    """The cloud without the target leaf's blade (its box, grown by `margin_m`, and across
+    the blade by `band_m` more for its cup and bend and the noise) and its petiole (points
+    within `margin_m` of the segment from the stem to the cut point)."""
     local = to_frame(points_m, leaf_position_m, leaf_quat_xyzw)
     length, width, thickness = leaf_size_m
     in_blade = (
         (np.abs(local[:, 0]) <= length / 2 + margin_m)
         & (np.abs(local[:, 1]) <= width / 2 + margin_m)
-        # the blade's thickness as measured, plus 10 mm for its cup and bend and the noise
-        & (np.abs(local[:, 2]) <= thickness / 2 + margin_m + 0.01)
+        & (np.abs(local[:, 2]) <= thickness / 2 + margin_m + band_m)
     )
     keep = ~in_blade
     if stem_m is not None:

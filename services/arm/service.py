@@ -503,6 +503,9 @@ class CloudCache:
         self._leaves: LeafCandidates | None = None
         self._obstacles: tuple[tuple[int, int], np.ndarray] | None = None
         self.leaf_margin_m = 0.004
+        # the target leaf's own box and petiole, left out of its check (exclude_leaf)
+        self.target_margin_m = 0.012
+        self.target_band_m = 0.01
         # Blade pixels grown by this many pixels (about 1 mm each at 0.4 m) before they are
         # left out: a blade's rim and flying pixels belong to no segment. On the first views
         # of 4 demo scenes (seed 11 on): 0 px left 1 viable leaf of 319, 3 px 14 (the blade
@@ -523,6 +526,8 @@ class CloudCache:
         cache = cls(voxel_m=0.005, twig_prior_m=cfg.twig_prior_m, twig_carve_m=cfg.twig_carve_m)
         cache.use_blade_pixels = cfg.clearance_blades == "pixels"
         cache.blade_margin_px = cfg.blade_margin_px
+        cache.target_margin_m = cfg.target_margin_m
+        cache.target_band_m = cfg.target_band_m
         return cache
 
     def set_frame(self, frame: DepthFrame) -> None:
@@ -696,6 +701,8 @@ def check_leaf(
             leaf_size_m,  # type: ignore[arg-type]
             stem,
             cut.position_array(),
+            margin_m=cloud.target_margin_m,
+            band_m=cloud.target_band_m,
         )
     if obstacles is not None:
         twigs = cloud.twig_points(stem, planner.max_hits + 1)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from leafbot import config
 from leafbot.schemas import (
     DepthFrame,
     Header,
@@ -162,3 +163,15 @@ def test_the_twig_prior_keeps_out_of_the_free_space_the_camera_saw_through() -> 
     assert prior(300) == 7  # hidden behind a nearer surface
     assert prior(0) == 7  # nothing valid seen there
     assert prior(800, stem_x_m=1.0) == 7  # outside the image (x / z = 2: u = 480)
+
+
+def test_the_target_band_sets_how_far_behind_its_blade_a_branch_is_left_out() -> None:
+    # a point 20 mm behind the blade's middle (a twig the blade lies against): left out with
+    # the 10 mm band (its box is thickness / 2 + 12 mm + 10 mm across), kept without it
+    leaf = (np.array([0.5, 0.0, 0.3]), np.array([0, 0, 0, 1.0]), (0.09, 0.04, 0.003))
+    behind = np.array([[0.5, 0.0, 0.32]])
+    assert len(exclude_leaf(behind, *leaf, None, leaf[0])) == 0
+    kept = exclude_leaf(behind, *leaf, None, leaf[0], band_m=0.0)
+    np.testing.assert_allclose(kept, behind)
+    cache = CloudCache.from_config(config.load(overrides=["arm.target_band_m=0"]).arm)
+    assert (cache.target_band_m, cache.target_margin_m) == (0.0, 0.012)
