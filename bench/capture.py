@@ -14,8 +14,12 @@ winner with `leafbot demo`.
 
 Each `--set` (repeatable, `key=value`, or several separated by spaces) is run against the
 defaults on the same scenes (the baseline); it prints viable, captured (and the rate), cut
-clean, the reachable leaves left out as partly hidden ("hidden") or for an unsure stem end
-("unsure", orchestrator.min_stem_confidence), collisions, and why the others failed: a
+clean, the reachable leaves left out as partly hidden ("hidden"), those of them judged as the
+orchestrator's fallback would try them, in a view where no leaf seen whole was captured
+("fallback", orchestrator.fallback_hidden_outline; they count as viable), the leaves left out
+for an unsure stem end ("unsure", orchestrator.min_stem_confidence), the scenes with at least
+one leaf captured ("scenes": a trial that drains its first view gets a leaf there),
+collisions, and why the others failed: a
 collision, the blade not in the chamber past its side ("width"), through its slot ("slot")
 or out of its opening ("base out": the cut pose lies inside the blade), or a reversed
 midrib ("flip"); and the mean robot seconds of a viable leaf's moves,
@@ -167,9 +171,8 @@ def judge_view(s: Setup, canopy, frame, collisions: list[dict] | None = None) ->
     """Check every leaf of one view as the orchestrator does (what perception publishes,
     the size filter, the arm's check, the hidden outline); judge the viable ones. With
     `collisions`, each collision's account (`explain_collision`) is appended to it."""
-    from scipy.spatial.transform import Rotation
 
-    from leafbot.schemas import Header, Pose
+    from leafbot.schemas import Header
     from leafbot.services.arm.service import CloudCache, check_leaf
     from leafbot.services.orchestrator.retrieval import (
         outline_ok,
@@ -178,7 +181,6 @@ def judge_view(s: Setup, canopy, frame, collisions: list[dict] | None = None) ->
         stem_ok,
     )
     from leafbot.services.perception.service import process
-    from leafbot.services.world.judge import judge_cut
 
     cfg, model, planner = s.cfg, s.model, s.planner
     header = Header(stamp_ns=0, seq=frame.header.seq, frame_id="camera", source="bench")
@@ -189,6 +191,9 @@ def judge_view(s: Setup, canopy, frame, collisions: list[dict] | None = None) ->
     present = canopy.leaf_ids
     out: Counter = Counter()
     o = cfg.orchestrator
+    # the reachable leaves seen only in part that the orchestrator's fallback would try
+    # (orchestrator.fallback_hidden_outline): judged only if no leaf seen whole was captured
+    fallback: list = []
     for c in leaves.candidates:
         if not size_ok(c, o.min_leaf_length_m, o.max_leaf_length_m)[0]:
             continue
@@ -205,83 +210,106 @@ def judge_view(s: Setup, canopy, frame, collisions: list[dict] | None = None) ->
         )
         if not res.viable:
             continue
+        sure = stem_ok(c, o.min_stem_confidence)[0]
         if not outline_ok(c, o.max_hidden_outline)[0]:
             out["partly hidden"] += 1
+            if sure and outline_ok(c, o.fallback_hidden_outline)[0]:
+                fallback.append((c, plan, res))
             continue
-        if not stem_ok(c, o.min_stem_confidence)[0]:
+        if not sure:
             out["unsure stem"] += 1
             continue
-        out["viable"] += 1
-        to_offset = planner.joint_move(model.home_q, np.asarray(res.offset_joints_rad))
-        line = planner.linear_move(to_offset.goal, res.cut_pose, "cutter")
-        sweeps: dict[str, list] = {"out": [], "in": []}
-        for name, traj, dt in (("out", to_offset, 0.05), ("in", line, 0.02)):
-            for q in traj.sampled(dt)[1]:
-                pose = model.fk(q, "cutter")
-                sweeps[name].append((pose.position, pose.quat_xyzw))
-        sweep = sweeps["out"] + sweeps["in"]
-        # the robot time of the retrieval's moves, as the orchestrator makes them: out to
-        # the offset pose, the line on to the cut pose, and back (the short line and home
-        # where the check found that clear, else back along the line and home)
-        if res.retreat_pose is not None:
-            back = planner.linear_move(line.goal, res.retreat_pose, "cutter")
-        else:
-            back = planner.linear_move(line.goal, res.offset_pose, "cutter")
-        home = planner.joint_move(back.goal, model.home_q)
-        out["out_s"] += to_offset.duration_s
-        out["in_s"] += line.duration_s
-        out["back_s"] += back.duration_s + home.duration_s
-        if s.bound:
-            travel = float(
-                np.linalg.norm(plan.offset_pose.position_array() - plan.cut_pose.position_array())
-            )
-            # the short line back from the cut pose the check chose (no clearance asked)
-            z_cut = Rotation.from_quat(cut_q := res.cut_pose.quat_array()).as_matrix()[:, 2]
-            back_at = res.cut_pose.position_array() - z_cut * cfg.arm.retreat_back_m
-            short = planner.linear_move(line.goal, Pose.from_arrays(back_at, cut_q), "cutter")
-            out_min, home_min = move_floor(s, plan.cut_pose, travel, [to_offset.goal], [short.goal])
-            out["out_min_s"] += out_min
-            out["home_min_s"] += home_min
-            out["floor_s"] += (
-                out_min + line.duration_s + cfg.cutter.close_time_s + short.duration_s + home_min
-            )
-        # the leaf the robot was after: the one whose stem (or centre) is nearest its stem
-        aim = c.pose_base.position_array() if c.stem_base is None else np.asarray(c.stem_base)
-        target = min(canopy.leaves, key=lambda leaf: np.linalg.norm(leaf.blade_start_m - aim))
-        cut = res.cut_pose
-        j = judge_cut(
-            canopy,
-            present,
-            cut.position_array(),
-            cut.quat_array(),
-            sweep,
-            target_id=target.leaf_id,
-        )
-        if target.leaf_id in j.captured_ids:
-            out["captured"] += 1
-            out["clean"] += j.category == "clean"
-            continue
-        r = Rotation.from_quat(cut.quat_array()).as_matrix()
-        local = (target.blade_vertices_m - cut.position_array()) @ r
-        midrib = Rotation.from_quat(c.pose_base.quat_array()).as_matrix()[:, 0]
-        if j.collision:
-            why = "collision"
-            if collisions is not None:
-                collisions += explain_collision(
-                    canopy, frame, leaves, cache, c, cut, sweeps, target, j.collision_branch_ids
-                )
-        elif float(midrib @ target.axis) < 0:
-            why = "flip"
-        elif np.abs(local[:, 0]).max() > planner.box.width_m / 2:
-            why = "width"
-        elif np.abs(local[:, 1]).max() > planner.box.height_m / 2:
-            why = "slot"
-        elif local[:, 2].max() > 0:
-            why = "base out"
-        else:
-            why = "deep"
-        out[why] += 1
+        judge_leaf(s, canopy, frame, leaves, cache, present, c, plan, res, out, collisions)
+    if fallback and not out["captured"] and o.fallback_hidden_outline > o.max_hidden_outline:
+        for c, plan, res in fallback:
+            out["partly hidden"] -= 1
+            out["fallback"] += 1
+            judge_leaf(s, canopy, frame, leaves, cache, present, c, plan, res, out, collisions)
+    out["a leaf"] = int(out["captured"] > 0)
     return out
+
+
+def judge_leaf(
+    s: Setup, canopy, frame, leaves, cache, present, c, plan, res, out: Counter, collisions
+) -> None:
+    """Judge one viable leaf at the cut pose the check chose, swept along the moves there;
+    count it (and how it failed, and its moves' robot seconds) in `out`."""
+    from scipy.spatial.transform import Rotation
+
+    from leafbot.schemas import Pose
+    from leafbot.services.world.judge import judge_cut
+
+    cfg, model, planner = s.cfg, s.model, s.planner
+    out["viable"] += 1
+    to_offset = planner.joint_move(model.home_q, np.asarray(res.offset_joints_rad))
+    line = planner.linear_move(to_offset.goal, res.cut_pose, "cutter")
+    sweeps: dict[str, list] = {"out": [], "in": []}
+    for name, traj, dt in (("out", to_offset, 0.05), ("in", line, 0.02)):
+        for q in traj.sampled(dt)[1]:
+            pose = model.fk(q, "cutter")
+            sweeps[name].append((pose.position, pose.quat_xyzw))
+    sweep = sweeps["out"] + sweeps["in"]
+    # the robot time of the retrieval's moves, as the orchestrator makes them: out to
+    # the offset pose, the line on to the cut pose, and back (the short line and home
+    # where the check found that clear, else back along the line and home)
+    if res.retreat_pose is not None:
+        back = planner.linear_move(line.goal, res.retreat_pose, "cutter")
+    else:
+        back = planner.linear_move(line.goal, res.offset_pose, "cutter")
+    home = planner.joint_move(back.goal, model.home_q)
+    out["out_s"] += to_offset.duration_s
+    out["in_s"] += line.duration_s
+    out["back_s"] += back.duration_s + home.duration_s
+    if s.bound:
+        travel = float(
+            np.linalg.norm(plan.offset_pose.position_array() - plan.cut_pose.position_array())
+        )
+        # the short line back from the cut pose the check chose (no clearance asked)
+        z_cut = Rotation.from_quat(cut_q := res.cut_pose.quat_array()).as_matrix()[:, 2]
+        back_at = res.cut_pose.position_array() - z_cut * cfg.arm.retreat_back_m
+        short = planner.linear_move(line.goal, Pose.from_arrays(back_at, cut_q), "cutter")
+        out_min, home_min = move_floor(s, plan.cut_pose, travel, [to_offset.goal], [short.goal])
+        out["out_min_s"] += out_min
+        out["home_min_s"] += home_min
+        out["floor_s"] += (
+            out_min + line.duration_s + cfg.cutter.close_time_s + short.duration_s + home_min
+        )
+    # the leaf the robot was after: the one whose stem (or centre) is nearest its stem
+    aim = c.pose_base.position_array() if c.stem_base is None else np.asarray(c.stem_base)
+    target = min(canopy.leaves, key=lambda leaf: np.linalg.norm(leaf.blade_start_m - aim))
+    cut = res.cut_pose
+    j = judge_cut(
+        canopy,
+        present,
+        cut.position_array(),
+        cut.quat_array(),
+        sweep,
+        target_id=target.leaf_id,
+    )
+    if target.leaf_id in j.captured_ids:
+        out["captured"] += 1
+        out["clean"] += j.category == "clean"
+        return
+    r = Rotation.from_quat(cut.quat_array()).as_matrix()
+    local = (target.blade_vertices_m - cut.position_array()) @ r
+    midrib = Rotation.from_quat(c.pose_base.quat_array()).as_matrix()[:, 0]
+    if j.collision:
+        why = "collision"
+        if collisions is not None:
+            collisions += explain_collision(
+                canopy, frame, leaves, cache, c, cut, sweeps, target, j.collision_branch_ids
+            )
+    elif float(midrib @ target.axis) < 0:
+        why = "flip"
+    elif np.abs(local[:, 0]).max() > planner.box.width_m / 2:
+        why = "width"
+    elif np.abs(local[:, 1]).max() > planner.box.height_m / 2:
+        why = "slot"
+    elif local[:, 2].max() > 0:
+        why = "base out"
+    else:
+        why = "deep"
+    out[why] += 1
 
 
 def explain_collision(
@@ -389,14 +417,17 @@ def run(args: argparse.Namespace) -> int:
         "viable, judged at the cut pose it chose"
     )
     wn = max(len(name) for name in totals) + 2
-    head = f"{'':{wn}}{'viable':>7}{'captured':>9}{'rate':>7}{'clean':>6}{'hidden':>7}{'unsure':>7}"
+    head = (
+        f"{'':{wn}}{'viable':>7}{'captured':>9}{'rate':>7}{'clean':>6}{'hidden':>7}"
+        f"{'fallback':>9}{'unsure':>7}{'scenes':>7}"
+    )
     print(head + "".join(f"{f:>10}" for f in FAILURES) + "".join(f"{k:>11}" for k in columns))
     ref = totals["defaults"]
     for name, t in totals.items():
         rate = t["captured"] / t["viable"] if t["viable"] else float("nan")
         line = (
             f"{name:{wn}}{t['viable']:7d}{t['captured']:9d}{rate:7.2f}{t['clean']:6d}"
-            f"{t['partly hidden']:7d}{t['unsure stem']:7d}"
+            f"{t['partly hidden']:7d}{t['fallback']:9d}{t['unsure stem']:7d}{t['a leaf']:7d}"
             + "".join(f"{t[f]:10d}" for f in FAILURES)
             + "".join(
                 f"{t[k] / t['viable'] if t['viable'] else float('nan'):11.2f}" for k in columns

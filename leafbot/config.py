@@ -150,7 +150,10 @@ class OrchestratorSection(_Section, frozen=True):
     offset_beyond_tip_m: NonNegative = 0.015
     # a leaf whose outline runs along nearer surfaces more than this (a fraction) is not
     # viable: it may go on under them (1.0: off)
-    max_hidden_outline: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.05
+    max_hidden_outline: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.002
+    # ... but while a trial has no leaf it believes cut and no such leaf is left, a reachable
+    # one with at most this much hidden is tried (at most max_hidden_outline: never)
+    fallback_hidden_outline: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.05
     # a leaf whose stem end perception is less sure of (stem_confidence) is not viable
     min_stem_confidence: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.9
     verify: bool = True

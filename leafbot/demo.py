@@ -211,7 +211,11 @@ def score_trial(
     back = {r.cut_index for r in retreats if r.collision}
     judged_back = {r.cut_index for r in retreats}
     counts["collisions"] = sum(1 for o in outcomes if o.collision or o.cut_index in back)
-    believed = {"cut": int(c.get("believed_cut", 0)), "attempts": int(c.get("attempts", 0))}
+    believed = {
+        "cut": int(c.get("believed_cut", 0)),
+        "attempts": int(c.get("attempts", 0)),
+        "fallback": int(c.get("fallback", 0)),
+    }
     return {
         "trial": summary.trial,
         "counts": counts,
@@ -272,6 +276,7 @@ def build_summary(trials: list[dict], config: Config) -> dict:
     believed = {
         "cut": sum(t["believed"]["cut"] for t in trials),
         "attempts": sum(t["believed"]["attempts"] for t in trials),
+        "fallback": sum(t["believed"].get("fallback", 0) for t in trials),
     }
     not_viable: dict[str, int] = {}
     for t in trials:
@@ -607,7 +612,9 @@ def _run(
         )
     b, r = summary["believed"], summary["rates"]["captured_of_attempted"]
     print(
-        f"\nattempted {b['attempts']} viable leaves: captured {summary['counts']['captured']}"
+        f"\nattempted {b['attempts']} viable leaves"
+        + (f" ({b['fallback']} partly hidden, in trials with no leaf yet)" if b["fallback"] else "")
+        + f": captured {summary['counts']['captured']}"
         + ("" if r is None else f" ({100 * r:.1f} % of attempted)")
         + f"; the robot believed {b['cut']} cut; a leaf captured in "
         + f"{summary['trials_with_a_capture']} of {len(summary['trials'])} trials"

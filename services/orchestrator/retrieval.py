@@ -72,6 +72,8 @@ class Target:
     tried: bool = False
     checked: bool = False
     detail: dict[str, object] = field(default_factory=dict)
+    # reachable, but partly hidden: tried only while the trial has no leaf (`promote_hidden`)
+    hidden_fallback: bool = False
     # what the arm's check chose: the joints of the offset pose it validated (the joint move
     # there from home included); `planned_from` is the plan the check started from
     offset_joints_rad: tuple[float, ...] | None = None
@@ -251,6 +253,7 @@ class CandidateQueue:
                         "",
                     )
                     prior.offset_joints_rad = prior.planned_from = prior.retreat_pose = None
+                    prior.hidden_fallback = False
                 # else: keep the approach the arm searched for and validated (a leaf already
                 # tried keeps its plan and label: it is not chosen again, and counts as it was)
                 fresh.append(prior)
@@ -284,6 +287,17 @@ class CandidateQueue:
         if self.counted is not None and target not in self.counted:
             self.counted.append(target)  # attempted: it counts, so captured <= viable holds
         return target
+
+    def promote_hidden(self) -> int:
+        """Label viable every untried leaf of the latest view that the arm's check found
+        reachable but that was seen only in part (`Target.hidden_fallback`); how many."""
+        n = 0
+        for t in self.targets:
+            if t.hidden_fallback and not t.tried and t.label != "viable":
+                t.label, t.reason = "viable", ""
+                t.detail["partly_hidden_fallback"] = True
+                n += 1
+        return n
 
     def still_there(self, seen_before: LeafCandidate) -> bool:
         """Whether the latest view still shows a leaf seen before: a detection at its place,

@@ -542,23 +542,24 @@ class Orchestrator:
         t.planned_from = t.plan
         if reply.detail.get("candidate"):
             t.label = "candidate"
-        whole, why = outline_ok(c, self.cfg.max_hidden_outline)
-        if reply.viable and not whole:  # reachable, but not seen whole: a candidate
-            t.label, t.reason = "candidate", why
-            return
-        sure, why = stem_ok(c, self.cfg.min_stem_confidence)
-        if reply.viable and not sure:  # reachable, but which end is the stem?
-            t.label, t.reason = "candidate", why
-            return
-        if reply.viable:
-            t.label = "viable"
-            if reply.cut_pose is not None and reply.offset_pose is not None:
-                # the arm searched the approach directions and chose this one
-                t.plan = replace(t.plan, cut_pose=reply.cut_pose, offset_pose=reply.offset_pose)
-            if reply.offset_joints_rad is not None:
-                t.offset_joints_rad = tuple(reply.offset_joints_rad)
-            t.retreat_pose = reply.retreat_pose
         t.reason = reply.reason
+        if not reply.viable:
+            return
+        if reply.cut_pose is not None and reply.offset_pose is not None:
+            # the arm searched the approach directions and chose this one
+            t.plan = replace(t.plan, cut_pose=reply.cut_pose, offset_pose=reply.offset_pose)
+        if reply.offset_joints_rad is not None:
+            t.offset_joints_rad = tuple(reply.offset_joints_rad)
+        t.retreat_pose = reply.retreat_pose
+        whole, hidden_why = outline_ok(c, self.cfg.max_hidden_outline)
+        sure, unsure_why = stem_ok(c, self.cfg.min_stem_confidence)
+        if not whole:  # reachable, but not seen whole: a candidate (or a fallback: do_select)
+            t.label, t.reason = "candidate", hidden_why
+            t.hidden_fallback = sure and outline_ok(c, self.cfg.fallback_hidden_outline)[0]
+        elif not sure:  # reachable, but which end is the stem?
+            t.label, t.reason = "candidate", unsure_why
+        else:
+            t.label, t.reason = "viable", ""
 
     def do_select(self) -> None:
         run = self.run
@@ -568,6 +569,20 @@ class Orchestrator:
             self.send("selected", f"attempt limit {self.cfg.max_attempts} reached")
             return
         run.target = run.queue.next(self.home_position)
+        note = ""
+        if (
+            run.target is None
+            and self.cfg.fallback_hidden_outline > self.cfg.max_hidden_outline
+            and not any(a.believed_cut for a in run.attempts)
+        ):
+            # no leaf yet and none seen whole left: the partly hidden ones it can reach
+            promoted = run.queue.promote_hidden()
+            if promoted:
+                note = (
+                    f"; no leaf cut yet and none seen whole left: {promoted} partly hidden "
+                    f"(at most {self.cfg.fallback_hidden_outline * 100:.0f} %) made viable"
+                )
+                run.target = run.queue.next(self.home_position)
         if run.target is None:
             run.ended_because = run.ended_because or "queue empty"
             self.send("selected", "queue empty")
@@ -580,7 +595,7 @@ class Orchestrator:
             run.gates_closed_on_target = False
             run.reached_offset = False
             c = run.target.candidate
-            self.send("selected", f"leaf {c.candidate_id} (score {c.score:.2f})")
+            self.send("selected", f"leaf {c.candidate_id} (score {c.score:.2f}){note}")
 
     def do_check(self) -> None:
         run = self.run
@@ -744,6 +759,10 @@ class Orchestrator:
         counts = run.queue.counts()
         counts["believed_cut"] = sum(1 for a in run.attempts if a.believed_cut)
         counts["attempts"] = sum(1 for a in run.attempts if a.viable)
+        # ... of them partly hidden leaves, tried for want of a leaf (do_select)
+        counts["fallback"] = sum(
+            1 for t in run.queue.seen if t.tried and t.detail.get("partly_hidden_fallback")
+        )
         return TrialSummary(
             header=self.trial_pub.header("base"),
             trial=run.trial,

@@ -58,15 +58,18 @@ def test_the_command_compares_a_setting_with_the_defaults() -> None:
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
     assert lines[0].startswith("first views of seeds 41-41")
-    rows = {line.split()[0]: line.split() for line in lines[2:]}
+    names = lines[1].replace("base out", "base_out").split()
+    rows = {line.split()[0]: dict(zip(names, line.split()[1:], strict=False)) for line in lines[2:]}
     both = "orchestrator.max_hidden_outline=1.0,arm.speed=driver_default"
     assert set(rows) == {"defaults", "orchestrator.max_hidden_outline=1.0", both}
-    # without the hidden-outline filter nothing is left out as partly hidden
-    assert rows["orchestrator.max_hidden_outline=1.0"][5] == "0"
-    # both keys of one --set took effect: nothing partly hidden, and slower moves out
+    # without the hidden-outline filter nothing is left out as partly hidden or tried as
+    # the fallback
     one = rows["orchestrator.max_hidden_outline=1.0"]
-    assert rows[both][5] == "0" and int(one[1]) > 0
-    assert float(rows[both][13]) > 1.5 * float(one[13])
+    assert one["hidden"] == one["fallback"] == "0"
+    assert int(one["scenes"]) <= 1 and int(one["captured"]) <= int(one["viable"])
+    # both keys of one --set took effect: nothing partly hidden, and slower moves out
+    assert rows[both]["hidden"] == "0" and int(one["viable"]) > 0
+    assert float(rows[both]["out_s"]) > 1.5 * float(one["out_s"])
     assert "scene 1/1" in proc.stderr
 
 

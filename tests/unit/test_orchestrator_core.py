@@ -677,3 +677,54 @@ def test_the_check_calls_a_reachable_leaf_with_an_unsure_stem_end_a_candidate():
     orch.assess(sure)
     assert unsure.label == "candidate" and "stem end unsure" in unsure.reason
     assert sure.label == "viable"
+
+
+def test_a_partly_hidden_reachable_leaf_is_tried_only_while_the_trial_has_no_leaf():
+    """orchestrator.fallback_hidden_outline: with no leaf believed cut and none seen whole
+    left, the reachable leaves hidden at most that much become viable and are selected; once
+    a leaf is believed cut, they stay candidates and the trial ends."""
+    from types import SimpleNamespace
+
+    import msgspec
+
+    from leafbot.schemas import ArmReply, AttemptRecord, Header
+    from leafbot.services.orchestrator.service import TrialRun
+
+    def trial(believed_cut: bool) -> tuple[TrialRun, list[tuple[str, str]]]:
+        orch = _offline_orchestrator()
+        orch.cfg = msgspec.structs.replace(
+            orch.cfg, max_hidden_outline=0.002, fallback_hidden_outline=0.05
+        )
+        h = Header(stamp_ns=0, seq=1, frame_id="base", source="arm")
+        orch.arm = lambda kind, **f: ArmReply(
+            header=h, command_id="c1", accepted=True, viable=True, detail={"candidate": True}
+        )
+        sent: list[tuple[str, str]] = []
+        orch.send = lambda event, reason="": sent.append((event, reason))
+        q = CandidateQueue()
+        base = leaf(1, (0.5, 0.0, 0.4), stem=(0.45, 0.0, 0.4))
+        q.refresh([
+            msgspec.structs.replace(base, hidden_outline=0.03),
+            msgspec.structs.replace(leaf(2, (0.5, 0.2, 0.4)), hidden_outline=0.4),
+        ])  # fmt: skip
+        for t in q.targets:
+            orch.assess(t)
+        assert [t.label for t in q.targets] == ["candidate", "candidate"]
+        assert [t.hidden_fallback for t in q.targets] == [True, False]
+        orch.run = TrialRun(trial=1, queue=q)
+        if believed_cut:
+            orch.run.attempts.append(
+                AttemptRecord(attempt=1, candidate_id=9, viable=True, reason="", believed_cut=True)
+            )
+        orch.do_select()
+        orch.trial_pub = SimpleNamespace(header=lambda f="": None)
+        assert orch.summary().counts["fallback"] == (0 if believed_cut else 1)
+        return orch.run, sent
+
+    run, sent = trial(believed_cut=False)
+    assert run.target is not None and run.target.candidate.candidate_id == 1
+    assert run.target.label == "viable" and run.queue.counts()["viable"] == 1
+    assert sent[-1][0] == "selected" and "1 partly hidden" in sent[-1][1]
+    run, sent = trial(believed_cut=True)
+    assert run.target is None and sent[-1] == ("selected", "queue empty")
+    assert run.queue.counts()["viable"] == 0
