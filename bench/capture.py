@@ -15,8 +15,9 @@ winner with `leafbot demo`.
 Each `--set` (repeatable, `key=value`, or several separated by spaces) is run against the
 defaults on the same scenes (the baseline); it prints viable, captured (and the rate), cut
 clean, the reachable leaves left out as partly hidden ("hidden"), those of them judged as the
-orchestrator's fallback would try them, in a view where no leaf seen whole was captured
-("fallback", orchestrator.fallback_hidden_outline; they count as viable), the leaves left out
+orchestrator's fallback would try them, in a view where no leaf seen whole was captured,
+until one is ("fallback", orchestrator.fallback_hidden_outline; they count as viable), the
+leaves left out
 for an unsure stem end ("unsure", orchestrator.min_stem_confidence), the scenes with at least
 one leaf captured ("scenes": a trial that drains its first view gets a leaf there),
 collisions, and why the others failed: a
@@ -221,10 +222,12 @@ def judge_view(s: Setup, canopy, frame, collisions: list[dict] | None = None) ->
             continue
         judge_leaf(s, canopy, frame, leaves, cache, present, c, plan, res, out, collisions)
     if fallback and not out["captured"] and o.fallback_hidden_outline > o.max_hidden_outline:
-        for c, plan, res in fallback:
+        for c, plan, res in fallback:  # until one is captured: then the trial has its leaf
             out["partly hidden"] -= 1
             out["fallback"] += 1
             judge_leaf(s, canopy, frame, leaves, cache, present, c, plan, res, out, collisions)
+            if out["captured"]:
+                break
     out["a leaf"] = int(out["captured"] > 0)
     return out
 

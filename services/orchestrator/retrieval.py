@@ -162,8 +162,8 @@ def outline_ok(candidate: LeafCandidate, max_hidden: float) -> tuple[bool, str]:
     if hidden is None or hidden <= max_hidden:
         return True, ""
     return False, (
-        f"partly hidden: {hidden * 100:.0f} % of its outline runs along nearer surfaces "
-        f"(at most {max_hidden * 100:.0f} %)"
+        f"partly hidden: {hidden * 100:.1f} % of its outline runs along nearer surfaces "
+        f"(at most {max_hidden * 100:.1f} %)"
     )
 
 
@@ -294,8 +294,18 @@ class CandidateQueue:
         n = 0
         for t in self.targets:
             if t.hidden_fallback and not t.tried and t.label != "viable":
+                t.detail["partly_hidden_fallback"] = t.reason
                 t.label, t.reason = "viable", ""
-                t.detail["partly_hidden_fallback"] = True
+                n += 1
+        return n
+
+    def demote_hidden(self) -> int:
+        """Undo `promote_hidden` for the leaves not tried yet (the trial has its leaf now):
+        candidates again, with their reason; how many."""
+        n = 0
+        for t in self.seen:
+            if not t.tried and t.label == "viable" and "partly_hidden_fallback" in t.detail:
+                t.label, t.reason = "candidate", str(t.detail.pop("partly_hidden_fallback"))
                 n += 1
         return n
 

@@ -524,6 +524,7 @@ class Orchestrator:
         return n
 
     def assess(self, t: Target) -> None:
+        t.hidden_fallback = False
         ok, why = size_ok(t.candidate, self.cfg.min_leaf_length_m, self.cfg.max_leaf_length_m)
         if not ok:
             t.checked, t.reason = True, why
@@ -568,12 +569,15 @@ class Orchestrator:
             run.target = None
             self.send("selected", f"attempt limit {self.cfg.max_attempts} reached")
             return
+        have_leaf = any(a.believed_cut for a in run.attempts)
+        if have_leaf:  # partly hidden leaves were only worth trying for want of a leaf
+            run.queue.demote_hidden()
         run.target = run.queue.next(self.home_position)
         note = ""
         if (
             run.target is None
             and self.cfg.fallback_hidden_outline > self.cfg.max_hidden_outline
-            and not any(a.believed_cut for a in run.attempts)
+            and not have_leaf
         ):
             # no leaf yet and none seen whole left: the partly hidden ones it can reach
             promoted = run.queue.promote_hidden()
@@ -761,7 +765,7 @@ class Orchestrator:
         counts["attempts"] = sum(1 for a in run.attempts if a.viable)
         # ... of them partly hidden leaves, tried for want of a leaf (do_select)
         counts["fallback"] = sum(
-            1 for t in run.queue.seen if t.tried and t.detail.get("partly_hidden_fallback")
+            1 for t in run.queue.seen if t.tried and "partly_hidden_fallback" in t.detail
         )
         return TrialSummary(
             header=self.trial_pub.header("base"),

@@ -236,7 +236,7 @@ def test_a_leaf_seen_partly_hidden_is_not_viable() -> None:
     assert outline_ok(whole, 0.05) == (True, "")  # not measured: passes
     assert outline_ok(msgspec.structs.replace(whole, hidden_outline=0.05), 0.05)[0]
     ok, why = outline_ok(msgspec.structs.replace(whole, hidden_outline=0.2), 0.05)
-    assert not ok and "20 %" in why and "partly hidden" in why
+    assert not ok and "20.0 %" in why and "partly hidden" in why
     assert outline_ok(msgspec.structs.replace(whole, hidden_outline=0.2), 1.0)[0]
 
 
@@ -682,7 +682,7 @@ def test_the_check_calls_a_reachable_leaf_with_an_unsure_stem_end_a_candidate():
 def test_a_partly_hidden_reachable_leaf_is_tried_only_while_the_trial_has_no_leaf():
     """orchestrator.fallback_hidden_outline: with no leaf believed cut and none seen whole
     left, the reachable leaves hidden at most that much become viable and are selected; once
-    a leaf is believed cut, they stay candidates and the trial ends."""
+    a leaf is believed cut, they stay (or become again) candidates and the trial ends."""
     from types import SimpleNamespace
 
     import msgspec
@@ -728,3 +728,46 @@ def test_a_partly_hidden_reachable_leaf_is_tried_only_while_the_trial_has_no_lea
     run, sent = trial(believed_cut=True)
     assert run.target is None and sent[-1] == ("selected", "queue empty")
     assert run.queue.counts()["viable"] == 0
+    # promoted, then a leaf believed cut: the promoted leaves not tried yet are candidates
+    # again, with their reason, and the trial ends
+    run, _ = trial(believed_cut=False)
+    q = run.queue
+    other = msgspec.structs.replace(leaf(3, (0.5, -0.2, 0.4)), hidden_outline=0.01)
+    q.refresh([t.candidate for t in q.targets] + [other])
+    third = next(t for t in q.targets if t.candidate.candidate_id == 3)
+    third.checked, third.label, third.reason = True, "candidate", "partly hidden: 1.0 %"
+    third.hidden_fallback = True
+    q.promote_hidden()
+    assert third.label == "viable"
+    assert q.demote_hidden() == 1
+    assert (third.label, third.reason) == ("candidate", "partly hidden: 1.0 %")
+    assert run.target.label == "viable"  # the one tried stays as it was counted
+    assert q.next(np.zeros(3)) is None
+
+
+def test_a_leaf_seen_whole_is_tried_before_any_partly_hidden_one():
+    """The fallback waits for the queue of leaves seen whole: with one left, it is selected
+    and nothing is promoted."""
+    import msgspec
+
+    from leafbot.schemas import ArmReply, Header
+    from leafbot.services.orchestrator.service import TrialRun
+
+    orch = _offline_orchestrator()
+    orch.cfg = msgspec.structs.replace(orch.cfg, max_hidden_outline=0.002)
+    h = Header(stamp_ns=0, seq=1, frame_id="base", source="arm")
+    orch.arm = lambda kind, **f: ArmReply(
+        header=h, command_id="c1", accepted=True, viable=True, detail={"candidate": True}
+    )
+    sent: list[tuple[str, str]] = []
+    orch.send = lambda event, reason="": sent.append((event, reason))
+    q = CandidateQueue()
+    q.refresh([msgspec.structs.replace(leaf(1, (0.5, 0.0, 0.4)), hidden_outline=0.03),
+               msgspec.structs.replace(leaf(2, (0.7, 0.2, 0.4)), hidden_outline=0.0)])  # fmt: skip
+    for t in q.targets:
+        orch.assess(t)
+    orch.run = TrialRun(trial=1, queue=q)
+    orch.do_select()
+    assert orch.run.target.candidate.candidate_id == 2
+    assert "partly hidden" not in sent[-1][1]
+    assert q.targets[0].label == "candidate" and q.targets[0].hidden_fallback
