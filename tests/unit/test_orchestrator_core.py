@@ -653,19 +653,30 @@ def raise_(exc: Exception):
     raise exc
 
 
-def test_the_check_calls_a_reachable_leaf_with_an_unsure_stem_end_a_candidate():
-    """orchestrator.min_stem_confidence: reachable, but perception unsure which end is the
-    stem: a candidate with the reason, not viable (as a partly hidden leaf)."""
+def _checking_orchestrator(**cfg):
+    """An offline orchestrator with these `[orchestrator]` settings, whose arm calls every
+    leaf reachable and viable, and the events it sends: (orchestrator, [(event, reason)])."""
     import msgspec
 
     from leafbot.schemas import ArmReply, Header
 
     orch = _offline_orchestrator()
-    orch.cfg = msgspec.structs.replace(orch.cfg, min_stem_confidence=0.9)
+    orch.cfg = msgspec.structs.replace(orch.cfg, **cfg)
     h = Header(stamp_ns=0, seq=1, frame_id="base", source="arm")
     orch.arm = lambda kind, **f: ArmReply(
         header=h, command_id="c1", accepted=True, viable=True, detail={"candidate": True}
     )
+    sent: list[tuple[str, str]] = []
+    orch.send = lambda event, reason="": sent.append((event, reason))
+    return orch, sent
+
+
+def test_the_check_calls_a_reachable_leaf_with_an_unsure_stem_end_a_candidate():
+    """orchestrator.min_stem_confidence: reachable, but perception unsure which end is the
+    stem: a candidate with the reason, not viable (as a partly hidden leaf)."""
+    import msgspec
+
+    orch, _ = _checking_orchestrator(min_stem_confidence=0.9)
     q = CandidateQueue()
     one = leaf(1, (0.5, 0.0, 0.4), stem=(0.45, 0.0, 0.4))
     two = leaf(2, (0.5, 0.2, 0.4), stem=(0.45, 0.2, 0.4))
@@ -687,20 +698,11 @@ def test_a_partly_hidden_reachable_leaf_is_tried_only_while_the_trial_has_no_lea
 
     import msgspec
 
-    from leafbot.schemas import ArmReply, AttemptRecord, Header
+    from leafbot.schemas import AttemptRecord
     from leafbot.services.orchestrator.service import TrialRun
 
     def trial(believed_cut: bool) -> tuple[TrialRun, list[tuple[str, str]]]:
-        orch = _offline_orchestrator()
-        orch.cfg = msgspec.structs.replace(
-            orch.cfg, max_hidden_outline=0.002, fallback_hidden_outline=0.05
-        )
-        h = Header(stamp_ns=0, seq=1, frame_id="base", source="arm")
-        orch.arm = lambda kind, **f: ArmReply(
-            header=h, command_id="c1", accepted=True, viable=True, detail={"candidate": True}
-        )
-        sent: list[tuple[str, str]] = []
-        orch.send = lambda event, reason="": sent.append((event, reason))
+        orch, sent = _checking_orchestrator(max_hidden_outline=0.002, fallback_hidden_outline=0.05)
         q = CandidateQueue()
         base = leaf(1, (0.5, 0.0, 0.4), stem=(0.45, 0.0, 0.4))
         q.refresh([
@@ -750,17 +752,9 @@ def test_a_leaf_seen_whole_is_tried_before_any_partly_hidden_one():
     and nothing is promoted."""
     import msgspec
 
-    from leafbot.schemas import ArmReply, Header
     from leafbot.services.orchestrator.service import TrialRun
 
-    orch = _offline_orchestrator()
-    orch.cfg = msgspec.structs.replace(orch.cfg, max_hidden_outline=0.002)
-    h = Header(stamp_ns=0, seq=1, frame_id="base", source="arm")
-    orch.arm = lambda kind, **f: ArmReply(
-        header=h, command_id="c1", accepted=True, viable=True, detail={"candidate": True}
-    )
-    sent: list[tuple[str, str]] = []
-    orch.send = lambda event, reason="": sent.append((event, reason))
+    orch, sent = _checking_orchestrator(max_hidden_outline=0.002)
     q = CandidateQueue()
     q.refresh([msgspec.structs.replace(leaf(1, (0.5, 0.0, 0.4)), hidden_outline=0.03),
                msgspec.structs.replace(leaf(2, (0.7, 0.2, 0.4)), hidden_outline=0.0)])  # fmt: skip
