@@ -14,17 +14,16 @@ winner with `leafbot demo`.
 
 Each `--set` (repeatable, `key=value`, or several separated by spaces) is run against the
 defaults on the same scenes (the baseline); it prints viable, captured (and the rate), cut
-clean, the reachable leaves left out as partly hidden ("hidden"), those of them judged as the
-orchestrator's fallback would try them, in a view where no leaf seen whole was captured,
-until one is ("fallback", orchestrator.fallback_hidden_outline; they count as viable), the
-leaves left out
-for an unsure stem end ("unsure", orchestrator.min_stem_confidence), the scenes with at least
-one leaf captured ("scenes": a trial that drains its first view gets a leaf there),
-collisions, and why the others failed: a
-collision, the blade not in the chamber past its side ("width"), through its slot ("slot")
-or out of its opening ("base out": the cut pose lies inside the blade), or a reversed
-midrib ("flip"); and the mean robot seconds of a viable leaf's moves,
-as the orchestrator makes them: out to the offset pose, in along the line, back home.
+clean, the reachable leaves left out as partly hidden ("hidden"), those of them judged as
+the orchestrator's fallback would try them, in a view where no leaf seen whole was
+captured, until one is ("fallback", orchestrator.fallback_hidden_outline; they count as
+viable), the leaves left out for an unsure stem end ("unsure",
+orchestrator.min_stem_confidence), the scenes with at least one leaf captured ("scenes": a
+trial that drains its first view gets a leaf there), collisions, and why the others failed:
+a collision, the blade not in the chamber past its side ("width"), through its slot
+("slot") or out of its opening ("base out": the cut pose lies inside the blade), or a
+reversed midrib ("flip"); and the mean robot seconds of a viable leaf's moves, as the
+orchestrator makes them: out to the offset pose, in along the line, back home.
 
 `--collisions` also prints a line per collision of the defaults: the branch hit (its radius),
 on which move (the joint move "out" or the line "in"), how many points of its hit part the
@@ -172,14 +171,13 @@ def judge_view(s: Setup, canopy, frame, collisions: list[dict] | None = None) ->
     """Check every leaf of one view as the orchestrator does (what perception publishes,
     the size filter, the arm's check, the hidden outline); judge the viable ones. With
     `collisions`, each collision's account (`explain_collision`) is appended to it."""
-
     from leafbot.schemas import Header
     from leafbot.services.arm.service import CloudCache, check_leaf
     from leafbot.services.orchestrator.retrieval import (
-        outline_ok,
         plan_retrieval,
+        reachable_verdict,
+        reason_kind,
         size_ok,
-        stem_ok,
     )
     from leafbot.services.perception.service import process
 
@@ -211,17 +209,16 @@ def judge_view(s: Setup, canopy, frame, collisions: list[dict] | None = None) ->
         )
         if not res.viable:
             continue
-        sure = stem_ok(c, o.min_stem_confidence)[0]
-        if not outline_ok(c, o.max_hidden_outline)[0]:
-            out["partly hidden"] += 1
-            if sure and outline_ok(c, o.fallback_hidden_outline)[0]:
+        viable, why, is_fallback = reachable_verdict(
+            c, o.max_hidden_outline, o.fallback_hidden_outline, o.min_stem_confidence
+        )
+        if not viable:
+            out["partly hidden" if reason_kind(why) == "partly hidden" else "unsure stem"] += 1
+            if is_fallback:
                 fallback.append((c, plan, res))
             continue
-        if not sure:
-            out["unsure stem"] += 1
-            continue
         judge_leaf(s, canopy, frame, leaves, cache, present, c, plan, res, out, collisions)
-    if fallback and not out["captured"] and o.fallback_hidden_outline > o.max_hidden_outline:
+    if fallback and not out["captured"]:
         for c, plan, res in fallback:  # until one is captured: then the trial has its leaf
             out["partly hidden"] -= 1
             out["fallback"] += 1
@@ -322,7 +319,6 @@ def explain_collision(
     from scipy import ndimage
     from scipy.spatial.transform import Rotation
 
-    from leafbot.services.arm.clearance import exclude_leaf
     from leafbot.services.world.judge import chamber_collisions, touched_branch_points
 
     c = candidate
@@ -334,16 +330,7 @@ def explain_collision(
     tested = cache.obstacles()
     if tested is not None:
         stem = None if c.stem_base is None else np.asarray(c.stem_base)
-        tested = exclude_leaf(
-            tested,
-            c.pose_base.position_array(),
-            c.pose_base.quat_array(),
-            c.size_m,
-            stem,
-            cut.position_array(),
-            margin_m=cache.target_margin_m,
-            band_m=cache.target_band_m,
-        )
+        tested = cache.without_target(tested, c.pose_base, c.size_m, stem, cut)
     blade = None if leaves.blade_mask_bits is None else leaves.blade_mask_bits.to_mask(depth.shape)
     to_mask = None if blade is None else ndimage.distance_transform_cdt(~blade, "taxicab")
     poses = [*sweeps["out"], *sweeps["in"], (cut.position_array(), cut.quat_array())]

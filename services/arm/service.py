@@ -530,6 +530,27 @@ class CloudCache:
         cache.target_band_m = cfg.target_band_m
         return cache
 
+    def without_target(
+        self,
+        points_m: np.ndarray,
+        leaf_pose: Pose,
+        leaf_size_m: Sequence[float],
+        stem_m: np.ndarray | None,
+        cut: Pose,
+    ) -> np.ndarray:
+        """`points_m` less the target leaf's own blade and petiole (`exclude_leaf`, with
+        this cache's `target_margin_m` and `target_band_m`): what its check tests."""
+        return exclude_leaf(
+            points_m,
+            leaf_pose.position_array(),
+            leaf_pose.quat_array(),
+            tuple(leaf_size_m),
+            stem_m,
+            cut.position_array(),
+            margin_m=self.target_margin_m,
+            band_m=self.target_band_m,
+        )
+
     def set_frame(self, frame: DepthFrame) -> None:
         with self._lock:
             self._recent.append(frame)
@@ -694,16 +715,7 @@ def check_leaf(
     leaf = leaf_pose is not None and bool(leaf_size_m)
     obstacles = cloud.obstacles()
     if obstacles is not None and leaf:
-        obstacles = exclude_leaf(
-            obstacles,
-            leaf_pose.position_array(),  # type: ignore[union-attr]
-            leaf_pose.quat_array(),  # type: ignore[union-attr]
-            leaf_size_m,  # type: ignore[arg-type]
-            stem,
-            cut.position_array(),
-            margin_m=cloud.target_margin_m,
-            band_m=cloud.target_band_m,
-        )
+        obstacles = cloud.without_target(obstacles, leaf_pose, leaf_size_m, stem, cut)  # type: ignore[arg-type]
     if obstacles is not None:
         twigs = cloud.twig_points(stem, planner.max_hits + 1)
         obstacles = np.vstack([obstacles, twigs]) if len(twigs) else obstacles

@@ -82,6 +82,11 @@ class Target:
     retreat_pose: Pose | None = None
 
     @property
+    def promoted(self) -> bool:
+        """Viable only as the fallback for a partly hidden leaf (`promote_hidden`)."""
+        return self.hidden_fallback and self.label == "viable"
+
+    @property
     def selectable(self) -> bool:
         """Not tried yet, and viable (or not checked yet)."""
         return not self.tried and (self.label == "viable" or not self.checked)
@@ -165,6 +170,22 @@ def outline_ok(candidate: LeafCandidate, max_hidden: float) -> tuple[bool, str]:
         f"partly hidden: {hidden * 100:.1f} % of its outline runs along nearer surfaces "
         f"(at most {max_hidden * 100:.1f} %)"
     )
+
+
+def reachable_verdict(
+    candidate: LeafCandidate, max_hidden: float, fallback_hidden: float, min_confidence: float
+) -> tuple[bool, str, bool]:
+    """For a leaf the arm's check found reachable: (viable, why not, a fallback). Not viable
+    when seen only in part (`outline_ok` with `max_hidden`) or unsure of its stem end
+    (`stem_ok`); a partly hidden one with a sure stem end and at most `fallback_hidden` of
+    its outline hidden is a fallback: tried while a trial has no leaf yet."""
+    whole, hidden_why = outline_ok(candidate, max_hidden)
+    sure, unsure_why = stem_ok(candidate, min_confidence)
+    if not whole:
+        return False, hidden_why, sure and outline_ok(candidate, fallback_hidden)[0]
+    if not sure:
+        return False, unsure_why, False
+    return True, "", False
 
 
 def stem_ok(candidate: LeafCandidate, min_confidence: float) -> tuple[bool, str]:
@@ -290,12 +311,12 @@ class CandidateQueue:
 
     def promote_hidden(self) -> int:
         """Label viable every untried leaf of the latest view that the arm's check found
-        reachable but that was seen only in part (`Target.hidden_fallback`); how many."""
+        reachable but that was seen only in part (`Target.hidden_fallback`; its reason
+        stays, for `demote_hidden`); how many."""
         n = 0
         for t in self.targets:
             if t.hidden_fallback and not t.tried and t.label != "viable":
-                t.detail["partly_hidden_fallback"] = t.reason
-                t.label, t.reason = "viable", ""
+                t.label = "viable"
                 n += 1
         return n
 
@@ -304,8 +325,8 @@ class CandidateQueue:
         candidates again, with their reason; how many."""
         n = 0
         for t in self.seen:
-            if not t.tried and t.label == "viable" and "partly_hidden_fallback" in t.detail:
-                t.label, t.reason = "candidate", str(t.detail.pop("partly_hidden_fallback"))
+            if t.promoted and not t.tried:
+                t.label = "candidate"
                 n += 1
         return n
 

@@ -40,7 +40,7 @@ from leafbot.services.arm.heartbeat import SILENT as ARM_SILENT
 from leafbot.services.bus import Latest, RequestError, RequestTimeout
 
 from .machine import RetrievalMachine
-from .retrieval import CandidateQueue, Target, outline_ok, size_ok, stem_ok
+from .retrieval import CandidateQueue, Target, reachable_verdict, size_ok
 
 log = logging.getLogger("leafbot.orchestrator")
 
@@ -552,15 +552,15 @@ class Orchestrator:
         if reply.offset_joints_rad is not None:
             t.offset_joints_rad = tuple(reply.offset_joints_rad)
         t.retreat_pose = reply.retreat_pose
-        whole, hidden_why = outline_ok(c, self.cfg.max_hidden_outline)
-        sure, unsure_why = stem_ok(c, self.cfg.min_stem_confidence)
-        if not whole:  # reachable, but not seen whole: a candidate (or a fallback: do_select)
-            t.label, t.reason = "candidate", hidden_why
-            t.hidden_fallback = sure and outline_ok(c, self.cfg.fallback_hidden_outline)[0]
-        elif not sure:  # reachable, but which end is the stem?
-            t.label, t.reason = "candidate", unsure_why
-        else:
-            t.label, t.reason = "viable", ""
+        # reachable, but seen only in part or unsure of its stem end: a candidate (a partly
+        # hidden one may be the fallback: do_select)
+        viable, why, t.hidden_fallback = reachable_verdict(
+            c,
+            self.cfg.max_hidden_outline,
+            self.cfg.fallback_hidden_outline,
+            self.cfg.min_stem_confidence,
+        )
+        t.label, t.reason = ("viable" if viable else "candidate"), why
 
     def do_select(self) -> None:
         run = self.run
@@ -574,11 +574,7 @@ class Orchestrator:
             run.queue.demote_hidden()
         run.target = run.queue.next(self.home_position)
         note = ""
-        if (
-            run.target is None
-            and self.cfg.fallback_hidden_outline > self.cfg.max_hidden_outline
-            and not have_leaf
-        ):
+        if run.target is None and not have_leaf:
             # no leaf yet and none seen whole left: the partly hidden ones it can reach
             promoted = run.queue.promote_hidden()
             if promoted:
@@ -764,9 +760,7 @@ class Orchestrator:
         counts["believed_cut"] = sum(1 for a in run.attempts if a.believed_cut)
         counts["attempts"] = sum(1 for a in run.attempts if a.viable)
         # ... of them partly hidden leaves, tried for want of a leaf (do_select)
-        counts["fallback"] = sum(
-            1 for t in run.queue.seen if t.tried and "partly_hidden_fallback" in t.detail
-        )
+        counts["fallback"] = sum(1 for t in run.queue.seen if t.tried and t.promoted)
         return TrialSummary(
             header=self.trial_pub.header("base"),
             trial=run.trial,
