@@ -66,7 +66,9 @@ def test_the_command_compares_a_setting_with_the_defaults() -> None:
     # the fallback
     one = rows["orchestrator.max_hidden_outline=1.0"]
     assert one["hidden"] == one["fallback"] == "0"
-    assert int(one["scenes"]) <= 1 and int(one["captured"]) <= int(one["viable"])
+    # one scene: it is counted as a scene with a leaf exactly when a leaf was captured
+    assert one["scenes"] == ("1" if int(one["captured"]) else "0")
+    assert int(one["captured"]) <= int(one["viable"])
     # both keys of one --set took effect: nothing partly hidden, and slower moves out
     assert rows[both]["hidden"] == "0" and int(one["viable"]) > 0
     assert float(rows[both]["out_s"]) > 1.5 * float(one["out_s"])
