@@ -376,7 +376,9 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     trial.start()
     # wait for the orchestrator to be under way, then cut the link. (Falling back on
     # PERCEIVE, as this did, cut an idle system once: scene 7's trial found no viable leaf
-    # in one run of five and ended at once. Scene 32 had 5 and 7 in two demo runs.)
+    # in one run of five and ended at once. Scene 32 then did too, once the partly hidden
+    # leaves were left out (orchestrator.max_hidden_outline 0.002): its first view had 1-2
+    # viable leaves in 5 noise draws of bench capture's view, scene 46's 2-4.)
     moving = laptop_side.wait(120.0, kind="orch", value="APPROACH")
     assert moving, f"the trial never reached an approach: {result}\n{hosts.logs(20)}"
     faults_before = _logged_transitions(hosts, "FAULT")
@@ -587,7 +589,7 @@ def test_garbage_on_every_key_is_counted_and_every_service_keeps_serving(
 
 def _try_conduct(hosts: TwoHosts) -> dict | Exception:
     try:
-        return hosts.conduct(trial=1, seed=32, timeout_s=180.0)
+        return hosts.conduct(trial=1, seed=46, timeout_s=180.0)
     except Exception as exc:  # the test says what it expected
         print(f"trial during the outage: {exc!r}"[:300])
         return exc
