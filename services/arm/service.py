@@ -754,12 +754,24 @@ def run(ctx: ServiceContext) -> None:
     # the motions last started, by id (kind, planned s): one sent again with its id and
     # kind is answered as the first was, and nothing starts twice
     started: RecentAnswers[tuple[str, float]] = RecentAnswers()
+    # the checks last answered, by id: one sent again (its reply lost, or late) gets the
+    # first answer, waiting for it if it is still being worked out. Checks take their own
+    # lock, so a stop is never held up behind one.
+    checks: RecentAnswers[ArmReply] = RecentAnswers()
+    check_lock = threading.Lock()
 
     def handle(cmd: ArmCommand) -> ArmReply:
         if cmd.kind == "check":
-            with lock:
-                q = sim.step(clock.robot_s()).joints_rad
-            return check(cmd, q)
+            with check_lock:
+                first_answer = checks.get(cmd.command_id)
+                if first_answer is not None:
+                    log.info("check %s again: answered as before", cmd.command_id)
+                    return first_answer
+                with lock:
+                    q = sim.step(clock.robot_s()).joints_rad
+                answer = check(cmd, q)
+                checks.put(cmd.command_id, answer)
+                return answer
         with lock:
             now = clock.robot_s()
             q = sim.step(now).joints_rad

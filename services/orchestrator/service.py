@@ -412,13 +412,13 @@ class Orchestrator:
     def arm(self, kind: str, **fields) -> ArmReply:
         cid = _cid(kind)
         cmd = ArmCommand(header=self.state_pub.header("base"), command_id=cid, kind=kind, **fields)
-        # a motion command is answered at once and is sent again while unanswered; a check
-        # plans, which takes longer, and is not (it already waits check_timeout_s)
-        if kind == "check":
-            timeout_s, retries = self.cfg.check_timeout_s, 0
-        else:
-            timeout_s, retries = 2.0, self.cfg.request_retries
-        return self._request("arm", keys.ARM_CMD, cmd, ArmReply, timeout_s, retries)
+        # a motion command is answered at once; a check plans, which takes longer, so it
+        # waits check_timeout_s. Either is sent again while unanswered (the arm answers a
+        # repeat as the first, and works out a check only once)
+        timeout_s = self.cfg.check_timeout_s if kind == "check" else 2.0
+        return self._request(
+            "arm", keys.ARM_CMD, cmd, ArmReply, timeout_s, self.cfg.request_retries
+        )
 
     def move(self, kind: str, **fields) -> tuple[bool, str, float]:
         """Command a motion and wait for its end; (succeeded, reason, robot seconds)."""

@@ -59,6 +59,22 @@ def test_arm_service_moves_stops_and_refuses(tmp_path: Path) -> None:
         assert rate_hz >= 20.0, rate_hz
         home = np.array(latest().joints_rad)
 
+        # a viability check (here of the cutter's pose at home: no cloud yet), sent again
+        # with its id (its reply lost): answered as the first, not planned again
+        from leafbot import config
+        from leafbot.services.world.layout import arm_model
+
+        at = arm_model(config.load(environ={})).fk(home, "cutter")
+        z = at.rotation_matrix()[:, 2]
+        cut = Pose.from_arrays(at.position, at.quat_xyzw)
+        offset = Pose.from_arrays(at.position - 0.1 * z, at.quat_xyzw)
+        first = cmd("check", "c1", pose=cut, offset_pose=offset)
+        assert first.accepted and first.viable, first.reason
+        repeat = cmd("check", "c1", pose=cut, offset_pose=offset)
+        assert repeat == first  # the very reply: its header (stamp, seq) too
+        other = cmd("check", "c2", pose=cut, offset_pose=offset)
+        assert other.viable and other.header.seq != first.header.seq  # a new check is new
+
         # a long joint move: accepted, moving, and a second motion while moving is refused
         goal = home + np.array([0.6, 0.0, 0.0, 0.0, 0.0, 0.0])
         r = cmd("move_joints", "m1", joints_rad=[float(v) for v in goal])

@@ -594,7 +594,7 @@ def test_a_trial_resumes_by_itself_at_most_max_resumes_times():
 def test_an_unanswered_command_is_sent_again_with_its_id_then_the_step_fails():
     """A motion or cutter command unanswered in time is sent again, the same command with
     the same id (the services answer a repeat as the first), request_retries times; then
-    the step fails as an unanswered request. An error reply, a viability check and the
+    the step fails as an unanswered request; a viability check too. An error reply and the
     safe stop are sent once; after an e-stop nothing but the safe stop goes out."""
     from leafbot.schemas import CutterReply, Header
     from leafbot.services.bus.errors import RequestError, RequestTimeout
@@ -627,10 +627,14 @@ def test_an_unanswered_command_is_sent_again_with_its_id_then_the_step_fails():
     assert failed.value.request_failed and "arm move_linear" in str(failed.value)
     assert len(sent) == 2
     sent.clear()
-    failures[0] = 1
+    failures[0] = 1  # a check unanswered once: sent again, with its id
+    assert orch.arm("check", pose=Pose(position=(0.4, 0.0, 0.3))).accepted
+    assert len(sent) == 2 and sent[0] is sent[1]
+    sent.clear()
+    failures[0] = 2
     with pytest.raises(StepFailed):
         orch.arm("check", pose=Pose(position=(0.4, 0.0, 0.3)))
-    assert len(sent) == 1
+    assert len(sent) == 2
     sent.clear()
     orch.ctx.bus.request = lambda *a, **k: (sent.append(a), raise_(RequestError(a[0], "boom")))
     with pytest.raises(StepFailed):  # an error reply: the service answered, no repeat
