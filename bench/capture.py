@@ -47,7 +47,7 @@ import argparse
 import sys
 import time
 from collections import Counter
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -89,6 +89,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="also the quickest moves any approach and IK branch allows (slow: about a "
         "second per viable leaf)",
     )
+
+
+class View(NamedTuple):
+    """One scene as the robot's check saw it: the world, the frame, what perception
+    published from it, and the arm's cloud of it."""
+
+    canopy: Any
+    frame: Any
+    leaves: Any
+    cache: Any
 
 
 class Setup(NamedTuple):
@@ -187,7 +197,7 @@ def judge_view(s: Setup, canopy, frame, collisions: list[dict] | None = None) ->
     cache = CloudCache.from_config(cfg.arm)
     cache.set_frame(frame)
     cache.set_leaves(leaves)
-    present = canopy.leaf_ids
+    view = View(canopy, frame, leaves, cache)
     out: Counter = Counter()
     o = cfg.orchestrator
     # the reachable leaves seen only in part that the orchestrator's fallback would try
@@ -217,21 +227,19 @@ def judge_view(s: Setup, canopy, frame, collisions: list[dict] | None = None) ->
             if is_fallback:
                 fallback.append((c, plan, res))
             continue
-        judge_leaf(s, canopy, frame, leaves, cache, present, c, plan, res, out, collisions)
+        judge_leaf(s, view, c, plan, res, out, collisions)
     if fallback and not out["captured"]:
         for c, plan, res in fallback:  # until one is captured: then the trial has its leaf
             out["partly hidden"] -= 1
             out["fallback"] += 1
-            judge_leaf(s, canopy, frame, leaves, cache, present, c, plan, res, out, collisions)
+            judge_leaf(s, view, c, plan, res, out, collisions)
             if out["captured"]:
                 break
     out["a leaf"] = int(out["captured"] > 0)
     return out
 
 
-def judge_leaf(
-    s: Setup, canopy, frame, leaves, cache, present, c, plan, res, out: Counter, collisions
-) -> None:
+def judge_leaf(s: Setup, view: View, c, plan, res, out: Counter, collisions) -> None:
     """Judge one viable leaf at the cut pose the check chose, swept along the moves there;
     count it (and how it failed, and its moves' robot seconds) in `out`."""
     from scipy.spatial.transform import Rotation
@@ -276,11 +284,12 @@ def judge_leaf(
         )
     # the leaf the robot was after: the one whose stem (or centre) is nearest its stem
     aim = c.pose_base.position_array() if c.stem_base is None else np.asarray(c.stem_base)
+    canopy = view.canopy
     target = min(canopy.leaves, key=lambda leaf: np.linalg.norm(leaf.blade_start_m - aim))
     cut = res.cut_pose
     j = judge_cut(
         canopy,
-        present,
+        canopy.leaf_ids,
         cut.position_array(),
         cut.quat_array(),
         sweep,
@@ -296,9 +305,7 @@ def judge_leaf(
     if j.collision:
         why = "collision"
         if collisions is not None:
-            collisions += explain_collision(
-                canopy, frame, leaves, cache, c, cut, sweeps, target, j.collision_branch_ids
-            )
+            collisions += explain_collision(view, c, cut, sweeps, target, j.collision_branch_ids)
     elif float(midrib @ target.axis) < 0:
         why = "flip"
     elif np.abs(local[:, 0]).max() > planner.box.width_m / 2:
@@ -312,9 +319,7 @@ def judge_leaf(
     out[why] += 1
 
 
-def explain_collision(
-    canopy, frame, leaves, cache, candidate, cut, sweeps, target, branch_ids
-) -> list[dict]:
+def explain_collision(view: View, candidate, cut, sweeps, target, branch_ids) -> list[dict]:
     """One account per branch a viable leaf's retrieval hit (see the module docs)."""
     from scipy import ndimage
     from scipy.spatial.transform import Rotation
@@ -322,6 +327,7 @@ def explain_collision(
     from leafbot.services.world.judge import chamber_collisions, touched_branch_points
 
     c = candidate
+    canopy, frame, leaves, cache = view
     phase = {name: set(chamber_collisions(canopy, sw)) for name, sw in sweeps.items()}
     depth = frame.depth.to_numpy() * frame.depth_scale_m
     k, cam_pose = frame.intrinsics, frame.camera_pose
