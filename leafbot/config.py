@@ -145,7 +145,7 @@ class OrchestratorSection(_Section, frozen=True):
     leaves_per_trial: Annotated[int, msgspec.Meta(ge=0)] = 0
     min_leaf_length_m: NonNegative = 0.05
     max_leaf_length_m: Positive = 0.175
-    petiole_margin_m: NonNegative = 0.008
+    petiole_margin_m: NonNegative = 0.006
     # the offset pose's opening this far beyond the tip; 0: the paper's (a leaf length back)
     offset_beyond_tip_m: NonNegative = 0.015
     # a leaf whose outline runs along nearer surfaces more than this (a fraction) is not

@@ -27,7 +27,7 @@ class RetrievalPlan:
 
 
 def plan_retrieval(
-    candidate: LeafCandidate, petiole_margin_m: float = 0.008, offset_beyond_tip_m: float = 0.015
+    candidate: LeafCandidate, petiole_margin_m: float = 0.006, offset_beyond_tip_m: float = 0.015
 ) -> RetrievalPlan:
     """The cut pose (blade across the petiole) and the offset pose one leaf length back
     from the leaf's centre (the paper's), or with `offset_beyond_tip_m` > 0 the chamber's
@@ -242,7 +242,7 @@ class CandidateQueue:
 
     def __init__(
         self,
-        petiole_margin_m: float = 0.008,
+        petiole_margin_m: float = 0.006,
         match_tolerance_m: float = 0.02,
         offset_beyond_tip_m: float = 0.015,
     ) -> None:
