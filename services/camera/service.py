@@ -16,9 +16,22 @@ from typing import Protocol
 import numpy as np
 
 from leafbot.runtime import RateLoop, ServiceContext
-from leafbot.schemas import ArmState, DepthFrame, Intrinsics, NDArray, Pose, WorldTruth, keys
+from leafbot.schemas import (
+    ArmState,
+    CutOutcome,
+    CutterStatus,
+    DepthFrame,
+    Intrinsics,
+    NDArray,
+    Pose,
+    WorldTruth,
+    keys,
+)
 
 log = logging.getLogger("leafbot.camera")
+#: the synthetic camera takes no frame for at most this long (real s) after a cut while
+#: the world has not judged it: a frame then would still show the leaves the cut severed
+CUT_JUDGED_MAX_S = 3.0
 
 
 class CameraBackend(Protocol):
@@ -50,10 +63,57 @@ class SyntheticCamera:
         self.renderer = None
         self.joints: np.ndarray | None = None
         self._pending: WorldTruth | None = None
+        # A cut severs its leaves at once; the world says which a little later (its judgement
+        # waits for an arm state from after the cut, and takes time of its own). Between the
+        # two no frame is taken, else the robot's check of a cut (a fresh frame: is the leaf
+        # gone?) could see the leaf that is gone. Since when (monotonic s) a cut waits, and
+        # once judged the leaves it severed (None: not yet judged).
+        self._cut_count: int | None = None
+        self._cut_since_s: float | None = None
+        self._cut_severed: set[int] | None = None
+        self._last_outcome: tuple[int, set[int]] | None = None  # (stamp ns, severed)
 
     def on_truth(self, truth: WorldTruth) -> None:
         with self.lock:
             self._pending = truth
+
+    def on_cutter(self, status: CutterStatus) -> None:
+        with self.lock:
+            before, self._cut_count = self._cut_count, status.cut_count
+            if before is None or status.cut_count <= before:
+                return
+            last = self._last_outcome
+            if last is not None and last[0] >= status.header.stamp_ns:
+                self._cut_severed = last[1]  # (the world's judgement came first)
+            else:
+                self._cut_severed = None
+            self._cut_since_s = time.monotonic()
+
+    def on_outcome(self, outcome: CutOutcome) -> None:
+        with self.lock:
+            self._last_outcome = (outcome.header.stamp_ns, set(outcome.severed_ids))
+            if self._cut_since_s is not None:
+                self._cut_severed = set(outcome.severed_ids)
+
+    def waiting_for_cut(self) -> bool:
+        """Whether a cut's severed leaves are not yet gone from what the camera draws: the
+        world has not judged it, or its truth without them has not come. At most
+        `CUT_JUDGED_MAX_S` (the world may be gone): then frames come again, with a warning."""
+        with self.lock:
+            since, severed = self._cut_since_s, self._cut_severed
+            if since is None:
+                return False
+            if severed is not None and severed <= self.removed:
+                self._cut_since_s = None
+                return False
+            if time.monotonic() - since > CUT_JUDGED_MAX_S:
+                self._cut_since_s = None
+                log.warning(
+                    "the world did not judge the last cut within %.0f s: frames go on",
+                    CUT_JUDGED_MAX_S,
+                )
+                return False
+            return True
 
     def on_arm(self, state: ArmState) -> None:
         with self.lock:
@@ -68,15 +128,20 @@ class SyntheticCamera:
             canopy = self._make_canopy(self.ctx.config, truth.scene_seed, self.model)
             self.renderer = self._renderer_cls(canopy)
             self.scene = truth.scene_seed
-            self.removed = set()
+            with self.lock:
+                self.removed = set()
+                self._cut_since_s = None  # a new scene: nothing of the last one to wait for
             log.info("scene %d", truth.scene_seed)
         removed = set(truth.removed_ids)
         if removed != self.removed and self.renderer is not None:
             self.renderer.remove_leaves(sorted(removed - self.removed))
-            self.removed = removed
+            with self.lock:
+                self.removed = removed
 
     def grab(self) -> tuple[np.ndarray, Intrinsics, Pose, str] | None:
         self._apply_truth()
+        if self.waiting_for_cut():
+            return None
         with self.lock:
             joints = self.joints
         if self.renderer is None or joints is None:
@@ -160,6 +225,8 @@ def run(ctx: ServiceContext) -> None:
         synthetic = SyntheticCamera(ctx)
         ctx.bus.subscribe(keys.WORLD_TRUTH, WorldTruth, synthetic.on_truth)
         ctx.bus.subscribe(keys.ARM_STATE, ArmState, synthetic.on_arm)
+        ctx.bus.subscribe(keys.CUTTER_STATUS, CutterStatus, synthetic.on_cutter)
+        ctx.bus.subscribe(keys.WORLD_OUTCOME, CutOutcome, synthetic.on_outcome)
         backend = synthetic
     pub = ctx.bus.publisher(keys.CAMERA_DEPTH)
     ctx.bus.declare_alive()
