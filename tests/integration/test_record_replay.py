@@ -146,7 +146,10 @@ def test_replayed_camera_gives_fresh_candidates_and_two_runs_diff_clean(
                         router,
                         "--quiet",
                         "--rate",
-                        "0.5",  # frames 0.6 s apart: a loaded CI machine keeps up
+                        # frames 1.2 s apart: perception keeps up on a loaded machine (at
+                        # 0.6 s it once skipped one, load average 4 on 2 cores: the newest
+                        # frame wins, as it should)
+                        "0.25",
                     ],
                     capture_output=True,
                     text=True,
