@@ -756,7 +756,7 @@ def run(ctx: ServiceContext) -> None:
     started: RecentAnswers[tuple[str, float]] = RecentAnswers()
     # the checks last answered, by id: one sent again (its reply lost, or late) gets the
     # first answer, waiting for it if it is still being worked out. Checks take their own
-    # lock, so a stop is never held up behind one.
+    # lock, which motions and stops do not take.
     checks: RecentAnswers[ArmReply] = RecentAnswers()
     check_lock = threading.Lock()
 

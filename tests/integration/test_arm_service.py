@@ -11,10 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from leafbot import config
 from leafbot.demo import Cluster, Conductor, free_port
 from leafbot.router import open_router
 from leafbot.schemas import ArmCommand, ArmReply, ArmState, Pose, keys
 from leafbot.services.bus import Bus, ZenohSettings
+from leafbot.services.world.layout import arm_model
 
 pytestmark = pytest.mark.integration
 
@@ -61,9 +63,6 @@ def test_arm_service_moves_stops_and_refuses(tmp_path: Path) -> None:
 
         # a viability check (here of the cutter's pose at home: no cloud yet), sent again
         # with its id (its reply lost): answered as the first, not planned again
-        from leafbot import config
-        from leafbot.services.world.layout import arm_model
-
         at = arm_model(config.load(environ={})).fk(home, "cutter")
         z = at.rotation_matrix()[:, 2]
         cut = Pose.from_arrays(at.position, at.quat_xyzw)

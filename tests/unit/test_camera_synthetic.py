@@ -4,7 +4,6 @@ judgement of it (a frame then would still show the severed leaves)."""
 from __future__ import annotations
 
 import threading
-import time
 from types import SimpleNamespace
 
 import pytest
@@ -109,8 +108,7 @@ def test_frames_go_on_when_the_world_never_judges_or_the_scene_changes(
     cam.on_cutter(_status(0, 100))
     cam.on_cutter(_status(1, 200))
     assert cam.grab() is None  # a cut not judged: no frame
-    start = time.monotonic()
-    monkeypatch.setattr(camera.time, "monotonic", lambda: start + camera.CUT_JUDGED_MAX_S + 1)
+    monkeypatch.setattr(camera, "CUT_JUDGED_MAX_S", -1.0)  # (the limit past at once)
     assert cam.grab() is not None  # the world never judged it: frames go on
     monkeypatch.undo()
     cam.on_cutter(_status(2, 300))
