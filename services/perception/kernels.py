@@ -206,6 +206,119 @@ def project(
     return tuple(out)
 
 
+# --- the outline ellipse's normal equations ---------------------------------------------
+
+
+def outline_system_numpy(
+    params: np.ndarray,
+    labels: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    reach: np.ndarray,
+    weight: np.ndarray,
+    hinge: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`outline_system` in numpy passes (the reference)."""
+    m = len(params)
+    pl = np.take(params, labels, 0)
+    ct, st = np.cos(pl[:, 2]), np.sin(pl[:, 2])
+    a, b = np.exp(pl[:, 3]), np.exp(pl[:, 4])
+    big_a, big_b = a + reach, b + reach
+    dx, dy = x - pl[:, 0], y - pl[:, 1]
+    u, v = dx * ct + dy * st, dy * ct - dx * st
+    uu, vv = u / big_a, v / big_b
+    r = np.maximum(np.sqrt(uu * uu + vv * vv), 1e-9)
+    res = r - 1.0
+    on = ~hinge | (res > 0.0)
+    res = np.where(on, res, 0.0) * weight
+    jac = (
+        np.stack(
+            [
+                (-uu * ct / big_a + vv * st / big_b) / r,
+                (-uu * st / big_a - vv * ct / big_b) / r,
+                (uu * v / big_a - vv * u / big_b) / r,
+                -uu * uu * a / (big_a * r),
+                -vv * vv * b / (big_b * r),
+            ],
+            1,
+        )
+        * (on * weight)[:, None]
+    )
+    cost = np.bincount(labels, res * res, m)
+    jtr = np.stack([np.bincount(labels, jac[:, i] * res, m) for i in range(5)], 1)
+    jtj = np.zeros((m, 5, 5))
+    for i in range(5):
+        for j in range(i, 5):
+            jtj[:, i, j] = jtj[:, j, i] = np.bincount(labels, jac[:, i] * jac[:, j], m)
+    return cost, jtj, jtr
+
+
+@_jit
+def _outline_system(params, labels, x, y, reach, weight, hinge):  # type: ignore[no-untyped-def]
+    m = params.shape[0]
+    cost = np.zeros(m)
+    jtj = np.zeros((m, 5, 5))
+    jtr = np.zeros((m, 5))
+    jac = np.empty(5)
+    for i in range(labels.shape[0]):
+        lab = labels[i]
+        ct = np.cos(params[lab, 2])
+        st = np.sin(params[lab, 2])
+        a = np.exp(params[lab, 3])
+        b = np.exp(params[lab, 4])
+        big_a = a + reach[i]
+        big_b = b + reach[i]
+        dx = x[i] - params[lab, 0]
+        dy = y[i] - params[lab, 1]
+        u = dx * ct + dy * st
+        v = dy * ct - dx * st
+        uu = u / big_a
+        vv = v / big_b
+        r = max(np.sqrt(uu * uu + vv * vv), 1e-9)
+        res = r - 1.0
+        if hinge[i] and res <= 0.0:
+            continue
+        w = weight[i]
+        res *= w
+        jac[0] = w * (-uu * ct / big_a + vv * st / big_b) / r
+        jac[1] = w * (-uu * st / big_a - vv * ct / big_b) / r
+        jac[2] = w * (uu * v / big_a - vv * u / big_b) / r
+        jac[3] = -w * uu * uu * a / (big_a * r)
+        jac[4] = -w * vv * vv * b / (big_b * r)
+        cost[lab] += res * res
+        for p in range(5):
+            jtr[lab, p] += jac[p] * res
+            for q in range(p, 5):
+                jtj[lab, p, q] += jac[p] * jac[q]
+    for lab in range(m):
+        for p in range(5):
+            for q in range(p + 1, 5):
+                jtj[lab, q, p] = jtj[lab, p, q]
+    return cost, jtj, jtr
+
+
+def outline_system(
+    params: np.ndarray,
+    labels: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    reach: np.ndarray,
+    weight: np.ndarray,
+    hinge: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per label, the cost, J^T J (m, 5, 5) and J^T r (m, 5) of the outline ellipse
+    `params` (m, 5: centre x, y, turn, log semi-axes a, b) at the samples: residual
+    `weight` x (r - 1), r the sample's radius on the ellipse with semi-axes a + `reach`,
+    b + `reach`; where `hinge`, only when r > 1 (a point that must lie inside). Equal to
+    the numpy reference to rounding."""
+    m = len(params)
+    labels = _labels(labels, m, x, y, reach, weight, hinge)
+    if not COMPILED:
+        return outline_system_numpy(params, labels, x, y, reach, weight, hinge)
+    f64 = [np.ascontiguousarray(a, np.float64) for a in (params, x, y, reach, weight)]
+    return _outline_system(f64[0], labels, *f64[1:], np.ascontiguousarray(hinge, np.bool_))
+
+
 # --- the curvature fits' sums ----------------------------------------------------------
 
 
@@ -421,6 +534,8 @@ def _compile_all() -> None:
     axes = np.eye(3)[:2]
     project(labels, pts, pts[:2], (axes, axes, axes))
     curvature_sums(labels, *pts.T, np.ones(3), np.ones(2), np.ones(2), 2)
+    ones = np.ones(3)
+    outline_system(np.zeros((2, 5)), labels, *pts[:, :3].T, ones, np.zeros(3, bool))
     cost = np.zeros((2, 2), np.uint8)
     for dtype in (np.int32, np.int16):
         watershed_ift(cost, np.array([[1, 0], [0, 0]], dtype))

@@ -99,6 +99,19 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
    carried on by `stem_extension` x length, on the blade's own surface there (the
    offset from the plane of the pixels near the stem end, carried on along x: a bent
    blade's base lies off the plane through its centroid).
+8. Outline (`_outline`, `outline_prior` > 0): the moments give the seen part of a blade,
+   and a part under a nearer leaf or touching a neighbour at its own depth is not seen.
+   Per region, an ellipse in its plane through the outline where the blade is seen to
+   end (valid pixels 2-4 pixels out that lie behind its plane by 3 sigma + 3 mm, or just
+   beyond the range gate) and around all its boundary pixels, with priors on its
+   semi-axes (the moments') and aspect (all regions at once: Levenberg-Marquardt on
+   labelled sums, `kernels.outline_system`). Where it fits, it gives the midrib's
+   direction, the length and width, and the stem point (its end, carried on by
+   `outline_stem_extension` x the semi-axis: an obovate base is a narrow cusp the
+   ellipse falls short of); the centroid is the seen part's and the hidden part's (the
+   ellipse less what is seen, the blade filling `outline_fill` of it) by area, so a
+   blade seen whole keeps its own. Bench perception, tuning seeds 0-19 indoor, without ->
+   with: position 7.9 -> 6.9 mm, stem median 10.7 -> 9.4 mm, midrib 24.3 -> 23.8 deg.
 
 Detections are sorted by score, best first. `points` counts the (decimated) depth
 pixels of the blade fit; `pixel_indices` are the flat indices of the full-resolution
@@ -120,7 +133,7 @@ from scipy.spatial.transform import Rotation
 
 from .cloud import as_points, validate_intrinsics
 from .errors import CloudTooLargeError, IntrinsicsMismatchError, InvalidInputError, ParamsError
-from .kernels import curvature_sums, project, warm_up, watershed_ift
+from .kernels import curvature_sums, outline_system, project, warm_up, watershed_ift
 from .kernels import moments as _moments
 from .types import Detection, DetectionResult, Intrinsics
 
@@ -146,6 +159,8 @@ _MAY_BE_ZERO = (
     "plane_split_deg",
     "plane_split_depth",
     "plane_split_clean",
+    "outline_prior",
+    "outline_stem_extension",
 )
 _EMPTY_STAGES = ("prepare", "smooth", "normals", "edges", "label", "fit")
 
@@ -281,6 +296,28 @@ class LeafSegParams:
     # pieces of a surface the gate cut (the score falls to zero from half of it; 1: off).
     # Gated pixels outside the crop (the valid pixels' bounding box) are not counted.
     max_gated_ring: float = 0.1
+    # The blade's extent beyond what is seen (see `_outline`): an ellipse through the
+    # outline where the blade is seen to end (samples outline_gap_px + 1 to
+    # outline_ring_px pixels out, outline_reach_px beyond it on average), around all its
+    # pixels; priors of weight outline_prior (0: off) on its semi-axes (the moments') and
+    # its aspect. Tuned on seeds 0-19 indoor (position mm / stem median mm): gap 2, ring
+    # 6, reach 4: 6.9 / 11.0; gap 1, ring 4, reach 2.7: 6.9 / 10.2 (ring 2: 7.5 / 10.5;
+    # ring 8: 7.1 / 11.7); priors 0.15 / 0.6: 6.9 / 11.5 and 7.0 / 11.6.
+    outline_prior: float = 0.3
+    outline_aspect: float = 0.5
+    outline_gap_px: int = 1
+    outline_ring_px: int = 4
+    outline_reach_px: float = 2.7
+    outline_min_samples: int = 8
+    # A blade fills this fraction of its ellipse (an obovate outline's area over the
+    # ellipse of its length and width: 0.93 for the world's avocado, 0.94 its citrus).
+    outline_fill: float = 0.93
+    # The stem point: the ellipse's end, carried on by this fraction of its semi-axis.
+    # Seeds 0-19 indoor, stem median: 0 10.2 mm, 0.05 and 0.1 9.4 mm, 0.2 10.3 mm.
+    outline_stem_extension: float = 0.08
+    # Where the depth noise makes the outline's samples unsure (3 sigma + 3 mm, the
+    # margin behind the surface that marks the blade's end, over this), no ellipse.
+    outline_max_margin_m: float = 0.01
     # Refuse inputs with more valid points than this (CloudTooLargeError).
     max_points: int = 2_000_000
     trace_pixels: bool = True
@@ -975,6 +1012,45 @@ class LeafSegDetector:
         stem_h = self._stem_height(lp, sx, sh, near, lo, length, stem_x, noise_var, m)
         stem = centre + stem_x[:, None] * xax + stem_y[:, None] * yax + stem_h[:, None] * zax
         length = length + extend
+        if p.outline_prior:
+            # The blade beyond what is seen (see `_outline`): where it was fitted, the
+            # ellipse's centre, axis, size and stem end replace the seen part's.
+            ell, fitted = self._outline(f, lab, lp, idx, sx, sy, centre, xax, yax, zax,
+                                        length, width, good)  # fmt: skip
+            # (not the parts of a split region: their seam runs through a surface that
+            # goes on at another angle, which says nothing of where either blade ends)
+            fitted &= group == 0
+            if fitted.any():
+                ex, ey, th = ell[fitted, 0], ell[fitted, 1], ell[fitted, 2]
+                a_m, b_m = np.exp(ell[fitted, 3]), np.exp(ell[fitted, 4])
+                c_t, s_t = np.cos(th)[:, None], np.sin(th)[:, None]
+                x_new = c_t * xax[fitted] + s_t * yax[fitted]
+                seen = centre[fitted]
+                c_ell = seen + ex[:, None] * xax[fitted] + ey[:, None] * yax[fitted]
+                # The blade's centroid: the seen part's and the hidden part's (the
+                # ellipse less what is seen, the blade filling outline_fill of its
+                # ellipse), by area. A blade seen whole keeps its own centroid: an
+                # obovate one's lies towards the tip of its ellipse's centre.
+                cos_v = np.abs(np.einsum("ij,ij->i", zax[fitted], seen))
+                cos_v /= np.maximum(np.linalg.norm(seen, axis=1), 1e-9)
+                area_seen = wsum[fitted] / (k.fx_px * k.fy_px) / np.maximum(cos_v, 0.2)
+                area_ell = math.pi * a_m * b_m
+                hidden = np.maximum(p.outline_fill * area_ell - area_seen, 0.0)
+                c_hid = (area_ell[:, None] * c_ell - area_seen[:, None] * seen) / np.maximum(
+                    area_ell - area_seen, 1e-12
+                )[:, None]
+                centre = centre.copy()
+                centre[fitted] = (area_seen[:, None] * seen + hidden[:, None] * c_hid) / (
+                    area_seen + hidden
+                )[:, None]
+                xax[fitted] = x_new
+                yax = np.cross(zax, xax)
+                length[fitted], width[fitted] = 2.0 * a_m, 2.0 * b_m
+                stem[fitted] = (
+                    c_ell
+                    - ((1.0 + p.outline_stem_extension) * a_m)[:, None] * x_new
+                    + stem_h[fitted, None] * zax[fitted]
+                )
         frames = np.stack([xax, yax, zax], axis=2)
         quats = Rotation.from_matrix(frames[good]).as_quat()
         # The parts of a split region that did not pass as leaves, where another part did,
@@ -1001,6 +1077,119 @@ class LeafSegDetector:
             pixel_indices=None if pixels is None else [pixels[i] for i in gi],
         )
         return detections, rejected
+
+    def _outline(
+        self,
+        f: _Frame,
+        lab: np.ndarray,
+        lp: np.ndarray,
+        idx: np.ndarray,
+        sx: np.ndarray,
+        sy: np.ndarray,
+        centre: np.ndarray,
+        xax: np.ndarray,
+        yax: np.ndarray,
+        zax: np.ndarray,
+        length: np.ndarray,
+        width: np.ndarray,
+        good: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Per region, an ellipse in its plane through the outline where the blade is
+        seen to end, and around all of it: the blade's extent where a nearer surface hides
+        part of it, or a neighbour at its own depth touches it.
+
+        The outline samples: valid pixels from 3 to `outline_ring_px` pixels out (the 2
+        nearest hold the blade's own edge band) that lie behind the region's plane by 3
+        sigma + 3 mm, or just beyond the range gate, carried onto the plane (where the
+        line of sight meets it). Each lies `outline_reach_px` pixels beyond the outline,
+        on average. Pixels in front (an occluder) or at the plane's depth (the blade's own
+        band, a touching neighbour) say nothing of where the blade ends. Regions with
+        fewer than `outline_min_samples` samples keep their moments' frame; so do fits
+        that turn the axis by more than 40 deg, that come out wider than long, or larger
+        than the largest leaf. Returns the (m, 5) ellipses (`_fit_outline`) and which
+        regions were fitted."""
+        p = self.params
+        m = len(centre)
+        k = f.k
+        # only the leaves' labels: where a window holds three (a sliver region between a
+        # blade and what lies behind it), `_ring` leaves the middle one out
+        lab = np.where(good[lab], lab, 0)
+        big = int(lab.max()) + 1
+        own = lab.astype(np.uint16) if big < 65536 else lab
+        gap = p.outline_gap_px
+        hi2 = _window_extreme(own, gap, np.maximum).reshape(-1)
+        lo2 = _window_extreme(np.where(own > 0, own, big).astype(own.dtype), gap, np.minimum)
+        lo2 = lo2.reshape(-1)
+        # (every other row and column of the band: a sample per pixel of outline)
+        grid = np.zeros(lab.shape, bool)
+        grid[::2, ::2] = True
+        masks = [f.valid & grid]
+        if f.gated is not None and f.gated.any():
+            masks.append(f.gated & grid)
+        rings = _ring(lab, p.outline_ring_px, *masks)
+        z_flat = f.z.reshape(-1)
+        w = lab.shape[1]
+        labels_all, x_all, y_all = [], [], []
+        for which, (ring_l, ring_q) in enumerate(rings):
+            band = (hi2[ring_q] != ring_l) & (lo2[ring_q] != ring_l) & good[ring_l]
+            ring_l, ring_q = ring_l[band], ring_q[band]
+            rq, cq = np.divmod(ring_q, w)
+            rays = np.stack(
+                [(cq - k.cx_px) / k.fx_px, (rq - k.cy_px) / k.fy_px, np.ones(len(rq))], 1
+            )
+            n_q = np.take(zax, ring_l, 0)
+            c_q = np.take(centre, ring_l, 0)
+            denom = np.einsum("ij,ij->i", rays, n_q)
+            ok = np.abs(denom) > 0.2 * np.linalg.norm(rays, axis=1)  # not grazing
+            t = np.einsum("ij,ij->i", c_q, n_q) / np.where(ok, denom, 1.0)
+            ok &= t > 0
+            if which == 0:
+                zq = z_flat[ring_q].astype(np.float64)
+                ok &= zq > t + 3.0 * f.sigma(p, t) + 0.003
+            local = rays[ok] * t[ok, None] - c_q[ok]
+            lq = ring_l[ok]
+            labels_all.append(lq)
+            x_all.append(np.einsum("ij,ij->i", local, np.take(xax, lq, 0)))
+            y_all.append(np.einsum("ij,ij->i", local, np.take(yax, lq, 0)))
+        ol = np.concatenate(labels_all)
+        ox, oy = np.concatenate(x_all), np.concatenate(y_all)
+        zmean = np.abs(centre[:, 2])
+        reach = p.outline_reach_px * np.take(zmean, ol) / k.fx_px
+        # the blade's own boundary: its pixels with a 4-neighbour of another label
+        flat = lab.reshape(-1)
+        edge = np.zeros(lab.shape, bool)
+        edge[:, 1:] |= lab[:, 1:] != lab[:, :-1]
+        edge[:, :-1] |= lab[:, :-1] != lab[:, 1:]
+        edge[1:, :] |= lab[1:, :] != lab[:-1, :]
+        edge[:-1, :] |= lab[:-1, :] != lab[1:, :]
+        on_edge = edge.reshape(-1)[idx] & (flat[idx] == lp) & good[lp]
+        on_edge &= (idx // w + idx % w) % 2 == 0  # (a checkerboard: half of them)
+        il, ix, iy = lp[on_edge], sx[on_edge], sy[on_edge]
+        ell, _ = _fit_outline(
+            np.concatenate([ol, il]),
+            np.concatenate([ox, ix]),
+            np.concatenate([oy, iy]),
+            np.concatenate([reach, np.zeros(len(il))]),
+            np.r_[np.zeros(len(ol), bool), np.ones(len(il), bool)],
+            0.5 * length,
+            0.5 * width,
+            p.outline_prior,
+            p.outline_aspect,
+        )
+        a_m, b_m = np.exp(ell[:, 3]), np.exp(ell[:, 4])
+        n_out = np.bincount(ol, minlength=m)
+        margin = 3.0 * f.sigma(p, zmean) + 0.003
+        fitted = (
+            good
+            & (margin <= p.outline_max_margin_m)
+            & (n_out >= p.outline_min_samples)
+            & (np.abs(ell[:, 2]) <= math.radians(40.0))
+            & (a_m > b_m)
+            & (2.0 * a_m <= 1.3 * p.max_length_m)
+            & (2.0 * b_m <= 1.3 * p.max_width_m)
+            & (np.hypot(ell[:, 0], ell[:, 1]) <= 0.5 * length)
+        )
+        return ell, fitted
 
     def _stem_height(
         self,
@@ -1573,3 +1762,64 @@ def _curvature_turn(
 
 def _ramps(x: np.ndarray, zero_at: float, one_at: float) -> np.ndarray:
     return np.clip((x - zero_at) / (one_at - zero_at), 0.0, 1.0)
+
+
+def _fit_outline(
+    labels: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    reach: np.ndarray,
+    hinge: np.ndarray,
+    half_length: np.ndarray,
+    half_width: np.ndarray,
+    prior: float,
+    aspect: float,
+    iterations: int = 5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per label, the ellipse (centre x, y, turn, log semi-axes a, b; in the plane's x,
+    y) through the outline samples and around the blade's own boundary pixels (`hinge`),
+    all labels at once: Levenberg-Marquardt on labelled sums (`kernels.outline_system`).
+
+    An outline sample lies `reach` (m) outside the outline it was seen beyond, so it
+    counts on the ellipse with semi-axes a + reach, b + reach (an ellipse's parallel
+    curve, near enough). A boundary pixel outside the ellipse costs 3 x its distance;
+    each kind's terms are divided by the square root of the label's count of them. The
+    priors keep a and b near `half_length` and `half_width` and b / a near `aspect`, with
+    the weight `prior`, so a leaf with few samples leans on them. Returns the (m, 5)
+    parameters (from a = half_length, b = half_width, no shift and no turn) and the
+    per-label cost."""
+    m = len(half_length)
+    counts = [np.bincount(labels[hinge == h], minlength=m) for h in (False, True)]
+    scale = np.where(hinge, 3.0, 1.0) / np.sqrt(
+        np.maximum(np.where(hinge, counts[1][labels], counts[0][labels]), 1)
+    )
+    la0 = np.log(np.maximum(half_length, 1e-4))
+    lb0 = np.log(np.maximum(half_width, 1e-4))
+    log_aspect = math.log(aspect)
+    prior_jac = np.zeros((3, 5))
+    prior_jac[0, 3], prior_jac[0, 4], prior_jac[1, 3], prior_jac[2, 4] = -1.0, 1.0, 1.0, 1.0
+    prior_jac *= prior
+    prior_jtj = prior_jac.T @ prior_jac
+
+    def system(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        cost, jtj, jtr = outline_system(p, labels, x, y, reach, scale, hinge)
+        res = prior * np.stack([p[:, 4] - p[:, 3] - log_aspect, p[:, 3] - la0, p[:, 4] - lb0], 1)
+        return cost + np.einsum("ij,ij->i", res, res), jtj + prior_jtj, jtr + res @ prior_jac
+
+    params = np.zeros((m, 5))
+    params[:, 3], params[:, 4] = la0, lb0
+    damping = np.full(m, 1e-3)
+    cost, jtj, jtr = system(params)
+    eye = np.eye(5)
+    for _ in range(iterations):
+        diag = np.einsum("mii->mi", jtj)
+        lhs = jtj + (damping[:, None] * diag + 1e-12)[:, :, None] * eye
+        trial = params + np.linalg.solve(lhs, -jtr[:, :, None])[:, :, 0]
+        t_cost, t_jtj, t_jtr = system(trial)
+        better = t_cost < cost
+        params = np.where(better[:, None], trial, params)
+        cost = np.where(better, t_cost, cost)
+        jtj = np.where(better[:, None, None], t_jtj, jtj)
+        jtr = np.where(better[:, None], t_jtr, jtr)
+        damping = np.where(better, damping * 0.3, damping * 10.0)
+    return params, cost

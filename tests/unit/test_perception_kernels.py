@@ -184,3 +184,60 @@ def test_a_numba_that_cannot_compile_leaves_the_numpy_passes(
     labels, pts, wts = _cloud(2, n=50, m=3)
     wsum, _, _ = kernels.moments(labels, pts, wts, 3)
     assert wsum.sum() == pytest.approx(wts.sum())
+
+
+def _outline_case(seed: int) -> tuple[np.ndarray, ...]:
+    rng = np.random.default_rng(seed)
+    m, n = 12, 3000
+    params = np.column_stack(
+        [
+            rng.normal(0, 0.005, m),
+            rng.normal(0, 0.005, m),
+            rng.uniform(-0.5, 0.5, m),
+            np.log(rng.uniform(0.02, 0.06, m)),
+            np.log(rng.uniform(0.01, 0.03, m)),
+        ]
+    )
+    labels = rng.integers(0, m, n)
+    x, y = rng.normal(0, 0.03, (2, n))
+    reach = np.where(rng.uniform(size=n) < 0.5, rng.uniform(0, 0.004, n), 0.0)
+    return params, labels, x, y, reach, rng.uniform(0.1, 2.0, n), rng.uniform(size=n) < 0.4
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_outline_system_equals_the_numpy_passes(seed: int) -> None:
+    case = _outline_case(seed)
+    got = kernels.outline_system(*case)
+    want = kernels.outline_system_numpy(*case)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14)
+    cost, jtj, _ = got
+    assert (cost >= 0).all() and cost.any()
+    np.testing.assert_allclose(jtj, np.swapaxes(jtj, 1, 2))  # symmetric
+
+
+def test_the_outline_systems_hinge_costs_only_points_outside() -> None:
+    # one ellipse a = 0.04, b = 0.02 at the origin; a point inside and one outside it
+    params = np.array([[0.0, 0.0, 0.0, np.log(0.04), np.log(0.02)]])
+    labels = np.zeros(2, np.int64)
+    x, y = np.array([0.02, 0.06]), np.zeros(2)
+    none = np.zeros(2)
+    hinge = np.ones(2, bool)
+    cost, jtj, jtr = kernels.outline_system(params, labels, x, y, none, np.ones(2), hinge)
+    assert cost[0] == pytest.approx(0.5**2)  # r = 1.5 for the outer one, the inner is free
+    # the same outer point on an outline (no hinge): both count, (0.5 - 1)^2 + 0.5^2
+    cost2, _, _ = kernels.outline_system(params, labels, x, y, none, np.ones(2), ~hinge)
+    assert cost2[0] == pytest.approx(0.25 + 0.25)
+    # a reach moves the outline out: the outer point lies on a = 0.04 + 0.02
+    cost3, _, _ = kernels.outline_system(
+        params, labels[1:], x[1:], y[1:], np.array([0.02]), np.ones(1), np.zeros(1, bool)
+    )
+    assert cost3[0] == pytest.approx(0.0, abs=1e-12)
+    assert jtj.shape == (1, 5, 5) and jtr.shape == (1, 5)
+
+
+def test_without_numba_the_outline_system_is_the_numpy_pass(numpy_only: None) -> None:
+    case = _outline_case(7)
+    got, want = kernels.outline_system(*case), kernels.outline_system_numpy(*case)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -601,3 +601,94 @@ def test_the_bench_has_the_robots_own_range_and_the_default_finds_leaves_there()
     score = Score()
     score.add(score_frame(result.detections, scene.leaves, leaf_id_image=scene.leaf_id))
     assert score.summary()["recall"] > 0.6
+
+
+def test_the_outline_fit_finds_an_ellipse_from_the_part_of_its_outline_that_is_seen() -> None:
+    from leafbot.services.perception.leafseg import _fit_outline
+
+    cx, cy, turn, a, b, reach = 0.010, -0.004, 0.2, 0.045, 0.022, 0.002
+    rot = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
+
+    def on(phi: np.ndarray, grow: float) -> np.ndarray:
+        local = np.stack([(a + grow) * np.cos(phi), (b + grow) * np.sin(phi)])
+        return (rot @ local).T + [cx, cy]
+
+    # the blade is seen to end on two thirds of its outline; the rest lies under a
+    # nearer surface, whose edge (a chord) bounds the seen pixels
+    seen = np.radians(np.linspace(-120, 120, 80))
+    outline = on(seen, reach)
+    chord = np.linspace(on(seen[:1], 0.0)[0], on(seen[-1:], 0.0)[0], 30)
+    inner = np.vstack([on(seen, -0.0005), chord])
+    lab = np.r_[np.ones(len(outline), np.int64), np.ones(len(inner), np.int64)]
+    xy = np.vstack([outline, inner])
+    params, cost = _fit_outline(
+        lab,
+        xy[:, 0],
+        xy[:, 1],
+        np.r_[np.full(len(outline), reach), np.zeros(len(inner))],
+        np.r_[np.zeros(len(outline), bool), np.ones(len(inner), bool)],
+        np.array([0.04, 0.04]),
+        np.array([0.02, 0.02]),
+        prior=0.3,
+        aspect=0.5,
+    )
+    # label 0 has no samples: no shift, no turn (only the priors move its axes)
+    np.testing.assert_array_equal(params[0, :3], 0.0)
+    assert np.hypot(params[1, 0] - cx, params[1, 1] - cy) < 0.002
+    assert np.degrees(abs(params[1, 2] - turn)) < 3.0
+    assert np.exp(params[1, 3]) == pytest.approx(a, abs=0.003)
+    assert np.exp(params[1, 4]) == pytest.approx(b, abs=0.002)
+    assert cost[1] < 0.05
+
+
+def _half_hidden_blade() -> tuple:
+    """`_obovate_leaf_depth(True)` in front of a wall 0.4 m away, its tip end (beyond 60 %
+    of its length) under a board 0.2 m away that spans the image: returns the depth, the
+    true centroid, midrib and length."""
+    depth, tip_dir, stem = _obovate_leaf_depth(True)
+    length = 0.09
+    u = np.linspace(0, 1, 2001)
+    g = u**0.8 * (1 - u) ** 0.5
+    centre = stem + float(np.sum(u * g) / np.sum(g)) * length * tip_dir
+    out = np.where(depth > 0, depth, 0.4).astype(np.float32)
+    # the image row of the point 60 % along the midrib: everything below it is the board
+    p = stem + 0.6 * length * tip_dir
+    row = round(K[3] + K[1] * p[1] / p[2])
+    out[row:, :] = 0.2
+    return out, centre, tip_dir, length
+
+
+def test_a_blade_half_hidden_by_a_nearer_surface_is_completed_beyond_it() -> None:
+    """Only the seen part's moments: the centroid lies towards the seen end and the blade
+    is short; the ellipse through the outline where the blade is seen to end carries the
+    blade on under the board."""
+    depth, centre, tip_dir, length = _half_hidden_blade()
+
+    def leaf(params: LeafSegParams):
+        dets = LeafSegDetector(params).detect(depth, K).detections
+        return min(dets, key=lambda d: np.linalg.norm(d.position_m - centre))
+
+    seen, completed = leaf(LeafSegParams(outline_prior=0.0)), leaf(LeafSegParams())
+    err_seen = np.linalg.norm(seen.position_m - centre)
+    err_completed = np.linalg.norm(completed.position_m - centre)
+    assert err_seen > 0.006  # the seen part's centroid, some 10 mm towards the stem
+    assert err_completed < 0.6 * err_seen
+    assert abs(completed.size_m[0] - length) < abs(seen.size_m[0] - length)
+    assert abs(completed.midrib @ tip_dir) > np.cos(np.radians(5.0))
+
+
+def test_a_blade_seen_whole_keeps_its_own_centroid() -> None:
+    depth, tip_dir, stem = _obovate_leaf_depth(True)
+    depth = np.where(depth > 0, depth, 0.4).astype(np.float32)  # a wall behind it
+    u = np.linspace(0, 1, 2001)
+    g = u**0.8 * (1 - u) ** 0.5
+    centre = stem + float(np.sum(u * g) / np.sum(g)) * 0.09 * tip_dir
+    (d,) = [
+        d
+        for d in LeafSegDetector().detect(depth, K).detections
+        if np.linalg.norm(d.position_m - centre) < 0.02
+    ]
+    assert np.linalg.norm(d.position_m - centre) < 0.002
+    assert np.linalg.norm(d.stem_m - stem) < 0.006
+    assert d.size_m[0] == pytest.approx(0.09, abs=0.008)
+    assert d.size_m[1] == pytest.approx(0.048, abs=0.006)
