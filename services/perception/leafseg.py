@@ -110,8 +110,11 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
    `outline_stem_extension` x the semi-axis: an obovate base is a narrow cusp the
    ellipse falls short of); the centroid is the seen part's and the hidden part's (the
    ellipse less what is seen, the blade filling `outline_fill` of it) by area, so a
-   blade seen whole keeps its own. Bench perception, tuning seeds 0-19 indoor, without ->
-   with: position 7.9 -> 6.9 mm, stem median 10.7 -> 9.4 mm, midrib 24.3 -> 23.8 deg.
+   blade seen whole keeps its own. Not for the parts of a split region, nor where the
+   depth noise makes the samples unsure (`outline_max_margin_m`: outdoors beyond about
+   0.63 m). Bench perception, seeds 1000-1009, without -> with: indoor position 8.0 ->
+   6.4 mm, midrib 18.5 -> 16.9 deg, stem median 9.5 -> 7.2 mm; at the robot's home
+   range 8.3 -> 8.0 mm, 23.2 -> 23.0 deg, but 11.2 -> 12.2 mm; outdoors unchanged.
 
 Detections are sorted by score, best first. `points` counts the (decimated) depth
 pixels of the blade fit; `pixel_indices` are the flat indices of the full-resolution
