@@ -1101,15 +1101,17 @@ class LeafSegDetector:
         seen to end, and around all of it: the blade's extent where a nearer surface hides
         part of it, or a neighbour at its own depth touches it.
 
-        The outline samples: valid pixels from 3 to `outline_ring_px` pixels out (the 2
-        nearest hold the blade's own edge band) that lie behind the region's plane by 3
-        sigma + 3 mm, or just beyond the range gate, carried onto the plane (where the
-        line of sight meets it). Each lies `outline_reach_px` pixels beyond the outline,
-        on average. Pixels in front (an occluder) or at the plane's depth (the blade's own
-        band, a touching neighbour) say nothing of where the blade ends. Regions with
-        fewer than `outline_min_samples` samples keep their moments' frame; so do fits
-        that turn the axis by more than 40 deg, that come out wider than long, or larger
-        than the largest leaf. Returns the (m, 5) ellipses (`_fit_outline`) and which
+        The outline samples: valid pixels from `outline_gap_px` + 1 to `outline_ring_px`
+        pixels out (the nearest hold the blade's own edge band; on every other row and
+        column) that lie behind the region's plane by 3 sigma + 3 mm, or just beyond the
+        range gate, carried onto the plane (where the line of sight meets it). Each lies
+        `outline_reach_px` pixels beyond the outline, on average. Pixels in front (an
+        occluder) or at the plane's depth (the blade's own band, a touching neighbour)
+        say nothing of where the blade ends. Regions with fewer than
+        `outline_min_samples` samples keep their moments' frame; so do fits that turn the
+        axis by more than 40 deg, that come out wider than long, or larger than the
+        largest leaf, and regions whose noise margin exceeds `outline_max_margin_m`.
+        Returns the (m, 5) ellipses (`_fit_outline`) and which
         regions were fitted."""
         p = self.params
         m = len(centre)
