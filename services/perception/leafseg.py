@@ -138,6 +138,7 @@ from .cloud import as_points, validate_intrinsics
 from .errors import CloudTooLargeError, IntrinsicsMismatchError, InvalidInputError, ParamsError
 from .kernels import curvature_sums, outline_system, project, warm_up, watershed_ift
 from .kernels import moments as _moments
+from .occlusion import label_edges
 from .types import Detection, DetectionResult, Intrinsics
 
 # Outline moments of the avocado blade (half-width ~ u^0.8 (1-u)^0.5): length / sigma
@@ -303,9 +304,12 @@ class LeafSegParams:
     # outline where the blade is seen to end (samples outline_gap_px + 1 to
     # outline_ring_px pixels out, outline_reach_px beyond it on average), around all its
     # pixels; priors of weight outline_prior (0: off) on its semi-axes (the moments') and
-    # its aspect. Tuned on seeds 0-19 indoor (position mm / stem median mm): gap 2, ring
-    # 6, reach 4: 6.9 / 11.0; gap 1, ring 4, reach 2.7: 6.9 / 10.2 (ring 2: 7.5 / 10.5;
-    # ring 8: 7.1 / 11.7); priors 0.15 / 0.6: 6.9 / 11.5 and 7.0 / 11.6.
+    # its aspect. Chosen on seeds 0-19 indoor with an earlier form of the fit (the
+    # ellipse's centre as the centroid, no stem extension), position mm / stem median mm,
+    # gap 1: ring 2, reach 1.7: 7.5 / 10.5; ring 3, reach 2.2: 7.0 / 10.1; ring 4, reach
+    # 2.7: 6.9 / 10.2. Before that (gap 2, the semi-axis prior without the stem
+    # extension): ring 4 / 8, reach 3 / 5: 6.8 / 10.7 and 7.1 / 11.7; prior 0.15 / 0.3 /
+    # 0.6 at ring 4: 6.9 / 11.5, 6.8 / 10.7, 7.0 / 11.6.
     outline_prior: float = 0.3
     outline_aspect: float = 0.5
     outline_gap_px: int = 1
@@ -316,7 +320,8 @@ class LeafSegParams:
     # ellipse of its length and width: 0.93 for the world's avocado, 0.94 its citrus).
     outline_fill: float = 0.93
     # The stem point: the ellipse's end, carried on by this fraction of its semi-axis.
-    # Seeds 0-19 indoor, stem median: 0 10.2 mm, 0.05 and 0.1 9.4 mm, 0.2 10.3 mm.
+    # Seeds 0-19 indoor, stem median (the earlier form above): 0 10.2 mm, 0.05 and 0.1
+    # 9.4 mm, 0.2 10.3 mm.
     outline_stem_extension: float = 0.08
     # Where the depth noise makes the outline's samples unsure (3 sigma + 3 mm, the
     # margin behind the surface that marks the blade's end, over this), no ellipse.
@@ -1042,7 +1047,6 @@ class LeafSegDetector:
                 c_hid = (area_ell[:, None] * c_ell - area_seen[:, None] * seen) / np.maximum(
                     area_ell - area_seen, 1e-12
                 )[:, None]
-                centre = centre.copy()
                 centre[fitted] = (area_seen[:, None] * seen + hidden[:, None] * c_hid) / (
                     area_seen + hidden
                 )[:, None]
@@ -1111,20 +1115,15 @@ class LeafSegDetector:
         `outline_min_samples` samples keep their moments' frame; so do fits that turn the
         axis by more than 40 deg, that come out wider than long, or larger than the
         largest leaf, and regions whose noise margin exceeds `outline_max_margin_m`.
-        Returns the (m, 5) ellipses (`_fit_outline`) and which
-        regions were fitted."""
+        Returns the (m, 5) ellipses (`_fit_outline`) and which regions were fitted."""
         p = self.params
         m = len(centre)
         k = f.k
         # only the leaves' labels: where a window holds three (a sliver region between a
         # blade and what lies behind it), `_ring` leaves the middle one out
         lab = np.where(good[lab], lab, 0)
-        big = int(lab.max()) + 1
-        own = lab.astype(np.uint16) if big < 65536 else lab
-        gap = p.outline_gap_px
-        hi2 = _window_extreme(own, gap, np.maximum).reshape(-1)
-        lo2 = _window_extreme(np.where(own > 0, own, big).astype(own.dtype), gap, np.minimum)
-        lo2 = lo2.reshape(-1)
+        _, hi_gap, lo_gap, _ = _window_labels(lab, p.outline_gap_px)
+        hi_gap, lo_gap = hi_gap.reshape(-1), lo_gap.reshape(-1)
         # (every other row and column of the band: a sample per pixel of outline)
         grid = np.zeros(lab.shape, bool)
         grid[::2, ::2] = True
@@ -1136,7 +1135,7 @@ class LeafSegDetector:
         w = lab.shape[1]
         labels_all, x_all, y_all = [], [], []
         for which, (ring_l, ring_q) in enumerate(rings):
-            band = (hi2[ring_q] != ring_l) & (lo2[ring_q] != ring_l) & good[ring_l]
+            band = (hi_gap[ring_q] != ring_l) & (lo_gap[ring_q] != ring_l) & good[ring_l]
             ring_l, ring_q = ring_l[band], ring_q[band]
             rq, cq = np.divmod(ring_q, w)
             rays = np.stack(
@@ -1158,16 +1157,10 @@ class LeafSegDetector:
             y_all.append(np.einsum("ij,ij->i", local, np.take(yax, lq, 0)))
         ol = np.concatenate(labels_all)
         ox, oy = np.concatenate(x_all), np.concatenate(y_all)
-        zmean = np.abs(centre[:, 2])
-        reach = p.outline_reach_px * np.take(zmean, ol) / k.fx_px
+        z_centre = np.abs(centre[:, 2])
+        reach = p.outline_reach_px * np.take(z_centre, ol) / k.fx_px
         # the blade's own boundary: its pixels with a 4-neighbour of another label
-        flat = lab.reshape(-1)
-        edge = np.zeros(lab.shape, bool)
-        edge[:, 1:] |= lab[:, 1:] != lab[:, :-1]
-        edge[:, :-1] |= lab[:, :-1] != lab[:, 1:]
-        edge[1:, :] |= lab[1:, :] != lab[:-1, :]
-        edge[:-1, :] |= lab[:-1, :] != lab[1:, :]
-        on_edge = edge.reshape(-1)[idx] & (flat[idx] == lp) & good[lp]
+        on_edge = label_edges(lab).reshape(-1)[idx] & good[lp]
         on_edge &= (idx // w + idx % w) % 2 == 0  # (a checkerboard: half of them)
         il, ix, iy = lp[on_edge], sx[on_edge], sy[on_edge]
         ell, _ = _fit_outline(
@@ -1183,7 +1176,7 @@ class LeafSegDetector:
         )
         a_m, b_m = np.exp(ell[:, 3]), np.exp(ell[:, 4])
         n_out = np.bincount(ol, minlength=m)
-        margin = 3.0 * f.sigma(p, zmean) + 0.003
+        margin = 3.0 * f.sigma(p, z_centre) + 0.003
         fitted = (
             good
             & (margin <= p.outline_max_margin_m)
@@ -1678,6 +1671,17 @@ def _window_extreme(a: np.ndarray, radius: int, op: np.ufunc) -> np.ndarray:
     return out
 
 
+def _window_labels(lab: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """The labels (`own`), and per pixel the highest and the lowest label (0: none) within
+    `radius` pixels (Chebyshev); the lowest is `big` where there is none."""
+    big = int(lab.max()) + 1  # stands for "no label" in the minimum
+    # (16-bit labels where they fit: the rank filters move half the bytes)
+    own = lab.astype(np.uint16) if big < 65536 else lab
+    hi = _window_extreme(own, radius, np.maximum)
+    lo = _window_extreme(np.where(own > 0, own, big).astype(own.dtype), radius, np.minimum)
+    return own, hi, lo, big
+
+
 def _ring(lab: np.ndarray, radius: int, *masks: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per mask, (label, flat pixel) pairs: pixels of the mask not of the label within
     `radius` pixels (Chebyshev) of one of its pixels, each pair once. Per pixel, the
@@ -1685,11 +1689,7 @@ def _ring(lab: np.ndarray, radius: int, *masks: np.ndarray) -> list[tuple[np.nda
     where three regions meet within the window, is left out (a few pixels of a region's
     ring), which costs two rank filters (shared by the masks) instead of a pass per offset
     and a sort of all the pairs."""
-    big = int(lab.max()) + 1  # stands for "no label" in the minimum
-    # (16-bit labels where they fit: the rank filters move half the bytes)
-    own = lab.astype(np.uint16) if big < 65536 else lab
-    hi = _window_extreme(own, radius, np.maximum)
-    lo = _window_extreme(np.where(own > 0, own, big).astype(own.dtype), radius, np.minimum)
+    own, hi, lo, big = _window_labels(lab, radius)
     near_hi = (hi > 0) & (hi != own)
     near_lo = (lo != big) & (lo != own) & (lo != hi)
     out = []

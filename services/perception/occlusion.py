@@ -38,6 +38,19 @@ def stereo_sigma_m(z_m: np.ndarray, fx_px: float) -> np.ndarray:
 _DIRECTIONS = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)])
 
 
+def label_edges(lab: np.ndarray) -> np.ndarray:
+    """Pixels of a label image with a 4-neighbour of another label (the image border
+    does not count)."""
+    edge = np.zeros(lab.shape, bool)
+    across = lab[:-1] != lab[1:]
+    edge[:-1] |= across
+    edge[1:] |= across
+    along = lab[:, :-1] != lab[:, 1:]
+    edge[:, :-1] |= along
+    edge[:, 1:] |= along
+    return edge
+
+
 def hidden_outline(
     depth_m: np.ndarray,
     blades: Sequence[np.ndarray | None],
@@ -71,13 +84,7 @@ def hidden_outline(
         return out
     lab = label.reshape(h, w)
     # outline: blade pixels with a 4-neighbour of another label (the image border counts)
-    edge = np.zeros((h, w), bool)
-    across = lab[:-1] != lab[1:]
-    edge[:-1] |= across
-    edge[1:] |= across
-    along = lab[:, :-1] != lab[:, 1:]
-    edge[:, :-1] |= along
-    edge[:, 1:] |= along
+    edge = label_edges(lab)
     edge[[0, -1], :] = True
     edge[:, [0, -1]] = True
     edge &= lab >= 0
