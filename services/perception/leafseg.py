@@ -114,7 +114,8 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
    depth noise makes the samples unsure (`outline_max_margin_m`: outdoors beyond about
    0.63 m). Bench perception, seeds 1000-1009, without -> with: indoor position 8.0 ->
    6.4 mm, midrib 18.5 -> 16.9 deg, stem median 9.5 -> 7.2 mm; at the robot's home
-   range 8.3 -> 8.0 mm, 23.2 -> 23.0 deg, but 11.2 -> 12.2 mm; outdoors unchanged.
+   range 8.3 -> 8.0 mm, 23.2 -> 23.0 deg, but 11.2 -> 12.2 mm; outdoors 8.8 -> 8.7 mm,
+   24.0 -> 24.1 deg, 16.8 -> 16.2 mm.
 
 Detections are sorted by score, best first. `points` counts the (decimated) depth
 pixels of the blade fit; `pixel_indices` are the flat indices of the full-resolution
