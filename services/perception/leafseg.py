@@ -17,8 +17,12 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
    * noise_factor and the depth unit's quantisation added).
 3. `normals`: per-pixel normals from the smoothed depth's central differences.
 4. `edges`: a pixel is an edge where the depth's second difference across the window
-   exceeds `depth_edge_sigmas` times its noise at that pixel's own depth (a crease or a
-   step, never a tilt), where the normals across the window differ by more than
+   exceeds `depth_edge_sigmas` times its noise at that pixel's own depth plus an
+   allowance for a blade's own curvature (a crease or a step, never a tilt; a blade seen
+   obliquely bends more per pixel, so the allowance grows as 1 / cos(tilt)^2 up to
+   `edge_tilt_max_deg`: a cupped blade seen 66-70 deg across its width was all edges
+   before; tuning seeds 0-99, recall indoors 0.876 -> 0.897, at home 0.858 -> 0.867,
+   precision the same), where the normals across the window differ by more than
    `normal_edge_deg` (curvature: branches and petioles are cylinders of a few mm), where
    two neighbours' raw depths jump by more than `jump_sigmas` sigma(z) plus
    `jump_pixels` pixel footprints (sigma counted at most `max_jump_sigma_px` footprints:
@@ -166,6 +170,7 @@ _MAY_BE_ZERO = (
     "plane_split_clean",
     "outline_prior",
     "outline_stem_extension",
+    "edge_tilt_max_deg",
 )
 _EMPTY_STAGES = ("prepare", "smooth", "normals", "edges", "label", "fit")
 
@@ -194,6 +199,17 @@ class LeafSegParams:
     decimation: int = 2
     # Edges.
     depth_edge_sigmas: float = 5.0
+    # A blade seen obliquely bends more per pixel than one seen face on: the second
+    # difference's allowance for a blade's curvature grows as 1 / cos(tilt)^edge_tilt_power
+    # (tilt: between its normal and the line of sight), up to edge_tilt_max_deg (0: off).
+    # Chosen on tuning seeds 0-29, recall / precision, off -> 72.5 deg, power 2: indoor
+    # 0.853 / 0.896 -> 0.885 / 0.887, home 0.852 / 0.897 -> 0.862 / 0.898, outdoor 0.620 /
+    # 0.848 -> 0.626 / 0.845 (power 3: 0.884 / 0.887, 0.863 / 0.888, 0.630 / 0.840; 78.5
+    # deg, power 3: 0.887 / 0.888 indoors; the tilt along each difference's own direction,
+    # power 3: 0.868 / 0.883 indoors). Seeds 0-99: indoor 0.876 / 0.895 -> 0.897 / 0.894,
+    # home 0.858 / 0.892 -> 0.867 / 0.892, outdoor 0.609 / 0.841 -> 0.612 / 0.840.
+    edge_tilt_max_deg: float = 72.5
+    edge_tilt_power: float = 2.0
     normal_edge_deg: float = 28.0
     jump_sigmas: float = 6.0
     jump_pixels: float = 3.0
@@ -361,6 +377,8 @@ class LeafSegParams:
             raise ParamsError("max_gated_ring must be in (0, 1] (1: off)")
         if not 0 < self.min_valid_fraction <= 1:
             raise ParamsError("min_valid_fraction must be in (0, 1]")
+        if self.edge_tilt_max_deg >= 85:
+            raise ParamsError("edge_tilt_max_deg must be under 85 (0: off)")
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> LeafSegParams:
@@ -717,7 +735,18 @@ class LeafSegDetector:
         sig = f.sigma(p, zs).astype(np.float32)
         pixel = zs / np.float32(k.fx_px)
         # Second differences across non-overlapping windows: zero on any plane.
-        d2_thr = np.float32(p.depth_edge_sigmas * 2.45 / s) * sig + np.float32(0.05 * s) * pixel
+        # The noise of three window means, and a blade's own curvature (per pixel, more
+        # where it is seen obliquely: see edge_tilt_max_deg).
+        bend = np.float32(0.05 * s) * pixel
+        if p.edge_tilt_max_deg > 0:
+            h, w = zs.shape
+            uu = ((np.arange(w, dtype=np.float32) - k.cx_px) / k.fx_px)[None, :]
+            vv = ((np.arange(h, dtype=np.float32) - k.cy_px) / k.fy_px)[:, None]
+            nx, ny, nz = f.n
+            cos_v = np.abs(nx * uu + ny * vv + nz) / np.sqrt(uu * uu + vv * vv + 1.0)
+            min_cos = np.float32(math.cos(math.radians(p.edge_tilt_max_deg)))
+            bend = bend * np.maximum(cos_v, min_cos) ** np.float32(-p.edge_tilt_power)
+        d2_thr = np.float32(p.depth_edge_sigmas * 2.45 / s) * sig + bend
         smooth = f.smooth & f.valid
         step = s // 2 + 1
         for dv, du in ((0, step), (step, 0)):

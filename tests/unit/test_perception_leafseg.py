@@ -454,6 +454,24 @@ def test_a_curved_blade_is_not_split(shape: str) -> None:
     assert len(LeafSegDetector().detect(depth, K).detections) == 1
 
 
+@pytest.mark.parametrize(("tilt_deg", "cup_deg"), [(66.0, 15.0), (70.0, 25.0), (70.0, -25.0)])
+def test_a_cupped_blade_seen_obliquely_across_is_found(tilt_deg: float, cup_deg: float) -> None:
+    """Seen at 66-70 deg across its width, a cupped blade bends several times more per
+    pixel than face on: the depth edges' allowance for a blade's curvature follows the
+    tilt (edge_tilt_max_deg), and without it the blade is all edges."""
+    depth, _, _ = _bent_blade_depth(
+        0.04, edge_slope_deg=cup_deg, tilt_deg=tilt_deg, tilt_across=True
+    )
+    n_blade = int(np.count_nonzero(depth))
+
+    def biggest(params: dict) -> float:
+        found = LeafSegDetector.from_dict(params).detect(depth, K).detections
+        return max((len(d.pixel_indices) for d in found), default=0) / n_blade
+
+    assert biggest({}) >= 0.85
+    assert biggest({"edge_tilt_max_deg": 0.0}) == 0.0
+
+
 def test_a_branch_is_not_a_leaf() -> None:
     """A straight branch (radius 8 mm, 120 mm of it in view) 0.3 m away: a cylinder,
     flat along and bent across, is no blade."""
@@ -472,18 +490,28 @@ def test_a_branch_is_not_a_leaf() -> None:
 
 
 def _bent_blade_depth(
-    sag: float, cut_slope: float | None = None, edge_slope_deg: float = 0.0
+    sag: float,
+    cut_slope: float | None = None,
+    edge_slope_deg: float = 0.0,
+    tilt_deg: float = 30.0,
+    tilt_across: bool = False,
 ) -> tuple:
     """The blade of `_obovate_leaf_depth(True)`, bent along its midrib: the midrib
     sags by `sag` x length at its middle (h = 4 sag length u (1 - u) along the normal,
     the middle farther from the camera), optionally cut off beyond the line across =
     12 mm - cut_slope x (along - length / 2) (an occluder's oblique edge), and cupped
     across (h += c y^2, the margins' slope `edge_slope_deg`; > 0: towards the camera's
-    side of the normal). Returns the depth image, the true midrib (stem to tip) and the
-    true stem point."""
-    angle = np.radians(30.0)
-    tip_dir = np.array([0.0, np.cos(angle), -np.sin(angle)])
-    side = np.array([1.0, 0.0, 0.0])
+    side of the normal). The blade's normal is `tilt_deg` off the line of sight, turned
+    about the blade's width (its tip away from the camera) or, `tilt_across`, about its
+    midrib. Returns the depth image, the true midrib (stem to tip) and the true stem
+    point."""
+    angle = np.radians(tilt_deg)
+    if tilt_across:
+        tip_dir = np.array([0.0, 1.0, 0.0])
+        side = np.array([np.cos(angle), 0.0, -np.sin(angle)])
+    else:
+        tip_dir = np.array([0.0, np.cos(angle), -np.sin(angle)])
+        side = np.array([1.0, 0.0, 0.0])
     normal = np.cross(side, tip_dir)
     length, width = 0.09, 0.048
     u = np.linspace(0, 1, 2001)
