@@ -51,7 +51,12 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
      precision 0.909 -> 0.896 and 0.846 -> 0.855. A blade cupped past ~30 deg at its
      margins would be split too (the world's go to 25 deg);
    - plane: unweighted PCA (on every other pixel), then the points within 3 sigma(z) +
-     2 mm of that plane are refitted with weights z^2 (the area a pixel covers);
+     2 mm of that plane are refitted with weights z^2 (the area a pixel covers), less the
+     covariance that the depth noise adds along each pixel's ray (`plane_denoise`: far
+     away the noise is a blade's width and tipped the normal towards the rays; tuning
+     seeds 0-99 outdoors, recall / precision / normal 0.612 / 0.840 / 13.3 deg -> 0.706 /
+     0.822 / 9.0 deg; held out, seeds 1000-1009, 0.703 / 0.866 / 10.2 deg -> 0.767 /
+     0.864 / 7.6 deg; indoors and at home recall and precision within 0.002);
    - merge: fragments of one blade (cut in two by an occluding petiole or twig, or by a
      crease) join: regions within `merge_gap_m` of each other in the image whose planes
      agree (normals within `merge_angle_deg`, centroids within `merge_offset_m` + sigma
@@ -312,6 +317,9 @@ class LeafSegParams:
     # Where two regions meet, at least this fraction of the pixels on one's plane must
     # lie on the other's plane too (3 sigma + merge_offset_m).
     merge_agree: float = 0.6
+    # The plane from the moments less the depth noise's covariance along the rays (see
+    # `_ray_noise`; False: the moments as they are).
+    plane_denoise: bool = True
     min_score: float = 0.3
     # Regions whose ring lies more than this fraction just beyond the range gate are
     # pieces of a surface the gate cut (the score falls to zero from half of it; 1: off).
@@ -870,7 +878,8 @@ class LeafSegDetector:
         # Pass 2: each pixel covers an area ~ z^2 on the blade: weight by it.
         wts = zp**2
         wsum, centre, cov = _moments(lp, pts, wts, m)
-        vals, vecs = _eigh(cov)
+        noise = self._ray_noise(f, lp, pts, zp, wts, m)
+        vals, vecs = _eigh(cov if noise is None else cov - noise)
         # Fragments of one blade (cut by an occluding petiole, twig or crease) join.
         root = self._merge(f, lab, wsum, centre, cov, vecs[:, :, 0])
         if root is not None:
@@ -886,12 +895,20 @@ class LeafSegDetector:
             np.add.at(
                 raw2, root, wsum[:, None, None] * (cov + centre[:, :, None] * centre[:, None, :])
             )
+            if noise is not None:
+                raw_n = np.zeros((m, 3, 3))
+                np.add.at(raw_n, root, wsum[:, None, None] * noise)
             wsum = np.bincount(root, wsum, m)
             inv = 1.0 / np.maximum(wsum, 1e-300)
             centre = raw1 * inv[:, None]
             cov = raw2 * inv[:, None, None] - centre[:, :, None] * centre[:, None, :]
-            vals, vecs = _eigh(cov)
+            if noise is not None:
+                noise = raw_n * inv[:, None, None]
+            vals, vecs = _eigh(cov if noise is None else cov - noise)
         npts = np.bincount(lp, minlength=m)
+        if noise is not None:
+            # the spread of the points themselves along the axes the noise hid
+            vals = np.einsum("kia,kij,kja->ka", vecs, cov, vecs)
         vals = np.maximum(vals, 0.0)
         xax, yax, zax = vecs[:, :, 2], vecs[:, :, 1], vecs[:, :, 0]
         away = np.einsum("ij,ij->i", zax, -centre) < 0
@@ -1218,6 +1235,26 @@ class LeafSegDetector:
             & (np.hypot(ell[:, 0], ell[:, 1]) <= 0.5 * length)
         )
         return ell, fitted
+
+    def _ray_noise(
+        self,
+        f: _Frame,
+        lp: np.ndarray,
+        pts: np.ndarray,
+        zp: np.ndarray,
+        wts: np.ndarray,
+        m: int,
+    ) -> np.ndarray | None:
+        """Per region, the covariance the depth noise adds to its points' moments: the
+        noise lies along each pixel's ray (sigma(z)^2 r r^T, weighted as the moments are).
+        Far away, where it is a blade's width, the moments' smallest axis (the plane's
+        normal) tips towards the rays unless it is taken off. None with
+        `plane_denoise` off."""
+        if not self.params.plane_denoise:
+            return None
+        r = pts * (f.sigma(self.params, zp) / np.linalg.norm(pts, axis=1))[:, None]
+        _, mean_r, cov_r = _moments(lp, r, wts, m)
+        return cov_r + mean_r[:, :, None] * mean_r[:, None, :]
 
     def _stem_height(
         self,
