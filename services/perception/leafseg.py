@@ -56,7 +56,10 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
      away the noise is a blade's width and tipped the normal towards the rays; tuning
      seeds 0-99 outdoors, recall / precision / normal 0.612 / 0.840 / 13.3 deg -> 0.706 /
      0.822 / 9.0 deg; held out, seeds 1000-1009, 0.703 / 0.866 / 10.2 deg -> 0.767 /
-     0.864 / 7.6 deg; indoors and at home recall and precision within 0.002);
+     0.864 / 7.6 deg; indoors and at home recall and precision within 0.002; the merge's
+     test of a union's thickness less it too, which far away had kept every blade's
+     fragments apart: 0.706 / 0.822 -> 0.698 / 0.852 and, held out, 0.767 / 0.864 ->
+     0.764 / 0.883);
    - merge: fragments of one blade (cut in two by an occluding petiole or twig, or by a
      crease) join: regions within `merge_gap_m` of each other in the image whose planes
      agree (normals within `merge_angle_deg`, centroids within `merge_offset_m` + sigma
@@ -881,7 +884,7 @@ class LeafSegDetector:
         noise = self._ray_noise(f, lp, pts, zp, wts, m)
         vals, vecs = _eigh(cov if noise is None else cov - noise)
         # Fragments of one blade (cut by an occluding petiole, twig or crease) join.
-        root = self._merge(f, lab, wsum, centre, cov, vecs[:, :, 0])
+        root = self._merge(f, lab, wsum, centre, cov, vecs[:, :, 0], noise)
         if root is not None:
             lp, lab = root[lp], root[lab]
             # a union with a split region's part is a part of that region
@@ -1362,11 +1365,14 @@ class LeafSegDetector:
         centre: np.ndarray,
         cov: np.ndarray,
         normal: np.ndarray,
+        noise: np.ndarray | None = None,
     ) -> np.ndarray | None:
         """Join fragments of one blade: regions within `merge_gap_m` of each other in the
         image whose planes agree (normals within `merge_angle_deg`, each centroid within
         `merge_offset_m` + sigma of the other's plane) and whose union is still one leaf
-        (length, width, aspect and thickness within the priors). Pairs are taken best
+        (length, width, aspect and thickness within the priors; its moments less the
+        depth noise along the rays, `noise` from `_ray_noise`, which far away would make
+        every union look thick). Pairs are taken best
         (smallest angle) first; a group grows only while its union stays one leaf.
         Returns each label's new label (its group's first), or None if nothing joins."""
         p = self.params
@@ -1423,12 +1429,13 @@ class LeafSegDetector:
         a, b, cos_ab = a[cand], b[cand], cos_ab[cand]
         order = np.argsort(-cos_ab, kind="stable")
         root = np.arange(m)
-        sums = {}  # group -> (weight, weighted sum, weighted second moments)
+        sums = {}  # group -> (weight, weighted sum, weighted second moments, less the noise)
 
         def raw(i: int) -> tuple[float, np.ndarray, np.ndarray]:
             if i not in sums:
                 c = centre[i]
-                sums[i] = (wsum[i], wsum[i] * c, wsum[i] * (cov[i] + np.outer(c, c)))
+                second = cov[i] + np.outer(c, c) - (0.0 if noise is None else noise[i])
+                sums[i] = (wsum[i], wsum[i] * c, wsum[i] * second)
             return sums[i]
 
         def find(i: int) -> int:

@@ -183,23 +183,24 @@ def test_single_flat_leaf_shaped_patch_is_found() -> None:
 def test_far_blades_are_not_taken_for_thick_ones_by_the_noise_of_their_fit() -> None:
     # 1.2-1.4 m: the depth noise along the rays tips the moments' normal, and a blade
     # seen along a tipped normal looks thick, unless the noise's covariance is taken off
-    # (plane_denoise: 138 -> 151 found on these scenes); a blade's residual variance less
-    # the noise is mostly the noise of that estimate, and one standard error less
-    # (thickness_sure) keeps as many or more
+    # (plane_denoise: 138 -> 150 found on these scenes), and so does the union of two
+    # fragments that the merge tests (without the noise taken off there too, 24 -> 34
+    # false detections); a blade's residual variance less the noise is mostly the noise
+    # of that estimate, and one standard error less (thickness_sure) keeps as many or more
     scenes = [make_scene(seed, "outdoor") for seed in (1001, 1002, 1005)]
 
-    def found(params: dict) -> int:
-        n = 0
+    def counts(params: dict) -> tuple[int, int]:
+        found = false = 0
         for scene in scenes:
             result = LeafSegDetector.from_dict(params).detect(scene.depth_m, scene.intrinsics)
-            n += score_frame(
-                result.detections, scene.leaves, leaf_id_image=scene.leaf_id
-            ).found_visible
-        return n
+            f = score_frame(result.detections, scene.leaves, leaf_id_image=scene.leaf_id)
+            found += f.found_visible
+            false += f.detections - f.correct_detections
+        return found, false
 
-    defaults = found({})
-    assert defaults >= found({"plane_denoise": False}) + 8
-    assert defaults >= found({"thickness_sure": 0.0})
+    (found, false), (plain_found, plain_false) = counts({}), counts({"plane_denoise": False})
+    assert found >= plain_found + 8 and false <= plain_false
+    assert found >= counts({"thickness_sure": 0.0})[0]
 
 
 def test_bad_inputs_raise_clear_errors() -> None:
