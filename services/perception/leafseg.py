@@ -724,9 +724,7 @@ class LeafSegDetector:
         k = f.k
         zu = (_shift(zs, 0, r) - _shift(zs, 0, -r)) * np.float32(1.0 / (2 * r))
         zv = (_shift(zs, r, 0) - _shift(zs, -r, 0)) * np.float32(1.0 / (2 * r))
-        h, w = zs.shape
-        uu = ((np.arange(w, dtype=np.float32) - k.cx_px) / k.fx_px)[None, :]
-        vv = ((np.arange(h, dtype=np.float32) - k.cy_px) / k.fy_px)[:, None]
+        uu, vv = _ray_grid(k, zs.shape)
         fx, fy = np.float32(k.fx_px), np.float32(k.fy_px)
         # Tangents of P(u, v) = z(u, v) * (uu, vv, 1): a = dP/du * fx, b = dP/dv * fy.
         ax, ay, az = zs + uu * (zu * fx), vv * (zu * fx), zu * fx
@@ -750,9 +748,7 @@ class LeafSegDetector:
         # where it is seen obliquely: see edge_tilt_max_deg).
         bend = np.float32(0.05 * s) * pixel
         if p.edge_tilt_max_deg > 0:
-            h, w = zs.shape
-            uu = ((np.arange(w, dtype=np.float32) - k.cx_px) / k.fx_px)[None, :]
-            vv = ((np.arange(h, dtype=np.float32) - k.cy_px) / k.fy_px)[:, None]
+            uu, vv = _ray_grid(k, zs.shape)
             nx, ny, nz = f.n
             cos_v = np.abs(nx * uu + ny * vv + nz) / np.sqrt(uu * uu + vv * vv + 1.0)
             min_cos = np.float32(math.cos(math.radians(p.edge_tilt_max_deg)))
@@ -876,12 +872,13 @@ class LeafSegDetector:
         _, vecs = _eigh(cov)
         normal = vecs[:, :, 0]
         off = np.abs(project(lp, pts, centre, (normal,))[0])
-        inl = off <= 3.0 * f.sigma(p, zp) + 0.002
-        lp, pts, zp, idx = lp[inl], pts[inl], zp[inl], idx[inl]
+        sig_p = f.sigma(p, zp)  # each point's depth noise
+        inl = off <= 3.0 * sig_p + 0.002
+        lp, pts, zp, idx, sig_p = lp[inl], pts[inl], zp[inl], idx[inl], sig_p[inl]
         # Pass 2: each pixel covers an area ~ z^2 on the blade: weight by it.
         wts = zp**2
         wsum, centre, cov = _moments(lp, pts, wts, m)
-        noise = self._ray_noise(f, lp, pts, zp, wts, m)
+        noise = self._ray_noise(lp, pts, sig_p, wts, m)
         vals, vecs = _eigh(cov if noise is None else cov - noise)
         # Fragments of one blade (cut by an occluding petiole, twig or crease) join.
         root = self._merge(f, lab, wsum, centre, cov, vecs[:, :, 0], noise)
@@ -919,7 +916,7 @@ class LeafSegDetector:
         length = LENGTH_PER_SIGMA * np.sqrt(vals[:, 2])
         width = WIDTH_PER_SIGMA * np.sqrt(vals[:, 1])
         # Thickness from the residuals, less the depth noise (along the normal).
-        noise_var = np.bincount(lp, wts * np.square(f.sigma(p, zp)), m) / np.maximum(wsum, 1e-300)
+        noise_var = np.bincount(lp, wts * np.square(sig_p), m) / np.maximum(wsum, 1e-300)
         cos_n = np.abs(zax[:, 2])
         # less `thickness_sure` standard errors of that variance (2 / n of it, squared):
         # far away, where the noise is a blade's own thickness, its estimate is noisy
@@ -1240,22 +1237,16 @@ class LeafSegDetector:
         return ell, fitted
 
     def _ray_noise(
-        self,
-        f: _Frame,
-        lp: np.ndarray,
-        pts: np.ndarray,
-        zp: np.ndarray,
-        wts: np.ndarray,
-        m: int,
+        self, lp: np.ndarray, pts: np.ndarray, sig_p: np.ndarray, wts: np.ndarray, m: int
     ) -> np.ndarray | None:
         """Per region, the covariance the depth noise adds to its points' moments: the
-        noise lies along each pixel's ray (sigma(z)^2 r r^T, weighted as the moments are).
+        noise lies along each pixel's ray (sig_p^2 r r^T, weighted as the moments are).
         Far away, where it is a blade's width, the moments' smallest axis (the plane's
         normal) tips towards the rays unless it is taken off. None with
         `plane_denoise` off."""
         if not self.params.plane_denoise:
             return None
-        r = pts * (f.sigma(self.params, zp) / np.linalg.norm(pts, axis=1))[:, None]
+        r = pts * (sig_p / np.linalg.norm(pts, axis=1))[:, None]
         _, mean_r, cov_r = _moments(lp, r, wts, m)
         return cov_r + mean_r[:, :, None] * mean_r[:, None, :]
 
@@ -1659,6 +1650,14 @@ class LeafSegDetector:
 #: The plane split's smaller group is this share of the region or more: a thin strip of
 #: turned normals along an occluder's edge is the smoothing window's ramp across the step.
 _SPLIT_MIN_SHARE = 0.15
+
+
+def _ray_grid(k: Intrinsics, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Each pixel's ray (uu, vv, 1) as a row of uu and a column of vv (float32)."""
+    h, w = shape
+    uu = ((np.arange(w, dtype=np.float32) - k.cx_px) / k.fx_px)[None, :]
+    vv = ((np.arange(h, dtype=np.float32) - k.cy_px) / k.fy_px)[:, None]
+    return uu, vv
 
 
 def _upsample2(a: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
