@@ -1,5 +1,5 @@
-"""Per-label sums over the pixels of a depth image's regions, and the watershed, in one
-compiled pass each.
+"""Per-label sums over the pixels of a depth image's regions, the watershed and the
+pixels its seeds reach, in one compiled pass each.
 
 The default detector's fit (`leafseg`) reduces every region's points to a few sums: the
 weighted moments of the points, their offsets along a region's own axes, the normal
@@ -507,6 +507,77 @@ def watershed_ift(cost: np.ndarray, markers: np.ndarray) -> np.ndarray:
     return out
 
 
+# --- the pixels a seed reaches ----------------------------------------------------------
+
+
+@_jit
+def _seed_reach(labels, start, w, reached):  # type: ignore[no-untyped-def]
+    n = labels.shape[0]
+    stack = np.empty(n, np.int64)
+    top = 0
+    for i in range(n):
+        if start[i] and labels[i] != 0:
+            reached[i] = True
+            stack[top] = i
+            top += 1
+    while top > 0:
+        top -= 1
+        v = stack[top]
+        lab = labels[v]
+        c = v % w
+        for k in range(4):
+            if k == 0:
+                p = v - w
+            elif k == 1:
+                p = v - 1 if c > 0 else -1  # not across the image's side
+            elif k == 2:
+                p = v + 1 if c < w - 1 else -1
+            else:
+                p = v + w
+            if p < 0 or p >= n or reached[p] or labels[p] != lab:
+                continue
+            reached[p] = True
+            stack[top] = p
+            top += 1
+    return reached
+
+
+def seed_reach(labels: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """Per pixel of a 2-D label image (0 = none): whether a path of 4-neighbours that all
+    hold its label joins it to a pixel of `start` (bool, same shape) with that label."""
+    labels = np.asarray(labels)
+    start = np.asarray(start, bool)
+    if labels.ndim != 2 or start.shape != labels.shape:
+        raise ValueError("labels and start must be 2-D images of one shape")
+    h, w = labels.shape
+    if COMPILED:
+        reached = np.zeros(labels.size, np.bool_)
+        _seed_reach(np.ascontiguousarray(labels).reshape(-1).astype(np.int64),
+                    np.ascontiguousarray(start).reshape(-1), w, reached)  # fmt: skip
+        return reached.reshape(h, w)
+    from scipy import sparse
+    from scipy.sparse import csgraph
+
+    flat = labels.reshape(-1)
+    on = np.flatnonzero(flat)
+    reached = np.zeros(labels.size, bool)
+    if len(on) == 0:
+        return reached.reshape(h, w)
+    node = np.full(flat.size, -1, np.int64)
+    node[on] = np.arange(len(on))
+    r, c = np.nonzero((labels[:, 1:] == labels[:, :-1]) & (labels[:, 1:] != 0))
+    a = r * w + c
+    r, c = np.nonzero((labels[1:] == labels[:-1]) & (labels[1:] != 0))
+    b = r * w + c
+    i, j = node[np.r_[a, b]], node[np.r_[a + 1, b + w]]
+    graph = sparse.coo_matrix((np.ones(len(i), np.int8), (i, j)), shape=(len(on),) * 2)
+    _, comp = csgraph.connected_components(graph, directed=False)
+    seeded = np.zeros(int(comp.max()) + 1, bool)
+    seeded[comp[start.reshape(-1)[on]]] = True
+    reached[on] = seeded[comp]
+    return reached.reshape(h, w)
+
+
 _warm = False
 
 
@@ -536,6 +607,7 @@ def _compile_all() -> None:
     curvature_sums(labels, *pts.T, np.ones(3), np.ones(2), np.ones(2), 2)
     ones = np.ones(3)
     outline_system(np.zeros((2, 5)), labels, *pts[:, :3].T, ones, np.zeros(3, bool))
+    seed_reach(np.array([[1, 0], [1, 2]], np.int32), np.array([[1, 0], [0, 0]], bool))
     cost = np.zeros((2, 2), np.uint8)
     for dtype in (np.int32, np.int16):
         watershed_ift(cost, np.array([[1, 0], [0, 0]], dtype))

@@ -31,7 +31,22 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
    The smooth pixels are then opened with a square whose side is `cut_width_m` at z_ref,
    which cuts the remaining thin bridges (petioles, twigs, overlap slivers).
 5. `label`: connected components (4-connected) of the smooth pixels, grown back over the
-   edge bands by a watershed on the raw depth jumps.
+   edge bands by a watershed on the raw depth jumps. The watershed floods all it can
+   reach, across any step, and an invalid area is a plateau to it (no step within it):
+   the first label into one ran on across it to band pixels of other leaves far away,
+   and a region of 64 seed pixels could hold 4388 in 152 pieces all over the frame (then
+   thrown out as too big). What of a label no longer joins its seed (`kernels.seed_reach`)
+   is a region of its own, one per connected piece (`stray_regions`): a blade seen only
+   past occluders' edges, all band, or a branch's rounded side, so a region without a
+   smooth pixel scores its thickness against `seedless_thickness_scale` x the limit (the
+   merge still takes such pixels for the label that reached them: a twig across a blade
+   keeps its two fragments neighbours). Held out (seeds 1000-1009), recall / precision:
+   indoor 0.945 / 0.902 -> 0.962 / 0.908, at home 0.865 / 0.892 -> 0.912 / 0.891,
+   outdoor 0.764 / 0.883 -> 0.787 / 0.890, and the errors fell on every range (indoor
+   midrib 18.4 -> 17.4 deg, home normal 4.6 -> 3.6 deg, outdoor stem median 16.4 -> 15.0
+   mm); tuning seeds 0-29 indoor 0.885 / 0.888 -> 0.918 / 0.902, at home 0.861 / 0.902
+   -> 0.899 / 0.895, outdoor 0.704 / 0.852 -> 0.731 / 0.854; the small leaves of the
+   world's clementine canopy (held out, indoors) 0.776 / 0.886 -> 0.840 / 0.920.
 6. `fit`, all regions at once (labelled sums with `np.bincount`, or in one compiled pass
    each where `kernels` can, batched `eigh`; no per-region Python loop except for the few
    regions that are split):
@@ -149,7 +164,7 @@ from scipy.spatial.transform import Rotation
 
 from .cloud import as_points, validate_intrinsics
 from .errors import CloudTooLargeError, IntrinsicsMismatchError, InvalidInputError, ParamsError
-from .kernels import curvature_sums, outline_system, project, warm_up, watershed_ift
+from .kernels import curvature_sums, outline_system, project, seed_reach, warm_up, watershed_ift
 from .kernels import moments as _moments
 from .occlusion import label_edges
 from .types import Detection, DetectionResult, Intrinsics
@@ -227,6 +242,9 @@ class LeafSegParams:
     # footprint term alone; a large value (100): the noise uncapped, as before.
     max_jump_sigma_px: float = 1.0
     min_valid_fraction: float = 0.6
+    # The band pixels that the watershed's labels reach only across an invalid area or
+    # a jump, cut off from their own seed: regions of their own (False: dropped).
+    stray_regions: bool = True
     # Thin structures narrower than this are cut.
     cut_width_m: float = 0.004
     # Leaf priors (FACTS.md: length 54-150 mm, width 24-86 mm), with room for partly
@@ -237,6 +255,8 @@ class LeafSegParams:
     max_width_m: float = 0.10
     max_aspect: float = 5.0
     max_thickness_ratio: float = 0.25  # residual thickness / width
+    # ... times this for a region without a smooth pixel (see `_label`)
+    seedless_thickness_scale: float = 0.5
     thickness_sure: float = 1.0
     # Regions with fewer pixels than this, or smaller than this fraction of the smallest
     # leaf's length x width at their depth, are speckle (dropped before fitting).
@@ -493,6 +513,8 @@ class _Frame:
     n: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # unit normals, to camera
     smooth: np.ndarray | None = None
     jump_thr: np.ndarray | None = None  # the raw depth step that is an edge, per pixel
+    # per pixel cut off from its label's seed (`_label`), that label (the rest 0)
+    flooded_by: np.ndarray | None = None
     normal_edge_deg: float = 0.0
     v0: int = 0  # the crop's origin and width in the input image
     u0: int = 0
@@ -803,6 +825,20 @@ class LeafSegDetector:
         grown = watershed_ift(cost, seeds.astype(np.int32))
         # A band pixel reached only over a real jump is not part of the surface.
         grown[~f.valid | (cost >= 64) & ~f.smooth] = 0
+        # The watershed floods all it can reach, over any step: an invalid area is a
+        # plateau (no step within it), so the first label into one runs on across it to
+        # band pixels far away, whose own steps are small. What of a label no longer joins
+        # its seed is a surface of its own (a blade all edge band) or nothing.
+        stray = (grown > 0) & ~seed_reach(grown, seeds > 0)
+        # (the merge still takes a thin occluder's pixels for the label that reached
+        # them, so that the two fragments of a blade it crosses are neighbours)
+        f.flooded_by = np.where(stray, grown, 0)
+        if self.params.stray_regions:
+            extra, n_extra = ndimage.label(stray)
+            grown[stray] = extra[stray] + n
+            n += n_extra
+        else:
+            grown[stray] = 0
         return grown, int(n)
 
     def _fit(
@@ -881,7 +917,10 @@ class LeafSegDetector:
         noise = self._ray_noise(lp, pts, sig_p, wts, m)
         vals, vecs = _eigh(cov if noise is None else cov - noise)
         # Fragments of one blade (cut by an occluding petiole, twig or crease) join.
-        root = self._merge(f, lab, wsum, centre, cov, vecs[:, :, 0], noise)
+        lab_near = lab
+        if f.flooded_by is not None:
+            lab_near = np.where(f.flooded_by > 0, remap[f.flooded_by], lab)
+        root = self._merge(f, lab_near, wsum, centre, cov, vecs[:, :, 0], noise)
         if root is not None:
             lp, lab = root[lp], root[lab]
             # a union with a split region's part is a part of that region
@@ -923,6 +962,10 @@ class LeafSegDetector:
         noise_n = noise_var * cos_n**2
         sure = p.thickness_sure * noise_n * np.sqrt(2.0 / np.maximum(npts, 1))
         thickness = 4.0 * np.sqrt(np.maximum(vals[:, 0] - noise_n - sure, 0.0))
+        # A region without a smooth pixel (all edge band): a blade seen only past
+        # occluders' edges, or a twig's or branch's rounded side; such blades lie flat.
+        n_smooth = np.bincount(lp, f.smooth.reshape(-1)[idx], m)
+        thick_scale = np.where(n_smooth == 0, p.seedless_thickness_scale, 1.0)
         ok = (
             (npts >= p.min_pixels // 2)
             & (length >= p.min_length_m * 0.6)
@@ -938,7 +981,7 @@ class LeafSegDetector:
             * _ramps(-width, -p.max_width_m * 1.3, -p.max_width_m)
             * _ramps(-length / np.maximum(width, 1e-9), -p.max_aspect * 1.4, -p.max_aspect)
             * _ramps(
-                -thickness / np.maximum(width, 1e-9),
+                -thickness / np.maximum(width, 1e-9) / thick_scale,
                 -p.max_thickness_ratio * 1.6,
                 -p.max_thickness_ratio,
             )

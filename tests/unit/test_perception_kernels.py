@@ -111,6 +111,34 @@ def test_the_watershed_is_scipys_label_for_label(dtype: type) -> None:
         np.testing.assert_array_equal(got, want)
 
 
+def test_a_seeds_reach_runs_through_its_own_label_only() -> None:
+    labels = np.array([[1, 1, 0, 1], [2, 1, 1, 1], [2, 2, 0, 1]], np.int32)
+    start = np.zeros(labels.shape, bool)
+    start[0, 0] = True
+    want = np.array([[1, 1, 0, 1], [0, 1, 1, 1], [0, 0, 0, 1]], bool)
+    np.testing.assert_array_equal(kernels.seed_reach(labels, start), want)
+    # a start on no label reaches nothing; the flat index's wrap is no neighbour
+    wrap = np.array([[0, 1], [1, 0]], np.int32)
+    start = np.array([[0, 1], [0, 0]], bool)
+    np.testing.assert_array_equal(kernels.seed_reach(wrap, start), start)
+    assert not kernels.seed_reach(wrap, ~start & (wrap == 0)).any()
+    with pytest.raises(ValueError, match="shape"):
+        kernels.seed_reach(wrap, start[:1])
+
+
+@needs_numba
+def test_a_seeds_reach_is_the_same_compiled_and_in_scipy(monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(4)
+    cases = []
+    for _ in range(200):
+        h, w = (int(v) for v in rng.integers(1, 30, 2))
+        cases.append((rng.integers(0, 4, (h, w)).astype(np.int32), rng.random((h, w)) < 0.1))
+    compiled = [kernels.seed_reach(lab, start) for lab, start in cases]
+    monkeypatch.setattr(kernels, "COMPILED", False)
+    for (lab, start), got in zip(cases, compiled, strict=True):
+        np.testing.assert_array_equal(got, kernels.seed_reach(lab, start))
+
+
 @needs_numba
 def test_the_compiled_passes_refuse_what_they_would_read_or_write_past() -> None:
     labels, pts = np.array([0, 1, 5]), np.zeros((3, 3))
