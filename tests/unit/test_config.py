@@ -52,13 +52,15 @@ def test_bad_file(tmp_path: Path) -> None:
 
 
 def test_perception_params_follow_the_method() -> None:
-    """The robot's default-method parameters (the plane split off) and the paper's retune
-    reach the detector the service builds; `--set` reaches them too."""
+    """The robot's default-method parameters (the plane split and the stray regions off)
+    and the paper's retune reach the detector the service builds; `--set` reaches them
+    too."""
     from leafbot.services.perception.service import make_detector
 
     cfg = config.load(environ={})
-    assert cfg.perception.params() == {"plane_split_deg": 0.0}
-    assert make_detector("default", cfg.perception.params()).params.plane_split_deg == 0.0
+    assert cfg.perception.params() == {"plane_split_deg": 0.0, "stray_regions": False}
+    robot = make_detector("default", cfg.perception.params()).params
+    assert robot.plane_split_deg == 0.0 and robot.stray_regions is False
     on = config.load(overrides=["perception.default.plane_split_deg=25"], environ={})
     assert on.perception.params()["plane_split_deg"] == 25
     paper = config.load(
