@@ -549,10 +549,13 @@ def seed_reach(labels: np.ndarray, start: np.ndarray) -> np.ndarray:
     start = np.asarray(start, bool)
     if labels.ndim != 2 or start.shape != labels.shape:
         raise ValueError("labels and start must be 2-D images of one shape")
+    if not np.issubdtype(labels.dtype, np.integer):
+        raise TypeError(f"labels must be integers, got {labels.dtype}")
     h, w = labels.shape
     if COMPILED:
         reached = np.zeros(labels.size, np.bool_)
-        _seed_reach(np.ascontiguousarray(labels).reshape(-1).astype(np.int64),
+        # (labels in their own integer type: no copy of the image to widen it)
+        _seed_reach(np.ascontiguousarray(labels).reshape(-1),
                     np.ascontiguousarray(start).reshape(-1), w, reached)  # fmt: skip
         return reached.reshape(h, w)
     from scipy import sparse

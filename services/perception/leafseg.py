@@ -829,7 +829,7 @@ class LeafSegDetector:
         # plateau (no step within it), so the first label into one runs on across it to
         # band pixels far away, whose own steps are small. What of a label no longer joins
         # its seed is a surface of its own (a blade all edge band) or nothing.
-        stray = (grown > 0) & ~seed_reach(grown, seeds > 0)
+        stray = (grown > 0) & ~seed_reach(grown, f.smooth)  # (the seeds are the smooth pixels)
         # (the merge still takes a thin occluder's pixels for the label that reached
         # them, so that the two fragments of a blade it crosses are neighbours)
         f.flooded_by = np.where(stray, grown, 0)

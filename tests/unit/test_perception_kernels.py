@@ -124,6 +124,8 @@ def test_a_seeds_reach_runs_through_its_own_label_only() -> None:
     assert not kernels.seed_reach(wrap, ~start & (wrap == 0)).any()
     with pytest.raises(ValueError, match="shape"):
         kernels.seed_reach(wrap, start[:1])
+    with pytest.raises(TypeError, match="integers"):
+        kernels.seed_reach(wrap.astype(float), start)
 
 
 @needs_numba
