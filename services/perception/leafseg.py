@@ -14,7 +14,17 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
 2. `smooth`: a masked box mean of the depth over a window whose size makes the normal
    noise about `normal_noise_deg` at z_ref (a plane fit over n x n pixels has slope noise
    ~ 3.5 sigma(z) / (pixel size * n^2), with sigma(z) = z^2 * subpixel / (fx * baseline)
-   * noise_factor and the depth unit's quantisation added).
+   * noise_factor and the depth unit's quantisation added), no wider than
+   `max_window_m`. Far away (outdoors beyond about 1 m) such a window leaves the normals
+   20-50 deg noisy and the second difference's threshold (below) at 23-38 mm, so neither
+   could tell apart two blades a centimetre apart in depth: there the window grows as far
+   as keeps the normals' noise under `max_normal_noise_deg` (to 9 pixels at 1.2-1.3 m).
+   A shift of the edge tests (below) that lands off any surface says nothing of an edge
+   in such a grown window, which spans more than a narrow blade (10 pixels at 1.3 m).
+   Held out (seeds 1000-1009), outdoors, recall / precision 0.787 / 0.890 -> 0.832 /
+   0.868, with the merge's angle grown by its normals' noise (`merge_angle_se`, step 6);
+   tuning seeds 0-29 0.731 / 0.854 -> 0.765 / 0.852; indoors and at the robot's home
+   range the window is never grown, and nothing changed there.
 3. `normals`: per-pixel normals from the smoothed depth's central differences.
 4. `edges`: a pixel is an edge where the depth's second difference across the window
    exceeds `depth_edge_sigmas` times its noise at that pixel's own depth plus an
@@ -77,10 +87,12 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
      0.764 / 0.883);
    - merge: fragments of one blade (cut in two by an occluding petiole or twig, or by a
      crease) join: regions within `merge_gap_m` of each other in the image whose planes
-     agree (normals within `merge_angle_deg`, centroids within `merge_offset_m` + sigma
-     of each other's plane), where, where they meet, the pixels on one region's plane
-     also lie on the other's (`merge_agree`; an overlap puts the front blade's margin in
-     front of the rear one's plane), and whose union is still one leaf (length, width,
+     agree (normals within `merge_angle_deg`, grown by `merge_angle_se` standard errors
+     of the two normals, since far away a fragment's normal is good to 10-15 deg;
+     centroids within `merge_offset_m` + sigma of each other's plane), where, where
+     they meet, the pixels on one region's plane also lie on the other's
+     (`merge_agree`; an overlap puts the front blade's margin in front of the rear
+     one's plane), and whose union is still one leaf (length, width,
      aspect, thickness); best pairs first, the moments of a union from its parts'. This
      gives the blade centroid, the normal
      (z, towards the camera), the long in-plane axis (x); length and width from the
@@ -194,6 +206,8 @@ _MAY_BE_ZERO = (
     "outline_prior",
     "outline_stem_extension",
     "edge_tilt_max_deg",
+    "max_normal_noise_deg",
+    "merge_angle_se",
 )
 _EMPTY_STAGES = ("prepare", "smooth", "normals", "edges", "label", "fit")
 
@@ -217,7 +231,16 @@ class LeafSegParams:
     # Foreground depth: this percentile of the valid depths sets the window sizes.
     foreground_percentile: float = 25.0
     normal_noise_deg: float = 4.0
-    max_window_m: float = 0.012  # the smoothing window never spans more than this
+    max_window_m: float = 0.012  # the smoothing window spans no more than this, except:
+    # far away (outdoors beyond about 1 m) a window of max_window_m leaves the normals
+    # too noisy to tell two blades' planes apart (22 deg at 1.2 m, 50 deg at 1.3 m: 5
+    # and 3 pixels): the window grows
+    # as far as it must to keep their noise under this (0: max_window_m holds). Tuning
+    # seeds 0-29 outdoors, recall / precision, off -> 8 / 10 / 11 deg: 0.731 / 0.854 ->
+    # 0.766 / 0.846, 0.771 / 0.839, 0.769 / 0.838 (6 deg: 0.737 / 0.845, the frames at
+    # 0.8-0.95 m lost leaves). Indoors and at the robot's home range the window stays
+    # under max_window_m: nothing changes there.
+    max_normal_noise_deg: float = 10.0
     # Work on block means of decimation x decimation pixels (images >= 400 px wide).
     decimation: int = 2
     # Edges.
@@ -336,6 +359,15 @@ class LeafSegParams:
     # depth noise) of each other's plane, join while their union is one leaf.
     merge_gap_m: float = 0.004
     merge_angle_deg: float = 16.0
+    # ... grown by this many standard errors of the two normals (their noise along the
+    # normal over the points' spread across the blade), to at most merge_angle_max_deg:
+    # a far fragment of 60 px has a normal good to 10-15 deg. 0: merge_angle_deg alone.
+    # Tuning seeds 0-29 outdoors, with max_normal_noise_deg 10, recall / precision /
+    # duplicate detections (a first form of the standard error): off 0.771 / 0.839 / 195,
+    # 0.7: 0.763 / 0.849 / 152, 1: 0.759 / 0.854 / 133, 2: 0.750 / 0.857 / 116; as built,
+    # 1: 0.757 / 0.853 / 135.
+    merge_angle_se: float = 1.0
+    merge_angle_max_deg: float = 30.0
     merge_offset_m: float = 0.003
     # Where two regions meet, at least this fraction of the pixels on one's plane must
     # lie on the other's plane too (3 sigma + merge_offset_m).
@@ -404,6 +436,8 @@ class LeafSegParams:
                 raise ParamsError(f"need {low} < {high}")
         if not 0 < self.foreground_percentile <= 100 or self.min_score > 1:
             raise ParamsError("foreground_percentile must be in (0, 100], min_score <= 1")
+        if self.merge_angle_max_deg < self.merge_angle_deg:
+            raise ParamsError("need merge_angle_deg <= merge_angle_max_deg")
         if self.max_gated_ring > 1:
             raise ParamsError("max_gated_ring must be in (0, 1] (1: off)")
         if not 0 < self.min_valid_fraction <= 1:
@@ -509,6 +543,7 @@ class _Frame:
     valid: np.ndarray | None = None
     z_ref: float = 0.0
     window: int = 3
+    window_grown: bool = False  # past max_window_m, to keep the normals' noise down
     zs: np.ndarray | None = None
     n: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # unit normals, to camera
     smooth: np.ndarray | None = None
@@ -729,9 +764,15 @@ class LeafSegDetector:
         pixel_m = f.z_ref / f.k.fx_px
         sigma = float(f.sigma(p, f.z_ref))
         n2 = 3.5 * sigma / pixel_m / math.tan(math.radians(p.normal_noise_deg))
-        n_max = max(3, int(p.max_window_m / pixel_m))
+        n_cap = max(3, int(p.max_window_m / pixel_m))
+        n_max = n_cap
+        if p.max_normal_noise_deg:
+            # (far away: the window that keeps the normals' noise under the limit)
+            need = 3.5 * sigma / pixel_m / math.tan(math.radians(p.max_normal_noise_deg))
+            n_max = max(n_max, math.ceil(math.sqrt(need)))
         n = int(np.clip(math.ceil(math.sqrt(n2)), 3, n_max)) | 1
         f.window = n
+        f.window_grown = n > (n_cap | 1)
         achieved_deg = math.degrees(math.atan(3.5 * sigma / pixel_m / n**2))
         f.normal_edge_deg = max(p.normal_edge_deg, 4.0 * achieved_deg)
         count = _box_mean(f.valid.astype(np.float32), n)
@@ -777,16 +818,34 @@ class LeafSegDetector:
             bend = bend * np.maximum(cos_v, min_cos) ** np.float32(-p.edge_tilt_power)
         d2_thr = np.float32(p.depth_edge_sigmas * 2.45 / s) * sig + bend
         smooth = f.smooth & f.valid
+        # A window grown past max_window_m (far frames) spans more than a narrow blade
+        # (31 mm wide at 1.3 m: 10 pixels): a shift that lands on no surface (its window
+        # under min_valid_fraction valid) says nothing of an edge there, and is not taken
+        # as one. Not where the window is not grown: indoors (tuning seeds 0-29) it cost
+        # precision 0.902 -> 0.891 for recall 0.918 -> 0.923, as branches beside invalid
+        # bands turned smooth.
+        support = f.smooth if f.window_grown else None
         step = s // 2 + 1
         for dv, du in ((0, step), (step, 0)):
             d2 = _shift(zs, dv, du) + _shift(zs, -dv, -du) - 2.0 * zs
-            smooth &= np.abs(d2) <= d2_thr
+            edge = ~(np.abs(d2) <= d2_thr)
+            if support is not None:
+                edge &= _shift(support, dv, du, False) & _shift(support, -dv, -du, False)
+            smooth &= ~edge
         # Normals across the window (curvature and creases).
         cos_t = np.float32(math.cos(math.radians(f.normal_edge_deg)))
         r = max(1, s // 2)
+        if support is not None:
+            # a normal says something where its differences at +-r all land on a surface
+            sure = support.copy()
+            for dv, du in ((0, r), (r, 0), (0, -r), (-r, 0)):
+                sure &= _shift(support, dv, du, False)
         for dv, du in ((0, r), (r, 0)):
             dot = sum(_shift(c, dv, du) * _shift(c, -dv, -du) for c in f.n)
-            smooth &= dot >= cos_t
+            edge = ~(dot >= cos_t)
+            if support is not None:
+                edge &= _shift(sure, dv, du, False) & _shift(sure, -dv, -du, False)
+            smooth &= ~edge
         # Raw jumps between neighbours mark the exact edge line.
         z = f.z
         jump_thr = f.jump_thr = p.jump_m(f.sigma(p, z), z / np.float32(k.fx_px))
@@ -920,7 +979,13 @@ class LeafSegDetector:
         lab_near = lab
         if f.flooded_by is not None:
             lab_near = np.where(f.flooded_by > 0, remap[f.flooded_by], lab)
-        root = self._merge(f, lab_near, wsum, centre, cov, vecs[:, :, 0], noise)
+        # each normal's standard error, for the merge: the noise along it over the points'
+        # spread across the blade (the tilt about the long axis, the less sure one)
+        noise_var = np.bincount(lp, wts * np.square(sig_p), m) / np.maximum(wsum, 1e-300)
+        n_in = np.bincount(lp, minlength=m)
+        spread = np.maximum(vals[:, 1], 1e-8) * np.maximum(n_in, 1)
+        normal_se = np.sqrt(noise_var * np.square(vecs[:, 2, 0]) / spread)
+        root = self._merge(f, lab_near, wsum, centre, cov, vecs[:, :, 0], noise, normal_se)
         if root is not None:
             lp, lab = root[lp], root[lab]
             # a union with a split region's part is a part of that region
@@ -1400,9 +1465,11 @@ class LeafSegDetector:
         cov: np.ndarray,
         normal: np.ndarray,
         noise: np.ndarray | None = None,
+        normal_se: np.ndarray | None = None,
     ) -> np.ndarray | None:
         """Join fragments of one blade: regions within `merge_gap_m` of each other in the
-        image whose planes agree (normals within `merge_angle_deg`, each centroid within
+        image whose planes agree (normals within `merge_angle_deg`, grown by
+        `merge_angle_se` times their standard errors `normal_se` (rad), each centroid within
         `merge_offset_m` + sigma of the other's plane) and whose union is still one leaf
         (length, width, aspect and thickness within the priors; its moments less the
         depth noise along the rays, `noise` from `_ray_noise`, which far away would make
@@ -1432,7 +1499,11 @@ class LeafSegDetector:
         )
         zab = 0.5 * (centre[a, 2] + centre[b, 2])
         tol = p.merge_offset_m + p.sigma_m(zab, f.full_k.fx_px)
-        cand = (cos_ab >= math.cos(math.radians(p.merge_angle_deg))) & (off <= tol)
+        limit = np.full(len(a), math.radians(p.merge_angle_deg))
+        if normal_se is not None and p.merge_angle_se > 0:
+            grow = p.merge_angle_se * np.hypot(normal_se[a], normal_se[b])
+            limit = np.minimum(np.hypot(limit, grow), math.radians(p.merge_angle_max_deg))
+        cand = (cos_ab >= np.cos(limit)) & (off <= tol)
         if not cand.any():
             return None
         key, a, b, cos_ab = key[cand], a[cand], b[cand], cos_ab[cand]

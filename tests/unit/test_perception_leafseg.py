@@ -110,7 +110,74 @@ def test_far_frames_keep_the_steps_between_leaves() -> None:
         return Score([frame]).summary()["recall"]
 
     uncapped, capped = recall({"max_jump_sigma_px": 100.0}), recall({})
-    assert capped >= uncapped + 0.15, (uncapped, capped)
+    # (0.722 -> 0.806; with the 12 mm window of before the far windows grew, 0.569 -> 0.708)
+    assert capped >= uncapped + 0.06, (uncapped, capped)
+
+
+def _window(params: LeafSegParams, z_m: float, d: int = 1) -> tuple[int, float]:
+    """The smoothing window (px) over a flat frame at `z_m`, and its normals' noise (deg)."""
+    import math
+
+    from leafbot.services.perception.leafseg import _Frame
+    from leafbot.services.perception.types import Intrinsics
+
+    k = Intrinsics(*K)
+    z = np.full((480 // d, 848 // d), z_m, np.float32)
+    kd = Intrinsics(k.fx_px / d, k.fy_px / d, k.cx_px / d, k.cy_px / d, 848 // d, 480 // d)
+    f = _Frame(k, z, z > 0, d=d, k=kd, z=z, valid=z > 0, z_ref=z_m)
+    LeafSegDetector(params)._smooth(f)
+    sigma = float(f.sigma(params, z_m))
+    pixel = z_m / kd.fx_px
+    return f.window, math.degrees(math.atan(3.5 * sigma / pixel / f.window**2))
+
+
+def test_far_windows_grow_to_keep_the_normals_noise_under_the_limit() -> None:
+    grown, capped = LeafSegParams(), LeafSegParams(max_normal_noise_deg=0.0)
+    # 1.3 m: 12 mm is 3 pixels, whose normals are ~50 deg noisy
+    n_capped, deg_capped = _window(capped, 1.3)
+    n_grown, deg_grown = _window(grown, 1.3)
+    assert n_capped == 3 and deg_capped > 40
+    assert n_grown > n_capped and deg_grown <= grown.max_normal_noise_deg
+    # indoors (decimated by 2) and at the robot's home range the 12 mm cap never binds
+    for z_m, d in ((0.25, 2), (0.4, 1), (0.8, 1)):
+        assert _window(grown, z_m, d) == _window(capped, z_m, d)
+    # far frames lose leaves without it (tuning seed 26, 1.21 m: 39 -> 49 of 61 visible
+    # leaves found)
+    scene = make_scene(26, "outdoor")
+
+    def found(params: LeafSegParams) -> int:
+        result = LeafSegDetector(params).detect(scene.depth_m, scene.intrinsics)
+        return score_frame(
+            result.detections, scene.leaves, leaf_id_image=scene.leaf_id
+        ).found_visible
+
+    assert found(grown) >= found(capped) + 8
+
+
+def test_far_fragments_merge_within_their_normals_noise() -> None:
+    # Far away a fragment's normal is good to 10-15 deg: with the merge's angle grown by
+    # the normals' standard errors the fragments of a blade join (tuning seeds 6, 12 and
+    # 26, 1.1-1.2 m: duplicate detections 31 -> 15, visible leaves found 165 -> 163)
+    def count(params: dict) -> tuple[int, int]:
+        found = dup = 0
+        for seed in (6, 12, 26):
+            scene = make_scene(seed, "outdoor")
+            result = LeafSegDetector.from_dict(params).detect(scene.depth_m, scene.intrinsics)
+            frame = score_frame(result.detections, scene.leaves, leaf_id_image=scene.leaf_id)
+            found += frame.found_visible
+            labels = scene.leaf_id.reshape(-1)
+            for i, d in enumerate(result.detections):
+                ids, n = np.unique(labels[d.pixel_indices], return_counts=True)
+                on_leaf = ids[np.argmax(n)] >= 0 and 2 * n.max() >= n.sum()
+                dup += i not in frame.matches and bool(on_leaf)
+        return found, dup
+
+    found_se, dup_se = count({})
+    found_flat, dup_flat = count({"merge_angle_se": 0.0})
+    assert dup_se <= 0.6 * dup_flat, (dup_se, dup_flat)
+    assert found_se >= found_flat - 4, (found_se, found_flat)
+    with pytest.raises(ParamsError, match="merge_angle_max_deg"):
+        LeafSegParams(merge_angle_deg=20.0, merge_angle_max_deg=18.0)
 
 
 def test_unorganised_cloud_gives_leaves(indoor) -> None:
@@ -527,7 +594,9 @@ def _far_blade_depth(z_m: float, tilt_deg: float, rng: np.random.Generator) -> t
 @pytest.mark.parametrize("tilt_deg", [30.0, 50.0])
 def test_far_blades_normals_are_not_tipped_by_the_noise_along_the_rays(tilt_deg: float) -> None:
     """1.3 m away the depth noise (9 mm) is a blade's width: the moments' smallest axis
-    tips towards the rays unless the noise's own covariance is taken off them."""
+    tips towards the rays unless the noise's own covariance is taken off them. (The blade,
+    10-14 px wide, is narrower than the window grown for far frames, 9 px: it is found
+    only because a shift of the edge tests that lands off it is not taken for an edge.)"""
 
     def mean_error_deg(params: dict) -> float:
         errors = []
