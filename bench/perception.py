@@ -170,7 +170,7 @@ _COLUMNS = (
 
 
 def format_table(results: dict[tuple[str, str], dict[str, float]]) -> str:
-    from leafbot.services.perception.scoring import view_bins
+    from leafbot.services.perception.scoring import depth_bins, view_bins
 
     header = f"{'method':<8} {'range':<8} {'leaves':>6} " + " ".join(
         f"{h:>10}" for _, h, _ in _COLUMNS
@@ -190,6 +190,17 @@ def format_table(results: dict[tuple[str, str], dict[str, float]]) -> str:
             bins.append(f"{lo:.0f}-{hi:.0f} deg {'-' if math.isnan(r) else f'{r:.3f}'} ({n})")
         lines.append(f"recall by view ({method}, {range_name}; blade normal to line of sight, "
                      f"leaves): " + ", ".join(bins))  # fmt: skip
+        # by depth: only the bins that hold leaves (indoors all lie in the first)
+        bins = []
+        for lo, hi, name in depth_bins():
+            n = int(s.get(f"visible_depth_{name}", 0))
+            if n:
+                r = s[f"recall_depth_{name}"]
+                upper = f"-{hi:.1f} m" if hi < 10 else " m and beyond"
+                bins.append(f"{lo:.1f}{upper} {r:.3f} ({n})")
+        if len(bins) > 1:
+            lines.append(f"recall by depth ({method}, {range_name}; blade centre, leaves): "
+                         + ", ".join(bins))  # fmt: skip
     ranges = sorted({r for _, r in results}, key=list(RANGES_M).index)
     for range_name in ranges:
         paper = results.get(("paper", range_name))

@@ -15,7 +15,9 @@ distance between stem points.
 
 Recall is also split by the view: the angle between the blade's normal and the line of
 sight to its centre (`VIEW_BINS_DEG`). A blade seen edge-on is all in view but shows as a
-strip a few pixels wide; the split says how much of the recall such blades cost.
+strip a few pixels wide; the split says how much of the recall such blades cost. It is
+split by the depth of the blade's centre too (`DEPTH_BINS_M`): outdoors, the noise at 1.5
+m is 6x that at 0.6 m.
 """
 
 from __future__ import annotations
@@ -31,6 +33,9 @@ from .types import Detection
 #: Upper edges of the view-angle bins (deg) of `Score.summary`'s recall_view_<lo>_<hi>
 #: and visible_view_<lo>_<hi>.
 VIEW_BINS_DEG = (60.0, 75.0, 90.0)
+#: Upper edges of the depth bins (m, the blade centre's z) of recall_depth_<lo>_<hi> and
+#: visible_depth_<lo>_<hi>; the last takes everything beyond.
+DEPTH_BINS_M = (0.5, 1.0, 1.3, 10.0)
 
 
 def view_angle_deg(leaf: TruthLeaf) -> float:
@@ -47,6 +52,18 @@ def view_bins() -> list[tuple[float, float, str]]:
     and visible_view_<suffix>."""
     edges = (0.0, *VIEW_BINS_DEG)
     return [(lo, hi, f"{lo:.0f}_{hi:.0f}") for lo, hi in itertools.pairwise(edges)]
+
+
+def depth_bins() -> list[tuple[float, float, str]]:
+    """(lo, hi, key suffix) per depth bin (m): `Score.summary` has recall_depth_<suffix>
+    and visible_depth_<suffix>, the suffix in cm (depth_50_100: 0.5-1.0 m)."""
+    edges = (0.0, *DEPTH_BINS_M)
+    return [(lo, hi, f"{lo * 100:.0f}_{hi * 100:.0f}") for lo, hi in itertools.pairwise(edges)]
+
+
+def _depth_bin(leaf: TruthLeaf) -> int:
+    z = float(leaf.centre_m[2])
+    return next((i for i, top in enumerate(DEPTH_BINS_M) if z < top), len(DEPTH_BINS_M) - 1)
 
 
 def _view_bin(leaf: TruthLeaf) -> int:
@@ -84,6 +101,9 @@ class FrameScore:
     # visible leaves and those found, per view-angle bin (VIEW_BINS_DEG)
     visible_by_view: list[int] = field(default_factory=lambda: [0] * len(VIEW_BINS_DEG))
     found_by_view: list[int] = field(default_factory=lambda: [0] * len(VIEW_BINS_DEG))
+    # ... and per depth bin (DEPTH_BINS_M)
+    visible_by_depth: list[int] = field(default_factory=lambda: [0] * len(DEPTH_BINS_M))
+    found_by_depth: list[int] = field(default_factory=lambda: [0] * len(DEPTH_BINS_M))
 
 
 def _angle_deg(u: np.ndarray, v: np.ndarray) -> float:
@@ -159,6 +179,7 @@ def score_frame(
     for leaf in leaves:
         if leaf.visible >= min_visible:
             out.visible_by_view[_view_bin(leaf)] += 1
+            out.visible_by_depth[_depth_bin(leaf)] += 1
     for i, leaf_id in matches.items():
         leaf = by_id[leaf_id]
         if leaf.visible < min_visible:
@@ -166,6 +187,7 @@ def score_frame(
         d = detections[i]
         out.found_visible += 1
         out.found_by_view[_view_bin(leaf)] += 1
+        out.found_by_depth[_depth_bin(leaf)] += 1
         out.position_err_m.append(np.abs(np.asarray(d.position_m) - leaf.centre_m))
         normal = leaf.normal if np.dot(leaf.normal, -leaf.centre_m) >= 0 else -leaf.normal
         out.normal_err_deg.append(_angle_deg(d.normal, normal))
@@ -213,6 +235,7 @@ class Score:
             "stem_median_mm": float(np.median(stem)) if stem else float("nan"),
             "stem_found": len(stem) / found if found else float("nan"),
             **self._by_view(),
+            **self._by_depth(),
         }
 
     def _by_view(self) -> dict[str, float]:
@@ -223,4 +246,14 @@ class Score:
             found = sum(f.found_by_view[b] for f in self.frames)
             out[f"visible_view_{name}"] = float(n)
             out[f"recall_view_{name}"] = found / n if n else float("nan")
+        return out
+
+    def _by_depth(self) -> dict[str, float]:
+        """recall_depth_<lo>_<hi> and visible_depth_<lo>_<hi> per depth bin (cm)."""
+        out: dict[str, float] = {}
+        for b, (_, _, name) in enumerate(depth_bins()):
+            n = sum(f.visible_by_depth[b] for f in self.frames)
+            found = sum(f.found_by_depth[b] for f in self.frames)
+            out[f"visible_depth_{name}"] = float(n)
+            out[f"recall_depth_{name}"] = found / n if n else float("nan")
         return out

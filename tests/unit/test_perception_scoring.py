@@ -77,3 +77,24 @@ def test_recall_is_split_by_the_angle_of_view() -> None:
     assert s["visible_view_0_60"] == 1 and s["recall_view_0_60"] == 1.0
     assert s["visible_view_75_90"] == 1 and s["recall_view_75_90"] == 0.0
     assert s["visible_view_60_75"] == 0 and np.isnan(s["recall_view_60_75"])
+
+
+def test_recall_is_split_by_the_depth_of_the_blade() -> None:
+    # blades at 0.3, 0.8 and 1.4 m; the near two found, the far one missed
+    leaves = [leaf(0, [0, 0, 0.3]), leaf(1, [0.2, 0, 0.8]), leaf(2, [-0.2, 0, 1.4])]
+    found = [detection([0, 0, 0.3]), detection([0.2, 0, 0.8])]
+    s = Score([score_frame(found, leaves)]).summary()
+    assert s["visible_depth_0_50"] == 1 and s["recall_depth_0_50"] == 1.0
+    assert s["visible_depth_50_100"] == 1 and s["recall_depth_50_100"] == 1.0
+    assert s["visible_depth_100_130"] == 0 and np.isnan(s["recall_depth_100_130"])
+    assert s["visible_depth_130_1000"] == 1 and s["recall_depth_130_1000"] == 0.0
+    # the bench prints the bins that hold leaves, and none for one bin alone
+    from leafbot.bench.perception import format_table
+
+    table = format_table({("default", "outdoor"): s})
+    assert (
+        "recall by depth (default, outdoor; blade centre, leaves): 0.0-0.5 m 1.000 (1), "
+        "0.5-1.0 m 1.000 (1), 1.3 m and beyond 0.000 (1)" in table
+    )
+    near = Score([score_frame(found[:1], leaves[:1])]).summary()
+    assert "recall by depth" not in format_table({("default", "indoor"): near})
