@@ -234,12 +234,13 @@ class LeafSegParams:
     max_window_m: float = 0.012  # the smoothing window spans no more than this, except:
     # far away (outdoors beyond about 1 m) a window of max_window_m leaves the normals
     # too noisy to tell two blades' planes apart (22 deg at 1.2 m, 50 deg at 1.3 m: 5
-    # and 3 pixels): the window grows
-    # as far as it must to keep their noise under this (0: max_window_m holds). Tuning
-    # seeds 0-29 outdoors, recall / precision, off -> 8 / 10 / 11 deg: 0.731 / 0.854 ->
-    # 0.766 / 0.846, 0.771 / 0.839, 0.769 / 0.838 (6 deg: 0.737 / 0.845, the frames at
-    # 0.8-0.95 m lost leaves). Indoors and at the robot's home range the window stays
-    # under max_window_m: nothing changes there.
+    # and 3 pixels), and there the window grows as far as it must to keep their noise
+    # under this (0: max_window_m holds). With it the normal-edge test, 4x the normals'
+    # noise or more, runs far away too (at about 31 deg at 1.3 m: before, 200 deg, off).
+    # Tuning seeds 0-29 outdoors, recall / precision, off -> 8 / 10 / 11 deg: 0.731 /
+    # 0.854 -> 0.766 / 0.846, 0.771 / 0.839, 0.769 / 0.838 (6 deg: 0.737 / 0.845, the
+    # frames at 0.8-0.95 m lost leaves). Indoors and at the robot's home range the window
+    # stays under max_window_m: nothing changes there.
     max_normal_noise_deg: float = 10.0
     # Work on block means of decimation x decimation pixels (images >= 400 px wide).
     decimation: int = 2
