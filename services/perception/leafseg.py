@@ -62,6 +62,12 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
    regions that are split):
    - speckle: regions under `min_pixels`, or under `min_area_fraction` of the smallest
      leaf's length x width at their depth, are dropped before anything else;
+   - surface: a region bigger than `surface_area_m2` (about three of the largest
+     leaves) and flat, thinner than `surface_thickness_m` less the depth noise, is a
+     wall, a board or the ground: it is dropped (its pixels stay obstacles). Split, its
+     pieces were flat leaf-sized patches: a noisy wall filling the frame at 0.8, 1.2
+     and 1.6 m gave 68, 1027 and 857 "leaves" (0, 0 and 3 now; at 2.5 m, beyond the
+     working range, the noise breaks it into pieces before this test and 875 remain);
    - split: a region bigger or longer than the largest leaf is split by a
      distance-transform watershed (one marker per core wider than `split_core_m`; on
      every other row and column where the region's box is large);
@@ -287,6 +293,12 @@ class LeafSegParams:
     min_pixels: int = 24
     min_area_fraction: float = 0.15
     split_core_m: float = 0.008
+    # A region bigger than surface_area_m2 (about 3 of the largest leaves) that is flat,
+    # thinner than surface_thickness_m, is a wall, a board or the ground, not leaves: it is
+    # dropped (an obstacle), not split into leaf-sized pieces. A noisy wall filling the
+    # frame at 0.8-1.6 m gave 68-1027 "leaves" (and up to 1.1 s) before, 0-3 with it.
+    surface_area_m2: float = 0.05
+    surface_thickness_m: float = 0.01
     # Two touching leaves at different angles, too near in depth for an edge (see
     # `_split_planes_all`): a region whose interior normals fall in two groups at least
     # plane_split_deg apart is split in two, and each part may be split again, to
@@ -907,7 +919,7 @@ class LeafSegDetector:
         """All regions at once: labelled sums (bincount) give each region's moments."""
         p = self.params
         k = f.k
-        rejected = {"small": 0, "shape": 0, "score": 0}
+        rejected = {"small": 0, "surface": 0, "shape": 0, "score": 0}
         if n_regions == 0:
             return [], rejected
         w = labels.shape[1]
@@ -937,7 +949,12 @@ class LeafSegDetector:
         for i in np.flatnonzero(big):
             vs, us = slices[i]
             crop = lab[vs, us]
-            parts = self._split(f, crop == i + 1, vs, us)
+            mask = crop == i + 1
+            if area[i] > p.surface_area_m2 and self._flat(f, mask, vs, us):
+                crop[mask] = 0  # a wall, a board or the ground: no leaves (an obstacle)
+                rejected["surface"] += 1
+                continue
+            parts = self._split(f, mask, vs, us)
             for part in parts[1:]:
                 if part.any():
                     n += 1
@@ -1090,7 +1107,7 @@ class LeafSegDetector:
         )
         k_sure = np.abs(k_across) - 1.0 * np.sqrt(k_var * noise_var / np.maximum(npts, 1))
         score *= _ramps(-k_sure, -p.max_cross_curvature, -0.7 * p.max_cross_curvature)
-        rejected["shape"] = int(np.count_nonzero(~ok[1:]))
+        rejected["shape"] = int(np.count_nonzero(~ok[1:])) - rejected["surface"]
         good = ok & (score >= p.min_score)
         rejected["score"] = int(np.count_nonzero(ok & ~good))
         var_x, var_y = vals[:, 2], vals[:, 1]
@@ -1698,6 +1715,21 @@ class LeafSegDetector:
         if sizes[best] < min_piece or np.count_nonzero(mask) - sizes[best] < min_piece:
             return None
         return vs, us, comp == best + 1
+
+    def _flat(self, f: _Frame, mask: np.ndarray, vs: slice, us: slice) -> bool:
+        """Whether the pixels of `mask` (in the box `vs`, `us`) lie on one plane: their
+        thickness (4 sigma of the residuals, less the depth noise along the normal) is
+        under `surface_thickness_m`."""
+        rr, cc = np.nonzero(mask)
+        rr, cc = rr + vs.start, cc + us.start
+        z = f.z[rr, cc].astype(np.float64)
+        k = f.k
+        pts = np.stack([(cc - k.cx_px) * z / k.fx_px, (rr - k.cy_px) * z / k.fy_px, z], 1)
+        vals, vecs = np.linalg.eigh(np.cov(pts.T))
+        ray = pts.mean(axis=0)
+        cos_n = abs(float(vecs[:, 0] @ ray)) / max(float(np.linalg.norm(ray)), 1e-12)
+        noise = float(np.mean(np.square(f.sigma(self.params, z)))) * cos_n**2
+        return 4.0 * math.sqrt(max(float(vals[0]) - noise, 0.0)) < self.params.surface_thickness_m
 
     def _split(self, f: _Frame, mask: np.ndarray, vs: slice, us: slice) -> list[np.ndarray]:
         """Split a region too big or too long for one leaf (a watershed on its distance

@@ -861,3 +861,32 @@ def test_a_blade_seen_whole_keeps_its_own_centroid() -> None:
     assert np.linalg.norm(d.stem_m - stem) < 0.006
     assert d.size_m[0] == pytest.approx(0.09, abs=0.008)
     assert d.size_m[1] == pytest.approx(0.048, abs=0.006)
+
+
+def _wall_depth(z_m: float, rng: np.random.Generator) -> np.ndarray:
+    """A flat wall facing the camera z_m away, filling the frame, with the bench's outdoor
+    noise and the 1 mm depth unit."""
+    sigma = 1.5 * z_m**2 * 0.08 / (K[0] * 0.05)
+    z = z_m + rng.normal(size=(480, 848)) * sigma
+    return (np.round(z * 1000) / 1000).astype(np.float32)
+
+
+@pytest.mark.parametrize("z_m", [0.8, 1.2])
+def test_a_wall_is_no_leaves(z_m: float) -> None:
+    """A flat surface larger than any leaf was split into leaf-sized pieces, each a flat
+    leaf-sized patch: a wall filling the frame gave about 68 (0.8 m) and 1000 (1.2 m)
+    leaves."""
+    rng = np.random.default_rng(3)
+    wall = _wall_depth(z_m, rng)
+    result = LeafSegDetector().detect(wall, K)
+    assert len(result.detections) <= 3 and result.rejected_clusters["surface"] >= 1
+    split = LeafSegDetector.from_dict({"surface_area_m2": 100.0}).detect(wall, K)
+    assert len(split.detections) >= 50  # the rule off: the pieces pass as leaves
+    # a blade 0.2 m in front of the wall is still found
+    blade, normal = _far_blade_depth(z_m - 0.2, 30.0, rng)
+    scene = np.where(blade > 0, blade, wall)
+    found = LeafSegDetector().detect(scene, K).detections
+    centre = np.array([0.0, 0.0, z_m - 0.2])
+    near = [d for d in found if np.linalg.norm(d.position_m - centre) < 0.02]
+    assert near and abs(float(near[0].normal @ normal)) > np.cos(np.radians(15))
+    assert len(found) <= 4
