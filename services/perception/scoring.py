@@ -234,26 +234,17 @@ class Score:
             "midrib_median_deg": float(np.median(midrib)) if midrib else float("nan"),
             "stem_median_mm": float(np.median(stem)) if stem else float("nan"),
             "stem_found": len(stem) / found if found else float("nan"),
-            **self._by_view(),
-            **self._by_depth(),
+            **self._by_bin("view", view_bins()),
+            **self._by_bin("depth", depth_bins()),
         }
 
-    def _by_view(self) -> dict[str, float]:
-        """recall_view_<lo>_<hi> and visible_view_<lo>_<hi> per view-angle bin."""
+    def _by_bin(self, kind: str, bins: list[tuple[float, float, str]]) -> dict[str, float]:
+        """recall_<kind>_<lo>_<hi> and visible_<kind>_<lo>_<hi> per bin of `kind` ('view'
+        or 'depth': the frames' visible_by_<kind> and found_by_<kind>)."""
         out: dict[str, float] = {}
-        for b, (_, _, name) in enumerate(view_bins()):
-            n = sum(f.visible_by_view[b] for f in self.frames)
-            found = sum(f.found_by_view[b] for f in self.frames)
-            out[f"visible_view_{name}"] = float(n)
-            out[f"recall_view_{name}"] = found / n if n else float("nan")
-        return out
-
-    def _by_depth(self) -> dict[str, float]:
-        """recall_depth_<lo>_<hi> and visible_depth_<lo>_<hi> per depth bin (cm)."""
-        out: dict[str, float] = {}
-        for b, (_, _, name) in enumerate(depth_bins()):
-            n = sum(f.visible_by_depth[b] for f in self.frames)
-            found = sum(f.found_by_depth[b] for f in self.frames)
-            out[f"visible_depth_{name}"] = float(n)
-            out[f"recall_depth_{name}"] = found / n if n else float("nan")
+        for b, (_, _, name) in enumerate(bins):
+            n = sum(getattr(f, f"visible_by_{kind}")[b] for f in self.frames)
+            found = sum(getattr(f, f"found_by_{kind}")[b] for f in self.frames)
+            out[f"visible_{kind}_{name}"] = float(n)
+            out[f"recall_{kind}_{name}"] = found / n if n else float("nan")
         return out
