@@ -170,7 +170,7 @@ _COLUMNS = (
 
 
 def format_table(results: dict[tuple[str, str], dict[str, float]]) -> str:
-    from leafbot.services.perception.scoring import depth_bins, view_bins
+    from leafbot.services.perception.scoring import DEPTH_BINS_M, depth_bins, view_bins
 
     header = f"{'method':<8} {'range':<8} {'leaves':>6} " + " ".join(
         f"{h:>10}" for _, h, _ in _COLUMNS
@@ -196,7 +196,7 @@ def format_table(results: dict[tuple[str, str], dict[str, float]]) -> str:
             n = int(s.get(f"visible_depth_{name}", 0))
             if n:
                 r = s[f"recall_depth_{name}"]
-                upper = f"-{hi:.1f} m" if hi < 10 else " m and beyond"
+                upper = f"-{hi:.1f} m" if hi < DEPTH_BINS_M[-1] else " m and beyond"
                 bins.append(f"{lo:.1f}{upper} {r:.3f} ({n})")
         if len(bins) > 1:
             lines.append(f"recall by depth ({method}, {range_name}; blade centre, leaves): "

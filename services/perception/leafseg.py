@@ -94,7 +94,8 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
    - merge: fragments of one blade (cut in two by an occluding petiole or twig, or by a
      crease) join: regions within `merge_gap_m` of each other in the image whose planes
      agree (normals within `merge_angle_deg`, grown by `merge_angle_se` standard errors
-     of the two normals, since far away a fragment's normal is good to 10-15 deg;
+     of the two normals: far away, two fragments of one blade have normals good to a
+     median 17 deg together;
      centroids within `merge_offset_m` + sigma of each other's plane), where, where
      they meet, the pixels on one region's plane also lie on the other's
      (`merge_agree`; an overlap puts the front blade's margin in front of the rear
@@ -374,7 +375,9 @@ class LeafSegParams:
     merge_angle_deg: float = 16.0
     # ... grown by this many standard errors of the two normals (their noise along the
     # normal over the points' spread across the blade), to at most merge_angle_max_deg:
-    # a far fragment of 60 px has a normal good to 10-15 deg. 0: merge_angle_deg alone.
+    # far away (tuning seeds 0-29 outdoors, beyond 1 m), the pairs of fragments of one
+    # blade had a combined standard error of 11 / 17 / 24 deg (quartiles; the smaller
+    # fragment a median 39 px). 0: merge_angle_deg alone.
     # Tuning seeds 0-29 outdoors, with max_normal_noise_deg 10, recall / precision /
     # duplicate detections (a first form of the standard error): off 0.771 / 0.839 / 195,
     # 0.7: 0.763 / 0.849 / 152, 1: 0.759 / 0.854 / 133, 2: 0.750 / 0.857 / 116; as built,
@@ -997,11 +1000,13 @@ class LeafSegDetector:
         lab_near = lab
         if f.flooded_by is not None:
             lab_near = np.where(f.flooded_by > 0, remap[f.flooded_by], lab)
-        # each normal's standard error, for the merge: the noise along it over the points'
-        # spread across the blade (the tilt about the long axis, the less sure one)
-        noise_var = np.bincount(lp, wts * np.square(sig_p), m) / np.maximum(wsum, 1e-300)
-        n_in = np.bincount(lp, minlength=m)
-        spread = np.maximum(vals[:, 1], 1e-8) * np.maximum(n_in, 1)
+        # The depth noise's variance (weighted as the points) and the points per region.
+        # Each normal's standard error, for the merge: the noise along it over the points'
+        # spread across the blade (the tilt about the long axis, the less sure one).
+        noise_sum = np.bincount(lp, wts * np.square(sig_p), m)
+        npts = np.bincount(lp, minlength=m)
+        noise_var = noise_sum / np.maximum(wsum, 1e-300)
+        spread = np.maximum(vals[:, 1], 1e-8) * np.maximum(npts, 1)
         normal_se = np.sqrt(noise_var * np.square(vecs[:, 2, 0]) / spread)
         root = self._merge(f, lab_near, wsum, centre, cov, vecs[:, :, 0], noise, normal_se)
         if root is not None:
@@ -1021,13 +1026,14 @@ class LeafSegDetector:
                 raw_n = np.zeros((m, 3, 3))
                 np.add.at(raw_n, root, wsum[:, None, None] * noise)
             wsum = np.bincount(root, wsum, m)
+            npts = np.bincount(root, npts, m).astype(np.int64)
             inv = 1.0 / np.maximum(wsum, 1e-300)
+            noise_var = np.bincount(root, noise_sum, m) * inv
             centre = raw1 * inv[:, None]
             cov = raw2 * inv[:, None, None] - centre[:, :, None] * centre[:, None, :]
             if noise is not None:
                 noise = raw_n * inv[:, None, None]
             vals, vecs = _eigh(cov if noise is None else cov - noise)
-        npts = np.bincount(lp, minlength=m)
         if noise is not None:
             # the spread of the points themselves along the axes the noise hid
             vals = np.einsum("kia,kij,kja->ka", vecs, cov, vecs)
@@ -1038,7 +1044,6 @@ class LeafSegDetector:
         length = LENGTH_PER_SIGMA * np.sqrt(vals[:, 2])
         width = WIDTH_PER_SIGMA * np.sqrt(vals[:, 1])
         # Thickness from the residuals, less the depth noise (along the normal).
-        noise_var = np.bincount(lp, wts * np.square(sig_p), m) / np.maximum(wsum, 1e-300)
         cos_n = np.abs(zax[:, 2])
         # less `thickness_sure` standard errors of that variance (2 / n of it, squared):
         # far away, where the noise is a blade's own thickness, its estimate is noisy

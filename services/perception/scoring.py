@@ -61,14 +61,17 @@ def depth_bins() -> list[tuple[float, float, str]]:
     return [(lo, hi, f"{lo * 100:.0f}_{hi * 100:.0f}") for lo, hi in itertools.pairwise(edges)]
 
 
+def _bin_index(value: float, tops: Sequence[float]) -> int:
+    """The first bin whose upper edge lies above `value`; the last bin takes the rest."""
+    return next((i for i, top in enumerate(tops) if value < top), len(tops) - 1)
+
+
 def _depth_bin(leaf: TruthLeaf) -> int:
-    z = float(leaf.centre_m[2])
-    return next((i for i, top in enumerate(DEPTH_BINS_M) if z < top), len(DEPTH_BINS_M) - 1)
+    return _bin_index(float(leaf.centre_m[2]), DEPTH_BINS_M)
 
 
 def _view_bin(leaf: TruthLeaf) -> int:
-    angle = view_angle_deg(leaf)
-    return next((i for i, top in enumerate(VIEW_BINS_DEG) if angle < top), len(VIEW_BINS_DEG) - 1)
+    return _bin_index(view_angle_deg(leaf), VIEW_BINS_DEG)
 
 
 @dataclass(frozen=True)
