@@ -1,5 +1,6 @@
-"""Per-label sums over the pixels of a depth image's regions, the watershed and the
-pixels its seeds reach, in one compiled pass each.
+"""Per-label sums over the pixels of a depth image's regions, the watershed, the pixels
+its seeds reach, the decimation's block statistics and the full-resolution pixels under
+decimated ones, in one compiled pass each.
 
 The default detector's fit (`leafseg`) reduces every region's points to a few sums: the
 weighted moments of the points, their offsets along a region's own axes, the normal
@@ -581,6 +582,267 @@ def seed_reach(labels: np.ndarray, start: np.ndarray) -> np.ndarray:
     return reached.reshape(h, w)
 
 
+# --- two groups of normals (the plane split) ------------------------------------------------
+
+
+def normal_sums_numpy(labels: np.ndarray, nrm: np.ndarray, m: int) -> np.ndarray:
+    cols = [np.bincount(labels, minlength=m).astype(np.float64)]
+    cols += [np.bincount(labels, nrm[:, j], m) for j in range(3)]
+    cols += [np.bincount(labels, nrm[:, i] * nrm[:, j], m) for i in range(3) for j in range(i, 3)]
+    return np.stack(cols, 1)
+
+
+@_jit
+def _normal_sums(labels, nrm, m):  # type: ignore[no-untyped-def]
+    out = np.zeros((m, 10))
+    for k in range(labels.shape[0]):
+        o = out[labels[k]]
+        x, y, z = nrm[k, 0], nrm[k, 1], nrm[k, 2]
+        o[0] += 1.0
+        o[1] += x
+        o[2] += y
+        o[3] += z
+        o[4] += x * x
+        o[5] += x * y
+        o[6] += x * z
+        o[7] += y * y
+        o[8] += y * z
+        o[9] += z * z
+    return out
+
+
+def normal_sums(labels: np.ndarray, nrm: np.ndarray, m: int) -> np.ndarray:
+    """Per label (m, 10), of the normals `nrm` (n, 3): their count, their sums (3) and
+    the sums of their products xx, xy, xz, yy, yz, zz."""
+    labels = _labels(labels, m, nrm)
+    if not COMPILED:
+        return normal_sums_numpy(labels, nrm, m)
+    return _normal_sums(labels, np.ascontiguousarray(nrm, np.float64), m)
+
+
+def split_sides_numpy(
+    labels: np.ndarray, nrm: np.ndarray, ref: np.ndarray, axis: np.ndarray, m: int
+) -> tuple[np.ndarray, np.ndarray]:
+    side = np.einsum("ij,ij->i", nrm - np.take(ref, labels, 0), np.take(axis, labels, 0)) > 0
+    sums = [np.bincount(labels, side, m).astype(np.float64)]
+    sums += [np.bincount(labels, nrm[:, j] * side, m) for j in range(3)]
+    return side, np.stack(sums, 1)
+
+
+@_jit
+def _split_sides(labels, nrm, ref, axis, side, m):  # type: ignore[no-untyped-def]
+    out = np.zeros((m, 4))
+    for k in range(labels.shape[0]):
+        i = labels[k]
+        x, y, z = nrm[k, 0], nrm[k, 1], nrm[k, 2]
+        d = (x - ref[i, 0]) * axis[i, 0] + (y - ref[i, 1]) * axis[i, 1]
+        d += (z - ref[i, 2]) * axis[i, 2]
+        side[k] = d > 0
+        if d > 0:
+            out[i, 0] += 1.0
+            out[i, 1] += x
+            out[i, 2] += y
+            out[i, 3] += z
+    return out
+
+
+def split_sides(
+    labels: np.ndarray, nrm: np.ndarray, ref: np.ndarray, axis: np.ndarray, m: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each normal's side of its label's plane through `ref` (m, 3) across `axis`
+    (m, 3): (n - ref) . axis > 0; and per label (m, 4) the count on that side and the
+    sums of those normals."""
+    labels = _labels(labels, m, nrm)
+    if not COMPILED:
+        return split_sides_numpy(labels, nrm, ref, axis, m)
+    side = np.empty(len(labels), np.bool_)
+    f = [np.ascontiguousarray(a, np.float64) for a in (nrm, ref, axis)]
+    return side, _split_sides(labels, *f, side, m)
+
+
+def group_fit_sums_numpy(
+    labels: np.ndarray, nrm: np.ndarray, uu: np.ndarray, vv: np.ndarray, side: np.ndarray,
+    a: np.ndarray, b: np.ndarray, mean: np.ndarray, inv: np.ndarray, m: int,
+) -> np.ndarray:  # fmt: skip
+    near = np.where(side[:, None], np.take(a, labels, 0), np.take(b, labels, 0))
+    sse_two = np.bincount(labels, np.square(nrm - near).sum(axis=1), m)
+    u = uu - np.take(np.bincount(labels, uu, m) * inv, labels)
+    v = vv - np.take(np.bincount(labels, vv, m) * inv, labels)
+    cols = [sse_two] + [np.bincount(labels, x, m) for x in (u * u, u * v, v * v)]
+    cols.append(np.bincount(labels, np.square(nrm - np.take(mean, labels, 0)).sum(axis=1), m))
+    cols += [np.bincount(labels, u * nrm[:, j], m) for j in range(3)]
+    cols += [np.bincount(labels, v * nrm[:, j], m) for j in range(3)]
+    return np.stack(cols, 1)
+
+
+@_jit
+def _group_fit_sums(labels, nrm, uu, vv, side, a, b, mean, inv, m):  # type: ignore[no-untyped-def]
+    n = labels.shape[0]
+    su = np.zeros(m)
+    sv = np.zeros(m)
+    for k in range(n):
+        su[labels[k]] += uu[k]
+        sv[labels[k]] += vv[k]
+    for i in range(m):
+        su[i] *= inv[i]
+        sv[i] *= inv[i]
+    out = np.zeros((m, 11))
+    for k in range(n):
+        i = labels[k]
+        x, y, z = nrm[k, 0], nrm[k, 1], nrm[k, 2]
+        g = a if side[k] else b
+        dx, dy, dz = x - g[i, 0], y - g[i, 1], z - g[i, 2]
+        out[i, 0] += dx * dx + dy * dy + dz * dz
+        u = uu[k] - su[i]
+        v = vv[k] - sv[i]
+        out[i, 1] += u * u
+        out[i, 2] += u * v
+        out[i, 3] += v * v
+        dx, dy, dz = x - mean[i, 0], y - mean[i, 1], z - mean[i, 2]
+        out[i, 4] += dx * dx + dy * dy + dz * dz
+        out[i, 5] += u * x
+        out[i, 6] += u * y
+        out[i, 7] += u * z
+        out[i, 8] += v * x
+        out[i, 9] += v * y
+        out[i, 10] += v * z
+    return out
+
+
+def group_fit_sums(
+    labels: np.ndarray, nrm: np.ndarray, uu: np.ndarray, vv: np.ndarray, side: np.ndarray,
+    a: np.ndarray, b: np.ndarray, mean: np.ndarray, inv: np.ndarray, m: int,
+) -> np.ndarray:  # fmt: skip
+    """Per label (m, 11), for normals `nrm` at image pixels (`uu`, `vv`) in two groups
+    (`side`: group `a`, else `b`, each (m, 3)) about their `mean` (m, 3): the squared
+    residuals from the groups, the sums uu, uv, vv of the pixels' offsets from their
+    label's mean pixel (`inv`: 1 / the label's count), the squared residuals from the
+    mean, and the sums u n (3) and v n (3)."""
+    labels = _labels(labels, m, nrm, uu, vv, side)
+    if not COMPILED:
+        return group_fit_sums_numpy(labels, nrm, uu, vv, side, a, b, mean, inv, m)
+    f = [np.ascontiguousarray(x, np.float64) for x in (nrm, uu, vv)]
+    g = [np.ascontiguousarray(x, np.float64) for x in (a, b, mean, inv)]
+    return _group_fit_sums(labels, *f, np.ascontiguousarray(side, np.bool_), *g, m)
+
+
+# --- decimation ----------------------------------------------------------------------------
+
+
+def block_stats_numpy(z: np.ndarray, d: int) -> tuple[np.ndarray, ...]:
+    """`block_stats` in numpy: a pass over the image per pixel of the block."""
+    h, w = z.shape[0] // d, z.shape[1] // d
+    zf = z[: h * d, : w * d]
+    total = np.zeros((h, w), np.float32)
+    count = np.zeros((h, w), np.float32)
+    hi = np.zeros((h, w), np.float32)
+    lo = np.full((h, w), np.inf, np.float32)
+    for i in range(d):
+        for j in range(d):
+            b = zf[i::d, j::d]
+            total += b
+            ok = b > 0
+            count += ok
+            np.maximum(hi, b, out=hi)
+            np.minimum(lo, b, out=lo, where=ok)
+    return total, count, hi, lo
+
+
+@_jit
+def _block_stats(z, d, total, count, hi, lo):  # type: ignore[no-untyped-def]
+    h, w = total.shape
+    total[:] = 0.0
+    count[:] = 0.0
+    hi[:] = 0.0
+    lo[:] = np.inf
+    for r in range(h):  # a row of blocks, its image rows in turn: each read in order
+        t, n, top, low = total[r], count[r], hi[r], lo[r]
+        for i in range(d):
+            row = z[r * d + i]
+            for c in range(w):
+                for j in range(d):
+                    v = row[c * d + j]
+                    t[c] += v
+                    ok = v > 0
+                    n[c] += np.float32(1.0) if ok else np.float32(0.0)
+                    top[c] = max(top[c], v)
+                    low[c] = min(low[c], v if ok else np.float32(np.inf))
+
+
+def block_stats(z: np.ndarray, d: int) -> tuple[np.ndarray, ...]:
+    """Per d x d block of the depth image `z` (float32 metres, 0 = invalid; its last rows
+    and columns short of a block left out): the sum of its depths, the count of the valid
+    ones, the highest depth (0 where none is valid) and the lowest valid one (inf where
+    none), each (h // d, w // d) float32, the sums in the same order as the numpy passes
+    (so bit for bit the same)."""
+    z = np.asarray(z)
+    if z.ndim != 2 or z.dtype != np.float32 or d < 1:
+        raise ValueError("block_stats takes a 2-D float32 image and a block side >= 1")
+    if not COMPILED:
+        return block_stats_numpy(z, d)
+    shape = (z.shape[0] // d, z.shape[1] // d)
+    out = tuple(np.empty(shape, np.float32) for _ in range(4))
+    _block_stats(z, d, *out)
+    return out
+
+
+def block_pixels_numpy(
+    labels: np.ndarray, rows: np.ndarray, cols: np.ndarray, d: int, valid: np.ndarray,
+    width: int, origin: tuple[int, int],
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """`block_pixels` in numpy: every block's d x d offsets as (n, d^2) index arrays."""
+    wc = valid.shape[1]
+    oi, oj = np.divmod(np.arange(d * d), d)
+    crop = ((rows * d) * wc + cols * d)[:, None] + (oi * wc + oj)[None, :]
+    v0, u0 = origin
+    flat = ((rows * d + v0) * width + (cols * d + u0))[:, None] + (oi * width + oj)[None, :]
+    ok = valid.reshape(-1)[crop.reshape(-1)]
+    return np.repeat(labels, d * d)[ok], flat.reshape(-1)[ok]
+
+
+@_jit
+def _block_pixels(labels, rows, cols, d, valid, width, v0, u0, out_lab, out_flat):  # type: ignore[no-untyped-def]
+    k = 0
+    for t in range(labels.shape[0]):
+        r0 = rows[t] * d
+        c0 = cols[t] * d
+        for i in range(d):
+            for j in range(d):
+                if valid[r0 + i, c0 + j]:
+                    out_lab[k] = labels[t]
+                    out_flat[k] = (r0 + i + v0) * width + c0 + j + u0
+                    k += 1
+    return k
+
+
+def block_pixels(
+    labels: np.ndarray, rows: np.ndarray, cols: np.ndarray, d: int, valid: np.ndarray,
+    width: int, origin: tuple[int, int],
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The full-resolution pixels under decimated ones: for each decimated pixel (`rows`,
+    `cols`, with its `labels`), the pixels of its d x d block that `valid` (the crop's
+    full-resolution mask) marks, as their labels and their flat indices into an image
+    `width` pixels wide whose crop starts at `origin` (row, column); in the order of the
+    decimated pixels, each block's pixels in raster order."""
+    labels = np.ascontiguousarray(labels, np.int64)
+    rows = np.ascontiguousarray(rows, np.int64)
+    cols = np.ascontiguousarray(cols, np.int64)
+    valid = np.ascontiguousarray(valid, np.bool_)
+    if not (len(labels) == len(rows) == len(cols)) or valid.ndim != 2:
+        raise ValueError("labels, rows and cols differ in length, or valid is not 2-D")
+    if len(rows) and (
+        rows.min() < 0 or cols.min() < 0
+        or (rows.max() + 1) * d > valid.shape[0] or (cols.max() + 1) * d > valid.shape[1]
+    ):  # fmt: skip
+        raise ValueError("a block lies outside the valid mask")
+    if not COMPILED:
+        return block_pixels_numpy(labels, rows, cols, d, valid, width, origin)
+    out_lab = np.empty(len(labels) * d * d, np.int64)
+    out_flat = np.empty(len(labels) * d * d, np.int64)
+    k = _block_pixels(labels, rows, cols, d, valid, width, origin[0], origin[1], out_lab, out_flat)
+    return out_lab[:k], out_flat[:k]
+
+
 _warm = False
 
 
@@ -614,3 +876,8 @@ def _compile_all() -> None:
     cost = np.zeros((2, 2), np.uint8)
     for dtype in (np.int32, np.int16):
         watershed_ift(cost, np.array([[1, 0], [0, 0]], dtype))
+    block_stats(np.ones((4, 4), np.float32), 2)
+    normal_sums(labels, pts, 2)
+    side, _ = split_sides(labels, pts, pts[:2], pts[:2], 2)
+    group_fit_sums(labels, pts, ones, ones, side, pts[:2], pts[:2], pts[:2], np.ones(2), 2)
+    block_pixels(labels, labels, labels, 2, np.ones((4, 4), bool), 8, (0, 0))

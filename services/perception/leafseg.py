@@ -183,7 +183,19 @@ from scipy.spatial.transform import Rotation
 
 from .cloud import as_points, validate_intrinsics
 from .errors import CloudTooLargeError, IntrinsicsMismatchError, InvalidInputError, ParamsError
-from .kernels import curvature_sums, outline_system, project, seed_reach, warm_up, watershed_ift
+from .kernels import (
+    block_pixels,
+    block_stats,
+    curvature_sums,
+    group_fit_sums,
+    normal_sums,
+    outline_system,
+    project,
+    seed_reach,
+    split_sides,
+    warm_up,
+    watershed_ift,
+)
 from .kernels import moments as _moments
 from .occlusion import label_edges
 from .types import Detection, DetectionResult, Intrinsics
@@ -752,18 +764,7 @@ class LeafSegDetector:
         if f.full_gated is not None:
             gf = f.full_gated[: h * d, : w * d]
             f.gated = np.logical_or.reduce([gf[i::d, j::d] for i in range(d) for j in range(d)])
-        zf = f.full_z[: h * d, : w * d]
-        blocks = [zf[i::d, j::d] for i in range(d) for j in range(d)]
-        total = np.zeros((h, w), np.float32)
-        count = np.zeros((h, w), np.float32)
-        hi = np.zeros((h, w), np.float32)
-        lo = np.full((h, w), np.inf, np.float32)
-        for b in blocks:
-            total += b
-            ok = b > 0
-            count += ok
-            np.maximum(hi, b, out=hi)
-            np.minimum(lo, np.where(ok, b, np.inf), out=lo)
+        total, count, hi, lo = block_stats(f.full_z, d)
         with np.errstate(invalid="ignore", divide="ignore"):
             zd = total / count
         thr = p.jump_m(p.sigma_m(zd, k.fx_px), d * zd / k.fx_px)
@@ -1377,7 +1378,7 @@ class LeafSegDetector:
         `plane_denoise` off."""
         if not self.params.plane_denoise:
             return None
-        r = pts * (sig_p / np.linalg.norm(pts, axis=1))[:, None]
+        r = pts * (sig_p / np.sqrt(np.einsum("ij,ij->i", pts, pts)))[:, None]
         _, mean_r, cov_r = _moments(lp, r, wts, m)
         return cov_r + mean_r[:, :, None] * mean_r[:, None, :]
 
@@ -1785,14 +1786,8 @@ class LeafSegDetector:
         iw = f.image_width
         if d > 1:
             # each decimated pixel's d x d block (always inside the crop: the decimated
-            # image is the crop's size // d), as flat offsets in the crop and the image
-            wc = f.full_valid.shape[1]
-            oi, oj = np.divmod(np.arange(d * d), d)
-            crop = ((rr * d) * wc + cc * d)[:, None] + (oi * wc + oj)[None, :]
-            flat = ((rr * d + f.v0) * iw + (cc * d + f.u0))[:, None] + (oi * iw + oj)[None, :]
-            ok = f.full_valid.reshape(-1)[crop.reshape(-1)]
-            flat = flat.reshape(-1)[ok]
-            lp = np.repeat(lp, d * d)[ok]
+            # image is the crop's size // d)
+            lp, flat = block_pixels(lp, rr, cc, d, f.full_valid, iw, (f.v0, f.u0))
         else:
             flat = (rr + f.v0) * iw + (cc + f.u0)
         bounds = np.searchsorted(lp, np.arange(m + 1))
@@ -1827,46 +1822,37 @@ def _two_groups(
     cosine between them, the groups' sizes, and how much better the two groups fit the
     normals than a linear field of them over the image does (the sum of squared
     residuals of the field / that of the groups; large: two clean groups)."""
-    cnt = np.bincount(labels, minlength=m).astype(np.float64)
+    sums = normal_sums(labels, nrm, m)
+    cnt = sums[:, 0]
     inv = 1.0 / np.maximum(cnt, 1.0)
-    total = np.stack([np.bincount(labels, nrm[:, j], m) for j in range(3)], 1)
+    total = sums[:, 1:4]
     mean = total * inv[:, None]
     cov = np.empty((m, 3, 3))
-    for i in range(3):
-        for j in range(i, 3):
-            raw = np.bincount(labels, nrm[:, i] * nrm[:, j], m) * inv
-            cov[:, i, j] = cov[:, j, i] = raw - mean[:, i] * mean[:, j]
+    for k, (i, j) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
+        cov[:, i, j] = cov[:, j, i] = sums[:, 4 + k] * inv - mean[:, i] * mean[:, j]
     _, vecs = _eigh(cov)
-    side = (
-        np.einsum("ij,ij->i", nrm - np.take(mean, labels, 0), np.take(vecs[:, :, 2], labels, 0)) > 0
-    )
+    side, part = split_sides(labels, nrm, mean, vecs[:, :, 2], m)
+    zero = np.zeros_like(mean)
     a = b = mean
-    n_a = n_b = cnt
     for _ in range(rounds):
-        n_a = np.bincount(labels, side, m).astype(np.float64)
-        n_b = cnt - n_a
-        sa = np.stack([np.bincount(labels, nrm[:, j] * side, m) for j in range(3)], 1)
+        sa = part[:, 1:]
         sb = total - sa
         a = sa / np.maximum(np.linalg.norm(sa, axis=1), 1e-12)[:, None]
         b = sb / np.maximum(np.linalg.norm(sb, axis=1), 1e-12)[:, None]
-        side = np.einsum("ij,ij->i", nrm, np.take(a - b, labels, 0)) > 0
-    n_a = np.bincount(labels, side, m).astype(np.float64)
+        side, part = split_sides(labels, nrm, zero, a - b, m)
+    n_a = part[:, 0]
     n_b = cnt - n_a
     cos_ab = np.where((n_a > 0) & (n_b > 0), np.einsum("ij,ij->i", a, b), 1.0)
+    fit = group_fit_sums(labels, nrm, uu, vv, side, a, b, mean, inv, m)
     # the groups' residuals: sum |n - a|^2 over group a, and of b
-    near = np.where(side[:, None], np.take(a, labels, 0), np.take(b, labels, 0))
-    sse_two = np.bincount(labels, np.square(nrm - near).sum(axis=1), m)
+    sse_two = fit[:, 0]
     # the linear field n = c0 + c1 u + c2 v (about each label's mean u, v)
-    u = uu - np.take(np.bincount(labels, uu, m) * inv, labels)
-    v = vv - np.take(np.bincount(labels, vv, m) * inv, labels)
-    suu, suv, svv = (np.bincount(labels, x, m) for x in (u * u, u * v, v * v))
+    suu, suv, svv = fit[:, 1], fit[:, 2], fit[:, 3]
     det = suu * svv - suv * suv
     ok = det > 1e-9
-    sse_field = np.bincount(labels, np.square(nrm - np.take(mean, labels, 0)).sum(axis=1), m)
-    sse_field = sse_field.astype(np.float64)
+    sse_field = fit[:, 4].copy()
     for j in range(3):
-        su = np.bincount(labels, u * nrm[:, j], m)
-        sv = np.bincount(labels, v * nrm[:, j], m)
+        su, sv = fit[:, 5 + j], fit[:, 8 + j]
         # the variance the field explains: [su sv] S^-1 [su sv]^T
         explained = np.where(ok, (svv * su * su - 2 * suv * su * sv + suu * sv * sv), 0.0)
         sse_field -= explained / np.where(ok, det, 1.0)

@@ -271,3 +271,84 @@ def test_without_numba_the_outline_system_is_the_numpy_pass(numpy_only: None) ->
     got, want = kernels.outline_system(*case), kernels.outline_system_numpy(*case)
     for a, b in zip(got, want, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def _depth(seed: int, shape: tuple[int, int]) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    z = rng.uniform(0.2, 1.5, shape).astype(np.float32)
+    z[rng.uniform(size=shape) < 0.3] = 0.0  # invalid pixels, some blocks all invalid
+    z[:4, :4] = 0.0
+    return z
+
+
+@needs_numba
+@pytest.mark.parametrize(("d", "shape"), [(2, (48, 86)), (3, (49, 85)), (1, (5, 7))])
+def test_the_block_stats_equal_the_numpy_passes_to_the_last_bit(
+    d: int, shape: tuple[int, int]
+) -> None:
+    z = _depth(d, shape)
+    got, want = kernels.block_stats(z, d), kernels.block_stats_numpy(z, d)
+    for a, b in zip(got, want, strict=True):
+        assert a.shape == (shape[0] // d, shape[1] // d) and a.dtype == np.float32
+        np.testing.assert_array_equal(a, b)
+    total, count, hi, lo = got
+    if d == 2:  # the all-invalid corner block, and one block against a direct count
+        assert (count[0, 0], hi[0, 0], lo[0, 0]) == (0.0, 0.0, np.inf)
+        block = z[10:12, 20:22]
+        assert count[5, 10] == np.count_nonzero(block)
+        assert total[5, 10] == pytest.approx(block.sum())
+
+
+def test_the_block_stats_refuse_what_they_cannot_read() -> None:
+    with pytest.raises(ValueError, match="float32"):
+        kernels.block_stats(np.zeros((4, 4)), 2)
+    with pytest.raises(ValueError, match="block side"):
+        kernels.block_stats(np.zeros((4, 4), np.float32), 0)
+
+
+@needs_numba
+def test_the_block_pixels_equal_the_numpy_passes() -> None:
+    rng = np.random.default_rng(4)
+    d, valid = 2, rng.uniform(size=(40, 60)) < 0.7
+    rows, cols = rng.integers(0, 20, 300), rng.integers(0, 30, 300)
+    labels = rng.integers(1, 9, 300)
+    got = kernels.block_pixels(labels, rows, cols, d, valid, 100, (7, 11))
+    want = kernels.block_pixels_numpy(labels, rows, cols, d, valid, 100, (7, 11))
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
+    # each pixel lies in its block, shifted by the crop's origin, and is valid
+    lab, flat = got
+    r, c = np.divmod(flat, 100)
+    assert valid[r - 7, c - 11].all() and len(flat) == valid[r - 7, c - 11].sum()
+    assert np.isin(lab, labels).all()
+
+
+def test_the_block_pixels_refuse_a_block_outside_the_mask() -> None:
+    one = np.ones(1, np.int64)
+    with pytest.raises(ValueError, match="outside"):
+        kernels.block_pixels(one, one * 5, one, 2, np.ones((10, 10), bool), 10, (0, 0))
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(3))
+def test_the_two_groups_sums_equal_the_numpy_passes_to_the_last_bit(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    m, n = 9, 4000
+    labels = rng.integers(0, m, n)
+    nrm = rng.normal([0, 0, -1], 0.3, (n, 3))
+    nrm /= np.linalg.norm(nrm, axis=1)[:, None]
+    uu, vv = rng.integers(0, 400, n), rng.integers(0, 200, n)
+    np.testing.assert_array_equal(
+        kernels.normal_sums(labels, nrm, m), kernels.normal_sums_numpy(labels, nrm, m)
+    )
+    ref, axis = rng.normal(0, 1, (2, m, 3))
+    side, sums = kernels.split_sides(labels, nrm, ref, axis, m)
+    side0, sums0 = kernels.split_sides_numpy(labels, nrm, ref, axis, m)
+    np.testing.assert_array_equal(side, side0)
+    np.testing.assert_array_equal(sums, sums0)
+    assert 0 < side.sum() < n  # both sides hold normals
+    a, b, mean = rng.normal(0, 1, (3, m, 3))
+    inv = 1.0 / np.maximum(np.bincount(labels, minlength=m), 1)
+    got = kernels.group_fit_sums(labels, nrm, uu, vv, side, a, b, mean, inv, m)
+    want = kernels.group_fit_sums_numpy(labels, nrm, uu, vv, side, a, b, mean, inv, m)
+    np.testing.assert_array_equal(got, want)
