@@ -726,6 +726,77 @@ def group_fit_sums(
     return _group_fit_sums(labels, *f, np.ascontiguousarray(side, np.bool_), *g, m)
 
 
+# --- the range and the gate -------------------------------------------------------------
+
+
+def depth_in_range_numpy(
+    depth: np.ndarray, lo: np.float32, hi: np.float32
+) -> tuple[np.ndarray, np.ndarray]:
+    with np.errstate(invalid="ignore"):
+        z = np.nan_to_num(depth.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+        return z, (z >= lo) & (z <= hi)
+
+
+@_jit
+def _depth_in_range(depth, lo, hi, z, valid):  # type: ignore[no-untyped-def]
+    h, w = depth.shape
+    for r in range(h):
+        for c in range(w):
+            v = np.float32(depth[r, c])
+            if not np.isfinite(v):
+                v = np.float32(0.0)
+            z[r, c] = v
+            valid[r, c] = v >= lo and v <= hi
+
+
+def depth_in_range(depth: np.ndarray, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
+    """A depth image (2-D, floating point metres) as float32 with 0 for NaN and inf, and
+    which of its pixels lie in [`lo`, `hi`] (compared in float32, as numpy compares a
+    float32 image with a Python float)."""
+    lo32, hi32 = np.float32(lo), np.float32(hi)
+    if not COMPILED or depth.ndim != 2 or depth.dtype not in (np.float32, np.float64):
+        return depth_in_range_numpy(depth, lo32, hi32)  # (float16 and the like)
+    z = np.empty(depth.shape, np.float32)
+    valid = np.empty(depth.shape, np.bool_)
+    _depth_in_range(depth, lo32, hi32, z, valid)
+    return z, valid
+
+
+def range_gate_numpy(
+    z: np.ndarray, valid: np.ndarray, cutoff: np.float32, top: np.float32
+) -> np.ndarray:
+    gated = valid & (z > cutoff) & (z <= top)
+    valid &= z <= cutoff
+    z[~valid] = 0.0
+    return gated
+
+
+@_jit
+def _range_gate(z, valid, cutoff, top, gated):  # type: ignore[no-untyped-def]
+    h, w = z.shape
+    for r in range(h):
+        for c in range(w):
+            v = z[r, c]
+            ok = valid[r, c]
+            gated[r, c] = ok and v > cutoff and v <= top
+            ok = ok and v <= cutoff
+            valid[r, c] = ok
+            if not ok:
+                z[r, c] = 0.0
+
+
+def range_gate(z: np.ndarray, valid: np.ndarray, cutoff: float, top: float) -> np.ndarray:
+    """The range gate, in place: `valid` keeps only pixels at `cutoff` or nearer and `z`
+    is 0 wherever `valid` is not; returns the pixels that were valid and lay beyond the
+    cutoff up to `top` (compared in float32)."""
+    cut32, top32 = np.float32(cutoff), np.float32(top)
+    if not COMPILED:
+        return range_gate_numpy(z, valid, cut32, top32)
+    gated = np.empty(z.shape, np.bool_)
+    _range_gate(z, valid, cut32, top32, gated)
+    return gated
+
+
 # --- decimation ----------------------------------------------------------------------------
 
 
@@ -877,6 +948,9 @@ def _compile_all() -> None:
     for dtype in (np.int32, np.int16):
         watershed_ift(cost, np.array([[1, 0], [0, 0]], dtype))
     block_stats(np.ones((4, 4), np.float32), 2)
+    for dtype in (np.float32, np.float64):
+        z, valid = depth_in_range(np.ones((2, 2), dtype), 0.1, 2.0)
+    range_gate(z, valid, 1.5, 1.6)
     normal_sums(labels, pts, 2)
     side, _ = split_sides(labels, pts, pts[:2], pts[:2], 2)
     group_fit_sums(labels, pts, ones, ones, side, pts[:2], pts[:2], pts[:2], np.ones(2), 2)

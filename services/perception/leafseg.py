@@ -187,10 +187,12 @@ from .kernels import (
     block_pixels,
     block_stats,
     curvature_sums,
+    depth_in_range,
     group_fit_sums,
     normal_sums,
     outline_system,
     project,
+    range_gate,
     seed_reach,
     split_sides,
     warm_up,
@@ -701,9 +703,7 @@ class LeafSegDetector:
 
     def _run(self, depth: np.ndarray, k: Intrinsics, clock: _Clock) -> DetectionResult:
         p = self.params
-        with np.errstate(invalid="ignore"):
-            z = np.nan_to_num(depth.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-            valid = (z >= p.min_range_m) & (z <= p.max_range_m)
+        z, valid = depth_in_range(depth, p.min_range_m, p.max_range_m)
         n_valid = int(np.count_nonzero(valid))
         dropped = {"invalid": int(depth.size - n_valid)}
         if n_valid < 64:
@@ -714,10 +714,8 @@ class LeafSegDetector:
         # just beyond the gate: a surface that runs on past it (the ground) was cut by it
         # (the noise uncapped here: the gate term's tuning does not follow max_jump_sigma_px)
         band = p.jump_sigmas * p.sigma_m(cutoff, k.fx_px) + p.jump_pixels * cutoff / k.fx_px
-        gated = valid & (z > cutoff) & (z <= cutoff + band)
-        valid &= z <= cutoff
+        gated = range_gate(z, valid, cutoff, cutoff + band)  # (z and valid in place)
         dropped["background"] = n_valid - int(np.count_nonzero(valid))
-        z[~valid] = 0.0
         # Crop to the valid pixels' bounding box (the intrinsics follow).
         rows = np.flatnonzero(valid.any(axis=1))
         cols = np.flatnonzero(valid.any(axis=0))

@@ -352,3 +352,25 @@ def test_the_two_groups_sums_equal_the_numpy_passes_to_the_last_bit(seed: int) -
     got = kernels.group_fit_sums(labels, nrm, uu, vv, side, a, b, mean, inv, m)
     want = kernels.group_fit_sums_numpy(labels, nrm, uu, vv, side, a, b, mean, inv, m)
     np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.float16])
+def test_the_range_and_the_gate_equal_the_numpy_passes(dtype: type) -> None:
+    rng = np.random.default_rng(9)
+    depth = rng.uniform(0.0, 3.0, (37, 53)).astype(dtype)
+    depth[0, :4] = [np.nan, np.inf, -np.inf, -1.0]
+    depth[1, :2] = [np.float32(0.1), np.float32(2.5)]  # exactly on the limits, in float32
+    z, valid = kernels.depth_in_range(depth, 0.1, 2.5)
+    z0, valid0 = kernels.depth_in_range_numpy(depth, np.float32(0.1), np.float32(2.5))
+    np.testing.assert_array_equal(z, z0)
+    np.testing.assert_array_equal(valid, valid0)
+    assert z.dtype == np.float32 and (z[0, :3] == 0).all() and not valid[0, :4].any()
+    if dtype != np.float16:
+        assert valid[1, 0] and valid[1, 1]
+    gated = kernels.range_gate(z, valid, 1.2, 1.3)
+    gated0 = kernels.range_gate_numpy(z0, valid0, np.float32(1.2), np.float32(1.3))
+    np.testing.assert_array_equal(gated, gated0)
+    np.testing.assert_array_equal(valid, valid0)
+    np.testing.assert_array_equal(z, z0)
+    assert gated.any() and not (gated & valid).any() and (z[~valid] == 0).all()
+    assert (z[valid] <= np.float32(1.2)).all()
