@@ -1,6 +1,6 @@
 """Per-label sums over the pixels of a depth image's regions, the watershed, the pixels
-its seeds reach, the decimation's block statistics and the full-resolution pixels under
-decimated ones, in one compiled pass each.
+its seeds reach, the box filter, the range gate, the decimation's block statistics and
+the full-resolution pixels under decimated ones, in one compiled pass each.
 
 The default detector's fit (`leafseg`) reduces every region's points to a few sums: the
 weighted moments of the points, their offsets along a region's own axes, the normal
@@ -797,6 +797,68 @@ def range_gate(z: np.ndarray, valid: np.ndarray, cutoff: float, top: float) -> n
     return gated
 
 
+# --- the box filter ------------------------------------------------------------------------
+
+
+@_jit
+def _box_columns(a, size, out):  # type: ignore[no-untyped-def]
+    h, w = a.shape
+    s1 = size // 2
+    tmp = np.zeros(w)
+    for ll in range(size):
+        r = ll - s1
+        for c in range(w):
+            tmp[c] += np.float64(a[r, c]) if 0 <= r < h else 0.0
+    for c in range(w):
+        out[0, c] = tmp[c] / size
+    for row in range(1, h):
+        r2 = row - s1 + size - 1
+        r1 = row - s1 - 1
+        for c in range(w):
+            v2 = np.float64(a[r2, c]) if r2 < h else 0.0
+            v1 = np.float64(a[r1, c]) if r1 >= 0 else 0.0
+            tmp[c] += v2 - v1
+            out[row, c] = tmp[c] / size
+
+
+@_jit
+def _box_rows(a, size, out):  # type: ignore[no-untyped-def]
+    h, w = a.shape
+    s1 = size // 2
+    for row in range(h):
+        tmp = 0.0
+        for ll in range(size):
+            c = ll - s1
+            tmp += np.float64(a[row, c]) if 0 <= c < w else 0.0
+        out[row, 0] = tmp / size
+        for c in range(1, w):
+            c2 = c - s1 + size - 1
+            c1 = c - s1 - 1
+            v2 = np.float64(a[row, c2]) if c2 < w else 0.0
+            v1 = np.float64(a[row, c1]) if c1 >= 0 else 0.0
+            tmp += v2 - v1
+            out[row, c] = tmp / size
+
+
+def box_mean(image: np.ndarray, size: int) -> np.ndarray:
+    """`scipy.ndimage.uniform_filter(image, size, mode="constant")` of a 2-D float32
+    image, bit for bit: scipy's running sums in double (columns, then rows, through a
+    float32 image between), in two compiled passes that walk the image in memory order,
+    about 2.5x quicker."""
+    image = np.asarray(image)
+    if not COMPILED or image.ndim != 2 or image.dtype != np.float32 or min(image.shape) == 0:
+        from scipy import ndimage
+
+        return ndimage.uniform_filter(image, size, mode="constant")
+    if size < 1:
+        raise ValueError(f"a box of side {size}")
+    between = np.empty(image.shape, np.float32)
+    out = np.empty(image.shape, np.float32)
+    _box_columns(image, size, between)
+    _box_rows(between, size, out)
+    return out
+
+
 # --- decimation ----------------------------------------------------------------------------
 
 
@@ -948,6 +1010,7 @@ def _compile_all() -> None:
     for dtype in (np.int32, np.int16):
         watershed_ift(cost, np.array([[1, 0], [0, 0]], dtype))
     block_stats(np.ones((4, 4), np.float32), 2)
+    box_mean(np.ones((4, 4), np.float32), 3)
     for dtype in (np.float32, np.float64):
         z, valid = depth_in_range(np.ones((2, 2), dtype), 0.1, 2.0)
     range_gate(z, valid, 1.5, 1.6)

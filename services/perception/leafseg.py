@@ -186,6 +186,7 @@ from .errors import CloudTooLargeError, IntrinsicsMismatchError, InvalidInputErr
 from .kernels import (
     block_pixels,
     block_stats,
+    box_mean,
     curvature_sums,
     depth_in_range,
     group_fit_sums,
@@ -545,7 +546,7 @@ class _Clock:
 
 
 def _box_mean(image: np.ndarray, size: int) -> np.ndarray:
-    return ndimage.uniform_filter(image, size, mode="constant")
+    return box_mean(image, size)  # (scipy's uniform_filter, mode "constant")
 
 
 def _shift(a: np.ndarray, dv: int, du: int, fill: float = 0.0) -> np.ndarray:

@@ -374,3 +374,17 @@ def test_the_range_and_the_gate_equal_the_numpy_passes(dtype: type) -> None:
     np.testing.assert_array_equal(z, z0)
     assert gated.any() and not (gated & valid).any() and (z[~valid] == 0).all()
     assert (z[valid] <= np.float32(1.2)).all()
+
+
+@needs_numba
+@pytest.mark.parametrize("size", [1, 2, 3, 7, 8, 25, 60])
+def test_the_box_mean_is_scipys_uniform_filter_to_the_last_bit(size: int) -> None:
+    z = _depth(size, (41, 57))
+    for image in (z, (z > 0).astype(np.float32)):  # depths, and a mask's share
+        got = kernels.box_mean(image, size)
+        want = ndimage.uniform_filter(image, size, mode="constant")
+        assert got.dtype == np.float32
+        np.testing.assert_array_equal(got, want)
+    assert kernels.box_mean(np.ones((9, 9), np.float32), 3)[4, 4] == 1.0
+    with pytest.raises(ValueError, match="side"):
+        kernels.box_mean(z, 0)
