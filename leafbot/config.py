@@ -61,6 +61,10 @@ class CameraSection(_Section, frozen=True):
     rate_hz: Annotated[float, msgspec.Meta(gt=0, le=90)] = 30.0
     mount_position_m: Vec3 = (0.0, 0.07, 0.03)
     mount_orientation: Quat = (0.0, 0.0, 1.0, 0.0)
+    # synthetic backend: each frame's noise drawn afresh ("frame", as a real camera's), or
+    # from the view ("view": the world's seed, the scene, the leaves cut and the arm's
+    # joints), so that one view gives one frame however many are taken of it
+    noise_seed: Literal["frame", "view"] = "frame"
     # realsense backend only
     serial: str = ""
     preset: Literal["default", "high_accuracy", "high_density", "medium_density"] = "high_accuracy"

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+import zlib
 from typing import Protocol
 
 import numpy as np
@@ -138,6 +139,16 @@ class SyntheticCamera:
             with self.lock:
                 self.removed = removed
 
+    def view_rng(self, joints: np.ndarray) -> np.random.Generator:
+        """The noise of a view (`camera.noise_seed = "view"`): a generator seeded by the
+        world's seed, the scene, the leaves cut from it and the arm's joints to 1 urad."""
+        with self.lock:
+            removed = sorted(self.removed)
+        cut = zlib.crc32(np.asarray(removed, np.int64).tobytes())
+        micro = np.rint(np.asarray(joints, np.float64) * 1e6).astype(np.int64)
+        entropy = [self.ctx.config.world.seed, self.scene or 0, len(removed), cut]
+        return np.random.default_rng([int(v) % (1 << 63) for v in (*entropy, *micro)])
+
     def grab(self) -> tuple[np.ndarray, Intrinsics, Pose, str] | None:
         self._apply_truth()
         if self.waiting_for_cut():
@@ -147,7 +158,8 @@ class SyntheticCamera:
         if self.renderer is None or joints is None:
             return None
         cam = self.model.fk(joints, "camera")
-        result = self.renderer.render(cam.position, cam.quat_xyzw, self._intr_tuple, self.rng)
+        rng = self.rng if self.ctx.config.camera.noise_seed == "frame" else self.view_rng(joints)
+        result = self.renderer.render(cam.position, cam.quat_xyzw, self._intr_tuple, rng)
         # float32 throughout (the frame is already quantised to the depth unit)
         depth_mm = np.rint(result.depth_m * np.float32(1000.0))
         np.clip(depth_mm, 0, 65535, out=depth_mm)

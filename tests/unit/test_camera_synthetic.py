@@ -116,3 +116,43 @@ def test_frames_go_on_when_the_world_never_judges_or_the_scene_changes(
     cam.on_truth(WorldTruth(header=_h(0), scene_seed=12, crop="avocado", leaves=[], removed_ids=[]))
     cam._apply_truth()  # a new scene: nothing of the last one to wait for
     assert not cam.waiting_for_cut()
+
+
+def _at(cam: camera.SyntheticCamera, joints) -> None:
+    from leafbot.schemas import ArmState
+
+    cam.on_arm(
+        ArmState(
+            header=_h(0),
+            joints_rad=[float(v) for v in joints],
+            tool_pose=Pose(position=(0.0, 0.0, 0.0)),
+            moving=False,
+        )
+    )
+
+
+@pytest.mark.parametrize("noise_seed", ["frame", "view"])
+def test_a_view_gives_one_frame_with_the_view_seeded_noise(noise_seed: str) -> None:
+    import numpy as np
+
+    from leafbot.services.world.layout import arm_model
+
+    cfg = config.load(overrides=[f"camera.noise_seed={noise_seed}"], environ={})
+    cam = camera.SyntheticCamera(SimpleNamespace(config=cfg, stop=threading.Event()))
+    cam.on_truth(_truth([]))
+    cam._apply_truth()
+    home = np.asarray(arm_model(cfg).home_q, float)
+    _at(cam, home)
+    first, second = cam.grab()[0], cam.grab()[0]
+    assert (first > 0).sum() > 10_000  # the canopy is in view
+    if noise_seed == "frame":  # a real camera's: every frame its own noise
+        assert not np.array_equal(first, second)
+        return
+    np.testing.assert_array_equal(first, second)
+    _at(cam, home + 1e-5)  # the arm 10 urad away: another view, other noise
+    moved = cam.grab()[0]
+    assert not np.array_equal(moved, first)
+    _at(cam, home)
+    cam.on_truth(_truth([0]))  # a leaf cut: the world changed, and the noise with it
+    cam._apply_truth()
+    assert not np.array_equal(cam.grab()[0], first)
