@@ -11,8 +11,9 @@ the `perception` extra); where it is not, the numpy passes (and scipy's watershe
 instead. The answers are the same either way: the moments, the curvature sums and the
 watershed's labels bit for bit (the sums are taken in the same order), the projections
 to rounding (their dot products are not); the tests hold each kernel to its reference.
-With them the detector ran 1.31-1.33x quicker on the demo's home-view frames (full
-resolution, one core), and 1.16-1.21x on the perception bench's indoor and outdoor scenes.
+With them the detector runs 1.49x quicker indoors, 1.56x at the robot's home range and
+1.72x outdoors (bench perception's held-out scenes, seeds 1000-1009, one core, the two
+ways interleaved frame by frame in one process: /work/diag28/nonumba.py).
 
 Labels are int64 in [0, m); label 0 is "no region" and is summed like any other.
 """
