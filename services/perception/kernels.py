@@ -13,7 +13,7 @@ watershed's labels bit for bit (the sums are taken in the same order), the proje
 to rounding (their dot products are not); the tests hold each kernel to its reference.
 With them the detector runs 1.49x quicker indoors, 1.56x at the robot's home range and
 1.72x outdoors (bench perception's held-out scenes, seeds 1000-1009, one core, the two
-ways interleaved frame by frame in one process: /work/diag28/nonumba.py).
+ways interleaved frame by frame in one process, `kernels.COMPILED` switched between).
 
 Labels are int64 in [0, m); label 0 is "no region" and is summed like any other.
 """
