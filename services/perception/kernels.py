@@ -759,7 +759,7 @@ def depth_in_range(depth: np.ndarray, lo: float, hi: float) -> tuple[np.ndarray,
         return depth_in_range_numpy(depth, lo32, hi32)  # (float16 and the like)
     z = np.empty(depth.shape, np.float32)
     valid = np.empty(depth.shape, np.bool_)
-    _depth_in_range(depth, lo32, hi32, z, valid)
+    _depth_in_range(np.ascontiguousarray(depth), lo32, hi32, z, valid)
     return z, valid
 
 
@@ -793,6 +793,8 @@ def range_gate(z: np.ndarray, valid: np.ndarray, cutoff: float, top: float) -> n
     cut32, top32 = np.float32(cutoff), np.float32(top)
     if not COMPILED:
         return range_gate_numpy(z, valid, cut32, top32)
+    if not (z.flags.c_contiguous and valid.flags.c_contiguous) or z.dtype != np.float32:
+        return range_gate_numpy(z, valid, cut32, top32)  # (in place: no copies to write)
     gated = np.empty(z.shape, np.bool_)
     _range_gate(z, valid, cut32, top32, gated)
     return gated
@@ -853,6 +855,7 @@ def box_mean(image: np.ndarray, size: int) -> np.ndarray:
         return ndimage.uniform_filter(image, size, mode="constant")
     if size < 1:
         raise ValueError(f"a box of side {size}")
+    image = np.ascontiguousarray(image)  # (one compiled form: views are copied)
     between = np.empty(image.shape, np.float32)
     out = np.empty(image.shape, np.float32)
     _box_columns(image, size, between)
@@ -916,7 +919,7 @@ def block_stats(z: np.ndarray, d: int) -> tuple[np.ndarray, ...]:
         return block_stats_numpy(z, d)
     shape = (z.shape[0] // d, z.shape[1] // d)
     out = tuple(np.empty(shape, np.float32) for _ in range(4))
-    _block_stats(z, d, *out)
+    _block_stats(np.ascontiguousarray(z), d, *out)
     return out
 
 

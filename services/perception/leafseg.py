@@ -722,7 +722,9 @@ class LeafSegDetector:
         cols = np.flatnonzero(valid.any(axis=0))
         v0, v1, u0, u1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
         kc = Intrinsics(k.fx_px, k.fy_px, k.cx_px - u0, k.cy_px - v0, u1 - u0, v1 - v0)
-        f = _Frame(kc, z[v0:v1, u0:u1], valid[v0:v1, u0:u1], v0=v0, u0=u0,
+        # (the crop copied once: contiguous for every pass after, and for the kernels)
+        z = np.ascontiguousarray(z[v0:v1, u0:u1])
+        f = _Frame(kc, z, valid[v0:v1, u0:u1], v0=v0, u0=u0,
                    image_width=k.width_px, full_gated=gated[v0:v1, u0:u1])  # fmt: skip
         self._prepare(f)
         clock.lap("prepare")

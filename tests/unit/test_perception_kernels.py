@@ -388,3 +388,21 @@ def test_the_box_mean_is_scipys_uniform_filter_to_the_last_bit(size: int) -> Non
     assert kernels.box_mean(np.ones((9, 9), np.float32), 3)[4, 4] == 1.0
     with pytest.raises(ValueError, match="side"):
         kernels.box_mean(z, 0)
+
+
+@needs_numba
+def test_views_of_an_image_compile_nothing_after_the_warm_up() -> None:
+    # a detector's first frame takes as long as any other: a crop (a strided view) of a
+    # depth image takes the form of the kernels compiled at the warm-up
+    kernels.warm_up()
+    compiled = [kernels._box_columns, kernels._box_rows, kernels._block_stats,
+                kernels._depth_in_range, kernels._range_gate]  # fmt: skip
+    before = [len(k.signatures) for k in compiled]
+    image = _depth(1, (60, 90))
+    view = image[5:50, 7:80]
+    kernels.box_mean(view, 5)
+    kernels.block_stats(view, 2)
+    z, valid = kernels.depth_in_range(view.astype(np.float64), 0.1, 2.0)
+    kernels.range_gate(z, valid, 1.0, 1.1)
+    kernels.depth_in_range(image[:, ::2], 0.1, 2.0)
+    assert [len(k.signatures) for k in compiled] == before
