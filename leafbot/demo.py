@@ -304,6 +304,8 @@ def build_summary(trials: list[dict], config: Config) -> dict:
             "time_scale": config.sim.time_scale,
             "perception_method": config.perception.method,
             "arm_speed": config.arm.speed,
+            # "view": the simulated camera's noise drawn from the view (a repeatable run)
+            "camera_noise_seed": config.camera.noise_seed,
         },
     }
 

@@ -65,6 +65,8 @@ def test_demo_runs_a_trial_and_records_every_key(
 
     summary = json.loads((out / "summary.json").read_text())
     assert len(summary["trials"]) == 2
+    assert summary["config"] == {"seed": 3, "time_scale": 5.0, "perception_method": "default",
+                                 "arm_speed": "maximum", "camera_noise_seed": "frame"}  # fmt: skip
     counts = summary["counts"]
     assert counts["potential"] > 0
     assert counts["viable"] <= counts["candidate"] <= counts["potential"]
