@@ -48,6 +48,19 @@ def _truth(removed: list[int]) -> WorldTruth:
     return WorldTruth(header=_h(0), scene_seed=11, crop="avocado", leaves=[], removed_ids=removed)
 
 
+def _at(cam: camera.SyntheticCamera, joints) -> None:
+    from leafbot.schemas import ArmState
+
+    cam.on_arm(
+        ArmState(
+            header=_h(0),
+            joints_rad=[float(v) for v in joints],
+            tool_pose=Pose(position=(0.0, 0.0, 0.0)),
+            moving=False,
+        )
+    )
+
+
 @pytest.fixture(scope="module")
 def cam_factory():
     ctx = SimpleNamespace(config=config.load(environ={}), stop=threading.Event())
@@ -91,19 +104,10 @@ def test_a_judgement_that_came_before_the_cutters_report_counts(cam_factory) -> 
 def test_frames_go_on_when_the_world_never_judges_or_the_scene_changes(
     cam_factory, monkeypatch
 ) -> None:
-    from leafbot.schemas import ArmState
     from leafbot.services.world.layout import arm_model
 
     cam = cam_factory()
-    home = arm_model(config.load(environ={})).home_q
-    cam.on_arm(
-        ArmState(
-            header=_h(0),
-            joints_rad=[float(v) for v in home],
-            tool_pose=Pose(position=(0.0, 0.0, 0.0)),
-            moving=False,
-        )
-    )
+    _at(cam, arm_model(config.load(environ={})).home_q)
     assert cam.grab() is not None
     cam.on_cutter(_status(0, 100))
     cam.on_cutter(_status(1, 200))
@@ -116,19 +120,6 @@ def test_frames_go_on_when_the_world_never_judges_or_the_scene_changes(
     cam.on_truth(WorldTruth(header=_h(0), scene_seed=12, crop="avocado", leaves=[], removed_ids=[]))
     cam._apply_truth()  # a new scene: nothing of the last one to wait for
     assert not cam.waiting_for_cut()
-
-
-def _at(cam: camera.SyntheticCamera, joints) -> None:
-    from leafbot.schemas import ArmState
-
-    cam.on_arm(
-        ArmState(
-            header=_h(0),
-            joints_rad=[float(v) for v in joints],
-            tool_pose=Pose(position=(0.0, 0.0, 0.0)),
-            moving=False,
-        )
-    )
 
 
 @pytest.mark.parametrize("noise_seed", ["frame", "view"])
