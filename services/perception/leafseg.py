@@ -115,7 +115,13 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
      cylinder term (the curvature across, of h = a x^2 + b y^2 fitted
      to the offsets from the plane, less one standard error: branches and twigs, 4-12 mm
      in radius, bend across far more than a blade; over `max_cross_curvature` scores 0);
-     regions under `min_score` are dropped;
+     regions under `min_score` are dropped, and so are those a learned test calls no
+     leaf (`nonleaf_max_p`: a logistic regression on the tuning scenes over the area,
+     the roughness about the curvature fit and thickness / width; it drops duplicate
+     fragments, branch strips and regions of two surfaces, and with them detections of
+     mostly hidden leaves: held out, precision indoors 0.908 -> 0.929, at home 0.891 ->
+     0.903, outdoors 0.868 -> 0.874, recall 0.962 -> 0.959, 0.912 -> 0.909, 0.832 ->
+     0.827);
    - midrib: the long axis turns (by up to `curvature_turn_max_deg`, weighted by the
      significance) to the nearer principal direction of the blade's curvature (h = a x^2
      + b y^2 + t x y): a blade bends along its midrib and cups across it whatever part of
@@ -230,6 +236,9 @@ _MAY_BE_ZERO = (
     "edge_tilt_max_deg",
     "max_normal_noise_deg",
     "merge_angle_se",
+    "nonleaf_area_weight",
+    "nonleaf_rough_weight",
+    "nonleaf_thickness_weight",
 )
 _EMPTY_STAGES = ("prepare", "smooth", "normals", "edges", "label", "fit")
 
@@ -407,6 +416,25 @@ class LeafSegParams:
     # `_ray_noise`; False: the moments as they are).
     plane_denoise: bool = True
     min_score: float = 0.3
+    # A learned test of what is no leaf (duplicate fragments, branch strips, regions of two
+    # surfaces): the chance a region is a false detection, from a logistic regression on
+    # the tuning scenes (seeds 0-59 indoor, home and outdoor, 16377 detections; positives
+    # the false ones) over its area, the roughness of its points about the curvature fit
+    # (their residual over the depth noise along the normal) and its thickness over width:
+    # logit = -area_weight ln(area / area_m2) + rough_weight ln(rough) + thickness_weight
+    # t / w. Regions over nonleaf_max_p are dropped (1: off). Cross-validated (weights from
+    # seeds 0-29, tested on 30-59, and the other way round) at 0.3: precision indoors
+    # 0.906 -> 0.932 and 0.902 -> 0.926, at home 0.893 -> 0.906 and 0.894 -> 0.912,
+    # outdoors 0.844 -> 0.854 and 0.852 -> 0.859, losing 3-11 detections of leaves seen
+    # half or more per range of 1000-1600; 0.35 drops a little less. At 0.35, tuning
+    # seeds 0-29, recall / precision: indoor 0.918 / 0.902 -> 0.914 / 0.923, home
+    # 0.898 / 0.894 -> 0.893 / 0.904, outdoor 0.765 / 0.852 -> 0.763 / 0.857; bench
+    # capture seeds 11-140 186 / 149 viable / captured both ways.
+    nonleaf_max_p: float = 0.35
+    nonleaf_area_m2: float = 7.27e-5
+    nonleaf_area_weight: float = 0.953
+    nonleaf_rough_weight: float = 0.483
+    nonleaf_thickness_weight: float = 4.521
     # Regions whose ring lies more than this fraction just beyond the range gate are
     # pieces of a surface the gate cut (the score falls to zero from half of it; 1: off).
     # Gated pixels outside the crop (the valid pixels' bounding box) are not counted.
@@ -471,6 +499,8 @@ class LeafSegParams:
             raise ParamsError("need merge_angle_deg <= merge_angle_max_deg")
         if self.max_gated_ring > 1:
             raise ParamsError("max_gated_ring must be in (0, 1] (1: off)")
+        if self.nonleaf_max_p > 1:
+            raise ParamsError("nonleaf_max_p must be in (0, 1] (1: off)")
         if not 0 < self.min_valid_fraction <= 1:
             raise ParamsError("min_valid_fraction must be in (0, 1]")
         if self.edge_tilt_max_deg >= 85:
@@ -924,7 +954,7 @@ class LeafSegDetector:
         """All regions at once: labelled sums (bincount) give each region's moments."""
         p = self.params
         k = f.k
-        rejected = {"small": 0, "surface": 0, "shape": 0, "score": 0}
+        rejected = {"small": 0, "surface": 0, "shape": 0, "score": 0, "nonleaf": 0}
         if n_regions == 0:
             return [], rejected
         w = labels.shape[1]
@@ -1109,14 +1139,21 @@ class LeafSegDetector:
         # Cylinders: a blade is nearly flat across; a branch or twig bends across it
         # with its own radius (a few mm) and runs straight along it.
         # Only a curvature well above its noise counts (far frames are noisy).
-        k_across, k_var, system = _cross_curvature(
-            lp, sx, sy, sh, wn, vals[:, 2], vals[:, 1], with_twist=bool(p.curvature_axis_z)
-        )
+        k_across, k_var, system, res2 = _cross_curvature(
+            lp, sx, sy, sh, wn, vals[:, 2], vals[:, 1], with_twist=bool(p.curvature_axis_z),
+            with_residual=p.nonleaf_max_p < 1.0,
+        )  # fmt: skip
         k_sure = np.abs(k_across) - 1.0 * np.sqrt(k_var * noise_var / np.maximum(npts, 1))
         score *= _ramps(-k_sure, -p.max_cross_curvature, -0.7 * p.max_cross_curvature)
         rejected["shape"] = int(np.count_nonzero(~ok[1:])) - rejected["surface"]
         good = ok & (score >= p.min_score)
         rejected["score"] = int(np.count_nonzero(ok & ~good))
+        if p.nonleaf_max_p < 1.0:
+            thick_ratio = thickness / np.maximum(width, 1e-9)
+            logit = self._nonleaf_logit(res2, wsum, zax, centre, noise_var, thick_ratio, k)
+            nonleaf = good & (logit > math.log(p.nonleaf_max_p / (1.0 - p.nonleaf_max_p)))
+            good &= ~nonleaf
+            rejected["nonleaf"] = int(np.count_nonzero(nonleaf))
         var_x, var_y = vals[:, 2], vals[:, 1]
         if p.curvature_axis_z:
             # The midrib from the blade's bend and cup (see `_curvature_turn`).
@@ -1368,6 +1405,32 @@ class LeafSegDetector:
             & (np.hypot(ell[:, 0], ell[:, 1]) <= 0.5 * length)
         )
         return ell, fitted
+
+    def _nonleaf_logit(
+        self,
+        res2: np.ndarray,
+        wsum: np.ndarray,
+        zax: np.ndarray,
+        centre: np.ndarray,
+        noise_var: np.ndarray,
+        thick_ratio: np.ndarray,
+        k: Intrinsics,
+    ) -> np.ndarray:
+        """Per region, the log-odds that it is no leaf (see `nonleaf_max_p`): from its area
+        (m^2, the points' footprint over the cosine of the view), the roughness of its
+        points about h = a x^2 + b y^2 (`res2`, the curvature fit's weighted mean square
+        residual, over the depth noise along the normal: its root) and its thickness over
+        width."""
+        p = self.params
+        rough = np.sqrt(res2 / np.maximum(noise_var * np.square(zax[:, 2]), 1e-30))
+        cos_v = np.abs(np.einsum("ij,ij->i", zax, centre))
+        cos_v /= np.maximum(np.linalg.norm(centre, axis=1), 1e-9)
+        area = wsum / (k.fx_px * k.fy_px) / np.maximum(cos_v, 0.2)
+        return (
+            -p.nonleaf_area_weight * np.log(np.maximum(area, 1e-12) / p.nonleaf_area_m2)
+            + p.nonleaf_rough_weight * np.log(np.maximum(rough, 0.05))
+            + p.nonleaf_thickness_weight * thick_ratio
+        )
 
     def _ray_noise(
         self, lp: np.ndarray, pts: np.ndarray, sig_p: np.ndarray, wts: np.ndarray, m: int
@@ -1922,7 +1985,8 @@ def _cross_curvature(
     mx: np.ndarray,
     my: np.ndarray,
     with_twist: bool = False,
-) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
+    with_residual: bool = False,
+) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray] | None, np.ndarray | None]:
     """Per label, the curvature across (1/m) of h = a x^2 + b y^2 + c fitted by weighted
     least squares to the points' offsets `sh` from their plane (x, y in the plane, about
     the weighted centroid; `wn` sums to 1 per label; `mx`, `my` the weighted means of
@@ -1930,7 +1994,8 @@ def _cross_curvature(
     sigma^2 / n is the estimate's variance). With `with_twist`, also the normal
     equations (m, 3, 3) and right-hand sides (m, 3) of h = a x^2 + b y^2 + t x y (for
     `_curvature_turn`; x and y are principal axes, so x y has mean 0), sharing the sums
-    of the first fit."""
+    of the first fit. With `with_residual`, also the weighted mean square of the offsets
+    about the first fit (from its sums and one more, of sh^2)."""
     sums = curvature_sums(labels, sx, sy, sh, wn, mx, my, len(mx), with_twist)
     cxx, cyy, cxy, bx, by = sums[:, :5].T
     det = cxx * cyy - cxy * cxy
@@ -1944,7 +2009,13 @@ def _cross_curvature(
             [np.stack([cxx, cxy, ct[:, 0]], 1), np.stack([cxy, cyy, ct[:, 1]], 1), ct], 1
         )
         system = mat, np.stack([bx, by, sums[:, 8]], 1)
-    return 2.0 * b, np.where(ok, 4.0 * cxx / safe, 0.0), system
+    res2 = None
+    if with_residual:
+        a = np.where(ok, (cyy * bx - cxy * by) / safe, 0.0)
+        shh = np.bincount(labels, wn * sh * sh, len(mx))
+        fitted = 2.0 * (a * bx + b * by) - (a * a * cxx + 2.0 * a * b * cxy + b * b * cyy)
+        res2 = np.maximum(shh - fitted, 0.0)
+    return 2.0 * b, np.where(ok, 4.0 * cxx / safe, 0.0), system, res2
 
 
 def _curvature_turn(

@@ -701,7 +701,7 @@ def test_curvature_turn_finds_the_bend_direction() -> None:
         xr, yr = np.cos(t) * x + np.sin(t) * y, -np.sin(t) * x + np.cos(t) * y
         h = 4.0 * xr**2 + 12.0 * yr**2  # bent along, cupped across (1/m)
         h -= h.mean()
-        _, _, system = _cross_curvature(labels, x, y, h, wn, mx, my, with_twist=True)
+        _, _, system, _ = _cross_curvature(labels, x, y, h, wn, mx, my, with_twist=True)
         turn, z = _curvature_turn(*system, np.array([0.0, 1e-10]))
         assert np.degrees(turn[1]) == pytest.approx(deg, abs=0.5)
         assert z[1] > 50.0  # far above its noise
@@ -890,3 +890,63 @@ def test_a_wall_is_no_leaves(z_m: float) -> None:
     near = [d for d in found if np.linalg.norm(d.position_m - centre) < 0.02]
     assert near and abs(float(near[0].normal @ normal)) > np.cos(np.radians(15))
     assert len(found) <= 4
+
+
+def test_what_the_nonleaf_test_drops_is_far_more_often_no_leaf() -> None:
+    """The learned test drops duplicate fragments, branch strips and regions of two
+    surfaces, and with them detections of leaves that are mostly hidden: what it drops is
+    far more often false than what it keeps, and it costs few of the leaves seen half or
+    more (its weights come from seeds 0-59; these are 60-65)."""
+    dropped_false = dropped = kept_false = kept_n = lost = 0
+    for seed in range(60, 66):
+        scene = make_scene(seed, "indoor")
+        on = LeafSegDetector().detect(scene.depth_m, scene.intrinsics)
+        off = LeafSegDetector.from_dict({"nonleaf_max_p": 1.0}).detect(
+            scene.depth_m, scene.intrinsics
+        )
+        assert on.rejected_clusters["nonleaf"] > 0 and off.rejected_clusters["nonleaf"] == 0
+        # (by their pixels: the positions of the others move a little, as the outline fit
+        # no longer sees the dropped regions as neighbours)
+        kept = {d.pixel_indices.tobytes() for d in on.detections}
+        gone = [i for i, d in enumerate(off.detections) if d.pixel_indices.tobytes() not in kept]
+        score = score_frame(off.detections, scene.leaves, leaf_id_image=scene.leaf_id)
+        dropped += len(gone)
+        dropped_false += sum(1 for i in gone if i not in score.matches)
+        f_on = score_frame(on.detections, scene.leaves, leaf_id_image=scene.leaf_id)
+        kept_n += f_on.detections
+        kept_false += f_on.detections - f_on.correct_detections
+        lost += score.found_visible - f_on.found_visible
+    assert dropped >= 10
+    assert dropped_false / dropped >= 3.0 * kept_false / kept_n, (
+        dropped_false,
+        dropped,
+        kept_false,
+        kept_n,
+    )
+    assert lost <= 3, lost
+
+
+def test_the_nonleaf_chance_is_a_probability() -> None:
+    with pytest.raises(ParamsError, match="nonleaf_max_p"):
+        LeafSegParams(nonleaf_max_p=1.5)
+    assert LeafSegParams(nonleaf_max_p=1.0).nonleaf_max_p == 1.0  # off
+
+
+def test_the_curvature_fits_residual_from_its_sums_is_the_direct_one() -> None:
+    from leafbot.services.perception.leafseg import _cross_curvature
+
+    rng = np.random.default_rng(1)
+    m, n = 5, 4000
+    lab = rng.integers(0, m, n)
+    x, y = rng.normal(0, 0.02, n), rng.normal(0, 0.01, n)
+    wn = 1.0 / np.bincount(lab, minlength=m)[lab]
+    h = 3.0 * x * x - 8.0 * y * y + rng.normal(0, 0.0005, n)  # a cupped blade, 0.5 mm noise
+    h -= np.bincount(lab, wn * h, m)[lab]
+    mx, my = np.bincount(lab, wn * x * x, m), np.bincount(lab, wn * y * y, m)
+    k, _, _, res2 = _cross_curvature(lab, x, y, h, wn, mx, my, with_residual=True)
+    np.testing.assert_allclose(k, -16.0, atol=1.5)  # 2 b (the estimate is noisy)
+    qx, qy = x * x - mx[lab], y * y - my[lab]
+    a = np.linalg.lstsq(np.c_[qx, qy][lab == 2], h[lab == 2], rcond=None)[0]
+    direct = np.mean(np.square(h[lab == 2] - np.c_[qx, qy][lab == 2] @ a))
+    assert res2[2] == pytest.approx(direct, rel=1e-6)
+    assert np.sqrt(res2) == pytest.approx(np.full(m, 0.0005), rel=0.1)  # the noise
