@@ -119,8 +119,8 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
      leaf (`nonleaf_max_p`: a logistic regression on the tuning scenes over the area,
      the roughness about the curvature fit and thickness / width; it drops duplicate
      fragments, branch strips and regions of two surfaces, and with them detections of
-     mostly hidden leaves: held out, precision indoors 0.908 -> 0.929, at home 0.891 ->
-     0.903, outdoors 0.868 -> 0.874, recall 0.962 -> 0.959, 0.912 -> 0.909, 0.832 ->
+     mostly hidden leaves: held out, precision indoors 0.908 -> 0.924, at home 0.891 ->
+     0.905, outdoors 0.868 -> 0.874, recall 0.962 -> 0.959, 0.912 -> 0.909, 0.832 ->
      0.827);
    - midrib: the long axis turns (by up to `curvature_turn_max_deg`, weighted by the
      significance) to the nearer principal direction of the blade's curvature (h = a x^2
@@ -419,22 +419,24 @@ class LeafSegParams:
     # A learned test of what is no leaf (duplicate fragments, branch strips, regions of two
     # surfaces): the chance a region is a false detection, from a logistic regression on
     # the tuning scenes (seeds 0-59 indoor, home and outdoor, 16377 detections; positives
-    # the false ones) over its area, the roughness of its points about the curvature fit
-    # (their residual over the depth noise along the normal) and its thickness over width:
-    # logit = -area_weight ln(area / area_m2) + rough_weight ln(rough) + thickness_weight
-    # t / w. Regions over nonleaf_max_p are dropped (1: off). Cross-validated (weights from
-    # seeds 0-29, tested on 30-59, and the other way round) at 0.3: precision indoors
-    # 0.906 -> 0.932 and 0.902 -> 0.926, at home 0.893 -> 0.906 and 0.894 -> 0.912,
-    # outdoors 0.844 -> 0.854 and 0.852 -> 0.859, losing 3-11 detections of leaves seen
-    # half or more per range of 1000-1600; 0.35 drops a little less. At 0.35, tuning
-    # seeds 0-29, recall / precision: indoor 0.918 / 0.902 -> 0.914 / 0.923, home
-    # 0.898 / 0.894 -> 0.893 / 0.904, outdoor 0.765 / 0.852 -> 0.763 / 0.857; bench
-    # capture seeds 11-140 186 / 149 viable / captured both ways.
+    # the false ones) over its area against the frame's (the median of its leaves': a
+    # canopy of small leaves is not all fragments), the roughness of its points about the
+    # curvature fit (their residual over the depth noise along the normal) and its
+    # thickness over width: logit = area_weight ln(median area / area) + rough_weight
+    # ln(rough) + thickness_weight t / w - offset. Regions over nonleaf_max_p are dropped
+    # (1: off). Cross-validated (weights from seeds 0-29, tested on 30-59, and the other
+    # way round) at 0.35: precision indoors 0.906 -> 0.925 and 0.902 -> 0.920, at home
+    # 0.893 -> 0.904 and 0.894 -> 0.903, outdoors 0.844 -> 0.850 and 0.852 -> 0.856,
+    # losing 1-7 detections of leaves seen half or more per range (of 1000-1600). Tuning
+    # seeds 0-29, recall / precision: indoor 0.918 / 0.902 -> 0.915 / 0.923, home 0.898 /
+    # 0.894 -> 0.891 / 0.904, outdoor 0.765 / 0.852 -> 0.763 / 0.856; clementine indoors
+    # (seeds 0-19) 0.819 / 0.908 -> 0.810 / 0.919 (a fixed area instead of the frame's:
+    # 0.783 / 0.934). bench capture seeds 11-140, viable / captured: 186 / 149 -> 183 / 148.
     nonleaf_max_p: float = 0.35
-    nonleaf_area_m2: float = 7.27e-5
-    nonleaf_area_weight: float = 0.953
-    nonleaf_rough_weight: float = 0.483
-    nonleaf_thickness_weight: float = 4.521
+    nonleaf_offset: float = 2.651
+    nonleaf_area_weight: float = 0.899
+    nonleaf_rough_weight: float = 0.514
+    nonleaf_thickness_weight: float = 3.877
     # Regions whose ring lies more than this fraction just beyond the range gate are
     # pieces of a surface the gate cut (the score falls to zero from half of it; 1: off).
     # Gated pixels outside the crop (the valid pixels' bounding box) are not counted.
@@ -1150,7 +1152,7 @@ class LeafSegDetector:
         rejected["score"] = int(np.count_nonzero(ok & ~good))
         if p.nonleaf_max_p < 1.0:
             thick_ratio = thickness / np.maximum(width, 1e-9)
-            logit = self._nonleaf_logit(res2, wsum, zax, centre, noise_var, thick_ratio, k)
+            logit = self._nonleaf_logit(res2, wsum, zax, centre, noise_var, thick_ratio, k, good)
             nonleaf = good & (logit > math.log(p.nonleaf_max_p / (1.0 - p.nonleaf_max_p)))
             good &= ~nonleaf
             rejected["nonleaf"] = int(np.count_nonzero(nonleaf))
@@ -1415,9 +1417,11 @@ class LeafSegDetector:
         noise_var: np.ndarray,
         thick_ratio: np.ndarray,
         k: Intrinsics,
+        good: np.ndarray,
     ) -> np.ndarray:
         """Per region, the log-odds that it is no leaf (see `nonleaf_max_p`): from its area
-        (m^2, the points' footprint over the cosine of the view), the roughness of its
+        (m^2, the points' footprint over the cosine of the view) against the median of
+        the `good` regions' (the frame's leaves), the roughness of its
         points about h = a x^2 + b y^2 (`res2`, the curvature fit's weighted mean square
         residual, over the depth noise along the normal: its root) and its thickness over
         width."""
@@ -1425,11 +1429,13 @@ class LeafSegDetector:
         rough = np.sqrt(res2 / np.maximum(noise_var * np.square(zax[:, 2]), 1e-30))
         cos_v = np.abs(np.einsum("ij,ij->i", zax, centre))
         cos_v /= np.maximum(np.linalg.norm(centre, axis=1), 1e-9)
-        area = wsum / (k.fx_px * k.fy_px) / np.maximum(cos_v, 0.2)
+        log_area = np.log(np.maximum(wsum / (k.fx_px * k.fy_px) / np.maximum(cos_v, 0.2), 1e-12))
+        typical = float(np.median(log_area[good])) if good.any() else 0.0
         return (
-            -p.nonleaf_area_weight * np.log(np.maximum(area, 1e-12) / p.nonleaf_area_m2)
+            p.nonleaf_area_weight * (typical - log_area)
             + p.nonleaf_rough_weight * np.log(np.maximum(rough, 0.05))
             + p.nonleaf_thickness_weight * thick_ratio
+            - p.nonleaf_offset
         )
 
     def _ray_noise(

@@ -950,3 +950,30 @@ def test_the_curvature_fits_residual_from_its_sums_is_the_direct_one() -> None:
     direct = np.mean(np.square(h[lab == 2] - np.c_[qx, qy][lab == 2] @ a))
     assert res2[2] == pytest.approx(direct, rel=1e-6)
     assert np.sqrt(res2) == pytest.approx(np.full(m, 0.0005), rel=0.1)  # the noise
+
+
+def test_a_canopy_of_small_leaves_is_not_taken_for_fragments(monkeypatch) -> None:
+    """The nonleaf test weighs a region's area against the frame's leaves, not against
+    one crop's: clementine leaves (smaller than the avocado's the weights were fitted on)
+    keep their detections. With a fixed area the same test had cost clementine recall
+    indoors 0.819 -> 0.783 (seeds 0-19)."""
+    import leafbot.services.world.canopy as canopy
+
+    generate = canopy.generate_canopy
+    monkeypatch.setattr(
+        canopy, "generate_canopy", lambda seed, *a, **k: generate(seed, "clementine", *a, **k)
+    )
+    found_on = found_off = 0
+    for seed in range(60, 64):
+        scene = make_scene(seed, "indoor")
+        on = LeafSegDetector().detect(scene.depth_m, scene.intrinsics)
+        off = LeafSegDetector.from_dict({"nonleaf_max_p": 1.0}).detect(
+            scene.depth_m, scene.intrinsics
+        )
+        found_on += score_frame(
+            on.detections, scene.leaves, leaf_id_image=scene.leaf_id
+        ).found_visible
+        found_off += score_frame(
+            off.detections, scene.leaves, leaf_id_image=scene.leaf_id
+        ).found_visible
+    assert found_off > 200 and found_on >= found_off - 4, (found_on, found_off)
