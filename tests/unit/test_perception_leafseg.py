@@ -966,6 +966,8 @@ def test_a_canopy_of_small_leaves_is_not_taken_for_fragments(monkeypatch) -> Non
     found_on = found_off = 0
     for seed in range(60, 64):
         scene = make_scene(seed, "indoor")
+        # (clementine leaves: a mean of 66 mm; the avocado's are 93 mm)
+        assert np.mean([leaf.length_m for leaf in scene.leaves]) < 0.075
         on = LeafSegDetector().detect(scene.depth_m, scene.intrinsics)
         off = LeafSegDetector.from_dict({"nonleaf_max_p": 1.0}).detect(
             scene.depth_m, scene.intrinsics
