@@ -431,7 +431,9 @@ class LeafSegParams:
     # seeds 0-29, recall / precision: indoor 0.918 / 0.902 -> 0.915 / 0.923, home 0.898 /
     # 0.894 -> 0.891 / 0.904, outdoor 0.765 / 0.852 -> 0.763 / 0.856; clementine indoors
     # (seeds 0-19) 0.819 / 0.908 -> 0.810 / 0.919 (a fixed area instead of the frame's:
-    # 0.783 / 0.934). bench capture seeds 11-140, viable / captured: 186 / 149 -> 183 / 148.
+    # 0.783 / 0.934). bench capture (the robot's config), viable / captured / collisions,
+    # off -> on: seeds 11-140 186 / 149 / 20 -> 183 / 148 / 19, held out 141-270 189 / 143 /
+    # 33 -> 190 / 147 / 31.
     nonleaf_max_p: float = 0.35
     nonleaf_offset: float = 2.651
     nonleaf_area_weight: float = 0.899
