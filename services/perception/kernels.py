@@ -847,7 +847,8 @@ def box_mean(image: np.ndarray, size: int) -> np.ndarray:
     """`scipy.ndimage.uniform_filter(image, size, mode="constant")` of a 2-D float32
     image, bit for bit: scipy's running sums in double (columns, then rows, through a
     float32 image between), in two compiled passes that walk the image in memory order,
-    about 2.5x quicker."""
+    2.0-2.7x quicker (a 240 x 424 depth image, size 7, two runs: 0.34 / 0.22 ms against
+    0.67 / 0.58 ms)."""
     image = np.asarray(image)
     if not COMPILED or image.ndim != 2 or image.dtype != np.float32 or min(image.shape) == 0:
         from scipy import ndimage

@@ -579,10 +579,6 @@ class _Clock:
         return self.timing_ms
 
 
-def _box_mean(image: np.ndarray, size: int) -> np.ndarray:
-    return box_mean(image, size)  # (scipy's uniform_filter, mode "constant")
-
-
 def _shift(a: np.ndarray, dv: int, du: int, fill: float = 0.0) -> np.ndarray:
     """out[v, u] = a[v + dv, u + du], `fill` outside."""
     out = np.full_like(a, fill)
@@ -827,8 +823,8 @@ class LeafSegDetector:
         f.window_grown = n > (n_cap | 1)
         achieved_deg = math.degrees(math.atan(3.5 * sigma / pixel_m / n**2))
         f.normal_edge_deg = max(p.normal_edge_deg, 4.0 * achieved_deg)
-        count = _box_mean(f.valid.astype(np.float32), n)
-        total = _box_mean(f.z, n)
+        count = box_mean(f.valid.astype(np.float32), n)
+        total = box_mean(f.z, n)
         with np.errstate(invalid="ignore", divide="ignore"):
             f.zs = np.where(count > 0, total / np.maximum(count, 1e-6), 0.0).astype(np.float32)
         f.smooth = count >= p.min_valid_fraction
@@ -910,8 +906,8 @@ class LeafSegDetector:
         # Opening: cut bridges narrower than cut_width_m at z_ref.
         side = round(p.cut_width_m * k.fx_px / f.z_ref)
         if side >= 2:
-            eroded = _box_mean(smooth.astype(np.float32), side) > 0.999
-            smooth &= _box_mean(eroded.astype(np.float32), side) > 1e-3
+            eroded = box_mean(smooth.astype(np.float32), side) > 0.999
+            smooth &= box_mean(eroded.astype(np.float32), side) > 1e-3
         f.smooth = smooth
 
     def _label(self, f: _Frame) -> tuple[np.ndarray, int]:
@@ -1090,6 +1086,11 @@ class LeafSegDetector:
         # occluders' edges, or a twig's or branch's rounded side; such blades lie flat.
         n_smooth = np.bincount(lp, f.smooth.reshape(-1)[idx], m)
         thick_scale = np.where(n_smooth == 0, p.seedless_thickness_scale, 1.0)
+        thick_ratio = thickness / np.maximum(width, 1e-9)
+        # Each region's footprint (m^2): its points' pixel areas over the view's cosine.
+        cos_v = np.abs(np.einsum("ij,ij->i", zax, centre))
+        cos_v /= np.maximum(np.linalg.norm(centre, axis=1), 1e-9)
+        area_m2 = wsum / (k.fx_px * k.fy_px) / np.maximum(cos_v, 0.2)
         ok = (
             (npts >= p.min_pixels // 2)
             & (length >= p.min_length_m * 0.6)
@@ -1105,7 +1106,7 @@ class LeafSegDetector:
             * _ramps(-width, -p.max_width_m * 1.3, -p.max_width_m)
             * _ramps(-length / np.maximum(width, 1e-9), -p.max_aspect * 1.4, -p.max_aspect)
             * _ramps(
-                -thickness / np.maximum(width, 1e-9) / thick_scale,
+                -thick_ratio / thick_scale,
                 -p.max_thickness_ratio * 1.6,
                 -p.max_thickness_ratio,
             )
@@ -1153,8 +1154,7 @@ class LeafSegDetector:
         good = ok & (score >= p.min_score)
         rejected["score"] = int(np.count_nonzero(ok & ~good))
         if p.nonleaf_max_p < 1.0:
-            thick_ratio = thickness / np.maximum(width, 1e-9)
-            logit = self._nonleaf_logit(res2, wsum, zax, centre, noise_var, thick_ratio, k, good)
+            logit = self._nonleaf_logit(res2, area_m2, zax, noise_var, thick_ratio, good)
             nonleaf = good & (logit > math.log(p.nonleaf_max_p / (1.0 - p.nonleaf_max_p)))
             good &= ~nonleaf
             rejected["nonleaf"] = int(np.count_nonzero(nonleaf))
@@ -1260,9 +1260,7 @@ class LeafSegDetector:
                 # ellipse less what is seen, the blade filling outline_fill of its
                 # ellipse), by area. A blade seen whole keeps its own centroid: an
                 # obovate one's lies towards the tip of its ellipse's centre.
-                cos_v = np.abs(np.einsum("ij,ij->i", zax[fitted], seen))
-                cos_v /= np.maximum(np.linalg.norm(seen, axis=1), 1e-9)
-                area_seen = wsum[fitted] / (k.fx_px * k.fy_px) / np.maximum(cos_v, 0.2)
+                area_seen = area_m2[fitted]
                 area_ell = math.pi * a_m * b_m
                 hidden = np.maximum(p.outline_fill * area_ell - area_seen, 0.0)
                 c_hid = (area_ell[:, None] * c_ell - area_seen[:, None] * seen) / np.maximum(
@@ -1413,25 +1411,21 @@ class LeafSegDetector:
     def _nonleaf_logit(
         self,
         res2: np.ndarray,
-        wsum: np.ndarray,
+        area_m2: np.ndarray,
         zax: np.ndarray,
-        centre: np.ndarray,
         noise_var: np.ndarray,
         thick_ratio: np.ndarray,
-        k: Intrinsics,
         good: np.ndarray,
     ) -> np.ndarray:
         """Per region, the log-odds that it is no leaf (see `nonleaf_max_p`): from its area
-        (m^2, the points' footprint over the cosine of the view) against the median of
-        the `good` regions' (the frame's leaves), the roughness of its
+        (`area_m2`, the points' footprint) against the median of the `good` regions' (the
+        frame's leaves), the roughness of its
         points about h = a x^2 + b y^2 (`res2`, the curvature fit's weighted mean square
         residual, over the depth noise along the normal: its root) and its thickness over
         width."""
         p = self.params
         rough = np.sqrt(res2 / np.maximum(noise_var * np.square(zax[:, 2]), 1e-30))
-        cos_v = np.abs(np.einsum("ij,ij->i", zax, centre))
-        cos_v /= np.maximum(np.linalg.norm(centre, axis=1), 1e-9)
-        log_area = np.log(np.maximum(wsum / (k.fx_px * k.fy_px) / np.maximum(cos_v, 0.2), 1e-12))
+        log_area = np.log(np.maximum(area_m2, 1e-12))
         typical = float(np.median(log_area[good])) if good.any() else 0.0
         return (
             p.nonleaf_area_weight * (typical - log_area)
