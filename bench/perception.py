@@ -16,6 +16,15 @@ default method's parameters were chosen on (0-99): `--tune` runs the latter.
 for both methods: the issue's time goal is on one core (`--cores 1`). The default method
 is single-threaded numpy; the paper's DBSCAN and outlier removal use Open3D's threads.
 
+Besides the table, per method and range: the false detections by what they show
+(duplicate fragments of a found leaf, branches, background, two things as one), and how
+many midribs came out reversed (stem and tip swapped) with the error of the rest.
+`--images DIR` writes a picture per scene and method, `<range>-<seed>-<method>.png`: the
+depth image with every detection tinted by its outcome (green: a leaf; orange, red, blue,
+magenta, cyan: a false one by kind, as in `KIND_COLOURS`), the leaves seen half or more
+that nothing found outlined in yellow, each detection's midrib and stem point, and a
+caption with the frame's counts.
+
 The paper method runs with its indoor defaults indoors and with parameters retuned for
 distance outdoors (`PAPER_OUTDOOR`), as the paper itself had to.
 """
@@ -29,6 +38,8 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -52,6 +63,19 @@ PAPER_OUTDOOR = {
     "eps_m": 0.02,
     "min_points": 6,
     "min_cluster_points": 10,
+}
+
+
+#: The pictures' colours (RGB): a detection matched to a leaf, a false one by what it shows
+#: (scoring.FALSE_KINDS), and the outline of a leaf seen half or more that nothing found.
+KIND_COLOURS: dict[str, tuple[int, int, int]] = {
+    "leaf": (40, 200, 70),
+    "duplicate": (255, 150, 0),
+    "branch": (230, 30, 30),
+    "background": (50, 110, 255),
+    "mixed": (220, 50, 220),
+    "other": (0, 210, 210),
+    "missed": (255, 240, 0),
 }
 
 
@@ -117,8 +141,10 @@ def run_bench(
     sunlight_factor: float = 1.5,
     repeats: int = 1,
     progress: bool = False,
+    images: Path | None = None,
 ) -> dict[tuple[str, str], dict[str, float]]:
-    """Score each method on each range; returns {(method, range): summary}."""
+    """Score each method on each range; returns {(method, range): summary}. With `images`,
+    a picture per scene and method goes there (`scored_picture`)."""
     from leafbot.services.perception.scoring import Score, score_frame
     from leafbot.services.perception.service import make_detector
 
@@ -139,6 +165,9 @@ def run_bench(
                     times[m].append((time.perf_counter() - t0) * 1e3)
                 frame = score_frame(result.detections, scene.leaves, leaf_id_image=scene.leaf_id)
                 scores[m].add(frame)
+                if images is not None:
+                    name = f"{range_name}-{seed}-{m}.png"
+                    scored_picture(scene, result.detections, frame, m).save(images / name)
                 if progress:
                     print(
                         f"  {range_name} seed {seed} {m}: {frame.found_visible}/"
@@ -152,6 +181,57 @@ def run_bench(
             summary["p90_ms"] = float(np.percentile(times[m], 90))
             out[(m, range_name)] = summary
     return out
+
+
+def scored_picture(scene: Scene, detections: Sequence[Any], frame: Any, method: str) -> Any:
+    """A PIL image of one scored frame (see the module docs): `frame` is the FrameScore of
+    `detections` on `scene`, scored with its leaf_id image."""
+    from PIL import Image, ImageDraw
+
+    from leafbot.images import depth_rgb, draw_midribs, outline
+
+    h, w = scene.depth_m.shape
+    rgb = depth_rgb(scene.depth_m)
+    colours = []
+    for i, d in enumerate(detections):
+        kind = "leaf" if i in frame.matches else frame.false_kinds.get(i, "other")
+        colour = np.array(KIND_COLOURS[kind], np.uint8)
+        colours.append(colour)
+        if d.pixel_indices is None:
+            continue
+        mask = np.zeros(h * w, bool)
+        mask[d.pixel_indices[(d.pixel_indices >= 0) & (d.pixel_indices < h * w)]] = True
+        mask = mask.reshape(h, w)
+        rgb[mask] = (rgb[mask] // 2 + colour // 2).astype(np.uint8)
+        rgb[outline(mask)] = colour
+    found = set(frame.matches.values())
+    for leaf in scene.leaves:
+        if leaf.visible >= 0.5 and leaf.leaf_id not in found:
+            rgb[outline(scene.leaf_id == leaf.leaf_id)] = KIND_COLOURS["missed"]
+    band = 30
+    image = Image.new("RGB", (w, h + band))
+    image.paste(Image.fromarray(rgb), (0, band))
+    draw = ImageDraw.Draw(image)
+    fx, fy, cx, cy = scene.intrinsics[:4]
+    # (darker than the tint, to stand out on it)
+    draw_midribs(draw, detections, (fx, fy, cx, cy + band), [c // 3 for c in colours])
+    kinds = [
+        frame.false_kinds.get(i, "other") for i in range(len(detections)) if i not in frame.matches
+    ]
+    false = ", ".join(f"{kinds.count(k)} {k}" for k in KIND_COLOURS if kinds.count(k))
+    draw.text(
+        (4, 2),
+        f"{scene.range_name} seed {scene.seed} ({scene.distance_m:.2f} m), {method}: "
+        f"{frame.found_visible} of {frame.visible_leaves} leaves seen half or more found, "
+        f"{len(detections) - frame.correct_detections} of {len(detections)} detections false"
+        + (f" ({false})" if false else ""),
+        fill=(255, 255, 255),
+    )
+    x = 4
+    for k, colour in KIND_COLOURS.items():
+        draw.text((x, 16), k, fill=colour)
+        x += 8 + int(draw.textlength(k))
+    return image
 
 
 _COLUMNS = (
@@ -170,7 +250,12 @@ _COLUMNS = (
 
 
 def format_table(results: dict[tuple[str, str], dict[str, float]]) -> str:
-    from leafbot.services.perception.scoring import DEPTH_BINS_M, depth_bins, view_bins
+    from leafbot.services.perception.scoring import (
+        DEPTH_BINS_M,
+        FALSE_KINDS,
+        depth_bins,
+        view_bins,
+    )
 
     header = f"{'method':<8} {'range':<8} {'leaves':>6} " + " ".join(
         f"{h:>10}" for _, h, _ in _COLUMNS
@@ -201,6 +286,22 @@ def format_table(results: dict[tuple[str, str], dict[str, float]]) -> str:
         if len(bins) > 1:
             lines.append(f"recall by depth ({method}, {range_name}; blade centre, leaves): "
                          + ", ".join(bins))  # fmt: skip
+        # what the false detections show (known only where they were scored by pixels)
+        dets = int(s.get("detections", 0))
+        false = dets - round(s["precision"] * dets) if dets else 0
+        kinds = {k: int(s.get(f"false_{k}", 0)) for k in FALSE_KINDS}
+        if false and sum(kinds.values()):
+            lines.append(
+                f"false detections ({method}, {range_name}): {false} of {dets}: "
+                + ", ".join(f"{n} {k}" for k, n in kinds.items())
+            )
+        flips = s.get("midrib_flips", float("nan"))
+        if not math.isnan(flips):
+            lines.append(
+                f"midrib ({method}, {range_name}): {100 * flips:.1f} % reversed (stem and tip "
+                f"swapped), the rest a mean {s['midrib_unflipped_deg']:.1f} deg (median "
+                f"{s['midrib_unflipped_median_deg']:.1f})"
+            )
     ranges = sorted({r for _, r in results}, key=list(RANGES_M).index)
     for range_name in ranges:
         paper = results.get(("paper", range_name))
@@ -228,6 +329,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sunlight", type=float, default=1.5, help="outdoor noise factor")
     p.add_argument("--repeats", type=int, default=1, help="timed runs per frame and method")
     p.add_argument("--progress", action="store_true", help="print each frame's outcome")
+    p.add_argument("--images", metavar="DIR",
+                   help="write a picture of each scored frame here: "
+                   "<range>-<seed>-<method>.png")  # fmt: skip
     p.add_argument("--cores", type=int, default=0,
                    help="pin the run to this many cores, Open3D's threads too "
                    "(0: as started)")  # fmt: skip
@@ -237,6 +341,9 @@ def run(args: argparse.Namespace) -> int:
     from leafbot.services.perception.leafseg import parse_params
 
     cores = _pin(args.cores)
+    images = Path(args.images) if args.images else None
+    if images is not None:
+        images.mkdir(parents=True, exist_ok=True)
     seeds = list(args.seeds) if args.seeds else list(TUNE_SEEDS if args.tune else REPORT_SEEDS)
     if args.count:
         seeds = list(range(seeds[0], seeds[0] + args.count)) if not args.seeds else seeds
@@ -249,12 +356,15 @@ def run(args: argparse.Namespace) -> int:
         sunlight_factor=args.sunlight,
         repeats=args.repeats,
         progress=args.progress,
+        images=images,
     )
     print(
         f"seeds {seeds[0]}..{seeds[-1]} ({len(seeds)} scenes per range); wall-clock times "
         f"on {cores}"
     )
     print(format_table(results))
+    if images is not None:
+        print(f"pictures: {images}/<range>-<seed>-<method>.png")
     return 0
 
 

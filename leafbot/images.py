@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any
+
 import numpy as np
 
 
@@ -36,3 +39,26 @@ def project_px(
 def palette(n: int) -> np.ndarray:
     """`n` distinguishable bright colours (n x 3 uint8), the same for the same n."""
     return np.random.default_rng(0).integers(80, 256, (max(1, n), 3)).astype(np.uint8)
+
+
+def draw_midribs(
+    draw: Any,
+    detections: Sequence[Any],
+    intrinsics: Sequence[float],
+    colours: Sequence[Sequence[int]],
+) -> None:
+    """On a PIL `ImageDraw`, each detection's midrib (its length through its centre along
+    its x axis) in its colour (`colours` in step with `detections`; `palette(0)` has one
+    colour), and its stem point as a red dot. `intrinsics`: fx, fy, cx, cy (px)."""
+    from scipy.spatial.transform import Rotation
+
+    fx, fy, cx, cy = (float(v) for v in intrinsics[:4])
+    for d, colour in zip(detections, colours, strict=False):
+        x = Rotation.from_quat(d.quat_xyzw).as_matrix()[:, 0]
+        half = 0.5 * d.size_m[0]
+        a = project_px(d.position_m - half * x, fx, fy, cx, cy)
+        b = project_px(d.position_m + half * x, fx, fy, cx, cy)
+        if a and b:
+            draw.line([a, b], fill=tuple(int(c) for c in colour), width=2)
+        if d.stem_m is not None and (s := project_px(np.asarray(d.stem_m), fx, fy, cx, cy)):
+            draw.ellipse([s[0] - 3, s[1] - 3, s[0] + 3, s[1] + 3], fill=(255, 0, 0))

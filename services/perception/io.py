@@ -17,7 +17,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .errors import PerceptionError
 from .occlusion import hidden_outline
@@ -165,7 +164,7 @@ def write_png(path: Path, frame: Frame, result: DetectionResult) -> None:
     projection of their points."""
     from PIL import Image, ImageDraw
 
-    from leafbot.images import depth_rgb, outline, palette, project_px
+    from leafbot.images import depth_rgb, draw_midribs, outline, palette
 
     depth, k = frame.depth_m, frame.intrinsics
     if depth is None or k is None:
@@ -180,20 +179,8 @@ def write_png(path: Path, frame: Frame, result: DetectionResult) -> None:
         mask[d.pixel_indices[d.pixel_indices < h * w]] = True
         rgb[outline(mask.reshape(h, w))] = colours[i]
     image = Image.fromarray(rgb)
-    draw = ImageDraw.Draw(image)
-
-    def uv(p: np.ndarray) -> tuple[float, float] | None:
-        return project_px(p, k.fx_px, k.fy_px, k.cx_px, k.cy_px)
-
-    for i, d in enumerate(result.detections):
-        colour = tuple(int(c) for c in colours[i])
-        x = Rotation.from_quat(d.quat_xyzw).as_matrix()[:, 0]
-        half = 0.5 * d.size_m[0]
-        a, b = uv(d.position_m - half * x), uv(d.position_m + half * x)
-        if a and b:
-            draw.line([a, b], fill=colour, width=2)
-        if d.stem_m is not None and (s := uv(d.stem_m)):
-            draw.ellipse([s[0] - 3, s[1] - 3, s[0] + 3, s[1] + 3], fill=(255, 0, 0))
+    draw_midribs(ImageDraw.Draw(image), result.detections, (k.fx_px, k.fy_px, k.cx_px, k.cy_px),
+                 colours)  # fmt: skip
     image.save(path)
 
 

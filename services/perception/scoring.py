@@ -18,6 +18,14 @@ sight to its centre (`VIEW_BINS_DEG`). A blade seen edge-on is all in view but s
 strip a few pixels wide; the split says how much of the recall such blades cost. It is
 split by the depth of the blade's centre too (`DEPTH_BINS_M`): outdoors, the noise at 1.5
 m is 6x that at 0.6 m.
+
+With the `leaf_id` image, each false detection is also given what it mostly shows
+(`FALSE_KINDS`): a leaf another detection was matched to ("duplicate": a fragment of a
+blade split by an occluder, or a piece of it cut off), wood ("branch"), what lies behind
+the canopy ("background"), no one thing over half of its pixels ("mixed": two blades, or a
+blade and a branch, as one region), or none of these ("other": mostly pixels of nothing,
+or of a leaf not scored). The midrib's error is also split into reversed midribs (stem
+and tip swapped, over 90 deg: a flip costs 180 deg of the mean) and the rest.
 """
 
 from __future__ import annotations
@@ -36,6 +44,12 @@ VIEW_BINS_DEG = (60.0, 75.0, 90.0)
 #: Upper edges of the depth bins (m, the blade centre's z) of recall_depth_<lo>_<hi> and
 #: visible_depth_<lo>_<hi>; the last takes everything beyond.
 DEPTH_BINS_M = (0.5, 1.0, 1.3, 10.0)
+#: What a false detection mostly shows (see the module docs), in the order the bench prints.
+FALSE_KINDS = ("duplicate", "branch", "background", "mixed", "other")
+#: The renderer's labels in the `leaf_id` image for what is no leaf
+#: (`services/world/render.py`: LABEL_BRANCH, LABEL_BACKGROUND).
+LABEL_BRANCH = -2
+LABEL_BACKGROUND = -3
 
 
 def view_angle_deg(leaf: TruthLeaf) -> float:
@@ -101,6 +115,8 @@ class FrameScore:
     midrib_err_deg: list[float] = field(default_factory=list)
     stem_err_m: list[float] = field(default_factory=list)
     matches: dict[int, int] = field(default_factory=dict)  # detection index -> leaf id
+    # unmatched detection index -> what it mostly shows (FALSE_KINDS); only with pixels
+    false_kinds: dict[int, str] = field(default_factory=dict)
     # visible leaves and those found, per view-angle bin (VIEW_BINS_DEG)
     visible_by_view: list[int] = field(default_factory=lambda: [0] * len(VIEW_BINS_DEG))
     found_by_view: list[int] = field(default_factory=lambda: [0] * len(VIEW_BINS_DEG))
@@ -134,6 +150,37 @@ def _match_by_pixels(
         if counts[best] * 2 >= len(d.pixel_indices) and int(ids[best]) in known:
             candidates.append((int(counts[best]), i, int(ids[best])))
     return _greedy(candidates, reverse=True)
+
+
+def _false_kinds(
+    detections: Sequence[Detection], matches: dict[int, int], leaf_id_image: np.ndarray
+) -> dict[int, str]:
+    """What each unmatched detection mostly shows: the label of over half of its pixels."""
+    flat = np.asarray(leaf_id_image).reshape(-1)
+    matched = set(matches.values())
+    out: dict[int, str] = {}
+    for i, d in enumerate(detections):
+        if i in matches:
+            continue
+        pixels = d.pixel_indices
+        pixels = None if pixels is None else pixels[(pixels >= 0) & (pixels < flat.size)]
+        if pixels is None or len(pixels) == 0:
+            out[i] = "other"
+            continue
+        ids, counts = np.unique(flat[pixels], return_counts=True)
+        best = int(np.argmax(counts))
+        top = int(ids[best])
+        if counts[best] * 2 < len(pixels):
+            out[i] = "mixed"
+        elif top in matched:
+            out[i] = "duplicate"
+        elif top == LABEL_BRANCH:
+            out[i] = "branch"
+        elif top == LABEL_BACKGROUND:
+            out[i] = "background"
+        else:
+            out[i] = "other"
+    return out
 
 
 def _match_by_distance(
@@ -178,6 +225,8 @@ def score_frame(
         matches = _match_by_distance(detections, leaves, max_distance_m)
     out = FrameScore(detections=len(detections), correct_detections=len(matches))
     out.matches = matches
+    if leaf_id_image is not None:
+        out.false_kinds = _false_kinds(detections, matches, leaf_id_image)
     out.visible_leaves = sum(1 for leaf in leaves if leaf.visible >= min_visible)
     for leaf in leaves:
         if leaf.visible >= min_visible:
@@ -219,6 +268,8 @@ class Score:
         normal = [e for f in self.frames for e in f.normal_err_deg]
         midrib = [e for f in self.frames for e in f.midrib_err_deg]
         stem = [e * 1e3 for f in self.frames for e in f.stem_err_m]
+        unflipped = [e for e in midrib if e <= 90.0]
+        kinds = [k for f in self.frames for k in f.false_kinds.values()]
 
         def mean(values: Sequence[float] | np.ndarray) -> float:
             return float(np.mean(values)) if len(values) else float("nan")
@@ -235,6 +286,16 @@ class Score:
             "normal_deg": mean(normal),
             "midrib_deg": mean(midrib),
             "midrib_median_deg": float(np.median(midrib)) if midrib else float("nan"),
+            # reversed midribs (over 90 deg) and the error of the rest
+            "midrib_flips": (len(midrib) - len(unflipped)) / len(midrib)
+            if midrib
+            else float("nan"),
+            "midrib_unflipped_deg": mean(unflipped),
+            "midrib_unflipped_median_deg": float(np.median(unflipped))
+            if unflipped
+            else float("nan"),
+            # false detections by what they show (with the leaf_id image only)
+            **{f"false_{k}": float(kinds.count(k)) for k in FALSE_KINDS},
             "stem_median_mm": float(np.median(stem)) if stem else float("nan"),
             "stem_found": len(stem) / found if found else float("nan"),
             **self._by_bin("view", view_bins()),

@@ -102,3 +102,19 @@ def test_mcap_frames(leafbot_cmd, scene, tmp_path) -> None:
     proc = run(leafbot_cmd, str(path), "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     assert sorted(p.name for p in out.glob("*.json")) == ["rec_00000.json", "rec_00001.json"]
+
+
+def test_bench_perception_writes_a_picture_of_each_scored_frame(leafbot_cmd, tmp_path) -> None:
+    out = tmp_path / "pictures"
+    proc = subprocess.run([*leafbot_cmd, "bench", "perception", "--seeds", "1000", "--ranges",
+                           "indoor", "--methods", "default", "--images", str(out)],
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    # what the false detections show and the reversed midribs, below the table
+    assert "false detections (default, indoor): " in proc.stdout
+    assert "midrib (default, indoor): " in proc.stdout
+    from PIL import Image
+
+    with Image.open(out / "indoor-1000-default.png") as image:
+        assert image.format == "PNG"
+        assert image.size[0] == 848 and image.size[1] > 480  # the frame and its caption
