@@ -63,6 +63,10 @@ TWIG_SAME_M = (
     0.02  # a candidate whose stem is this close to the target's is the target (frames differ)
 )
 
+# the D435i's depth noise, sigma(z) = z^2 * subpixel / (fx * baseline) (FACTS.md)
+D435_SUBPIXEL = 0.08
+D435_BASELINE_M = 0.050
+
 SPEEDS = {"maximum": MAXIMUM, "driver_default": DRIVER_DEFAULT}
 
 
@@ -481,6 +485,36 @@ def turned_approach(r_cut: Rotation, variant: tuple[float, float, float]) -> Rot
     return r_cut * Rotation.from_euler("yxz", list(variant))
 
 
+def blade_exclusion(
+    depth_m: np.ndarray, blade: np.ndarray, margin_px: int, front_m: float, fx_px: float
+) -> np.ndarray:
+    """The pixels left out of the clearance cloud as blade: `blade` grown by `margin_px`
+    (4-connected steps: a blade's rim and flying pixels belong to no segment), less, with
+    `front_m` >= 0, the grown pixels nearer than every blade pixel within `margin_px`
+    (a square window) by more than `front_m` + 3 sigma (FACTS.md's D435i noise at that
+    depth): what lies in front of every blade near it is none of them (a twig across a
+    blade's edge), while a rim lies at its blade's depth and flying pixels behind the
+    nearest blade (between it and what lies behind)."""
+    if margin_px <= 0:
+        return blade
+    grown = ndimage.binary_dilation(blade, iterations=margin_px)
+    if front_m < 0 or not blade.any():
+        return grown
+    nearest = ndimage.minimum_filter(
+        np.where(blade & (depth_m > 0), depth_m, np.inf).astype(np.float32),
+        size=2 * margin_px + 1,
+        mode="constant",
+        cval=np.inf,
+    )
+    ring = grown & ~blade & (depth_m > 0)
+    z_blade = nearest[ring]
+    sigma = np.square(z_blade) * D435_SUBPIXEL / (fx_px * D435_BASELINE_M)
+    front = depth_m[ring] < z_blade - front_m - 3.0 * sigma
+    out = grown.copy()
+    out.reshape(-1)[np.flatnonzero(ring)[front]] = False
+    return out
+
+
 class CloudCache:
     """The latest depth frame as a voxel-downsampled cloud in the base frame, made on demand
     (only a viability check needs it) and once per frame. The last `keep_frames` frames are
@@ -513,6 +547,10 @@ class CloudCache:
         # later hit (the boxes kept 24); 4 px 17 and 30. The service takes
         # arm.blade_margin_px (10: see config/default.toml).
         self.blade_margin_px = 3
+        # ... but a pixel of that margin nearer than its nearest blade pixel by more than
+        # this plus 3 sigma of the depth noise stays (a twig in front of a blade's edge; a
+        # rim or flying pixel lies at the blade or behind it). < 0: off
+        self.blade_front_m = -1.0
         self.use_blade_pixels = True  # False: always the blade boxes
         self._cached: tuple[int, np.ndarray] | None = None
         self._lock = threading.Lock()
@@ -526,6 +564,7 @@ class CloudCache:
         cache = cls(voxel_m=0.005, twig_prior_m=cfg.twig_prior_m, twig_carve_m=cfg.twig_carve_m)
         cache.use_blade_pixels = cfg.clearance_blades == "pixels"
         cache.blade_margin_px = cfg.blade_margin_px
+        cache.blade_front_m = cfg.blade_front_m
         cache.target_margin_m = cfg.target_margin_m
         cache.target_band_m = cfg.target_band_m
         return cache
@@ -583,8 +622,9 @@ class CloudCache:
                 except ValueError as exc:
                     log.warning("blade mask of frame %d ignored: %s", frame.header.seq, exc)
                 else:
-                    if self.blade_margin_px > 0:
-                        blade = ndimage.binary_dilation(blade, iterations=self.blade_margin_px)
+                    depth_m = depth.astype(np.float32) * frame.depth_scale_m
+                    blade = blade_exclusion(depth_m, blade, self.blade_margin_px,
+                                            self.blade_front_m, frame.intrinsics.fx)  # fmt: skip
                     points = self._cloud(frame, keep=~blade)
                     self._obstacles = (key, points)
                     self.exclusion = "blade pixels"

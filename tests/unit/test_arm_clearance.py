@@ -145,6 +145,47 @@ def test_blade_pixels_leave_out_the_blade_and_keep_the_branch_across_it() -> Non
     assert cache.exclusion == "blade boxes"
 
 
+def test_the_blade_margin_keeps_what_lies_in_front_of_a_blades_edge() -> None:
+    """A blade at 0.4 m; beside its right edge, within the 10 px margin, a twig 30 mm
+    nearer (in front), flying pixels 30 mm farther (behind) and its rim at its own depth.
+    The margin hides the rim and the flying pixels; with blade_front_m >= 0 the twig stays
+    in the cloud; off (< 0) it is the plain dilation. Between two blades, what lies in
+    front of the farther one only is hidden."""
+    from scipy import ndimage
+
+    from leafbot.services.arm.service import blade_exclusion
+
+    depth = np.zeros((60, 80), np.float32)
+    depth[10:50, 10:40] = 0.40
+    blade = depth > 0
+    depth[10:50, 40:42] = 0.40  # the rim
+    depth[10:50, 42:44] = 0.43  # flying pixels
+    depth[10:50, 45:48] = 0.37  # a twig across
+    depth[:, 60:] = 0.9  # the background, beyond the margin
+    hidden = blade_exclusion(depth, blade, 10, 0.0, 425.0)
+    assert hidden[blade].all()
+    assert hidden[10:50, 40:44].all()  # rim and flying pixels
+    assert not hidden[10:50, 45:48].any()  # the twig
+    assert hidden[10:50, 44].all() and hidden[10:50, 48:50].all()  # invalid: as before
+    assert not hidden[:, 60:].any()
+    grown = ndimage.binary_dilation(blade, iterations=10)
+    assert np.array_equal(blade_exclusion(depth, blade, 10, -1.0, 425.0), grown)
+    assert np.array_equal(hidden | grown, grown)  # it only gives back margin pixels
+    # a twig only 5 mm in front is kept at 0 but not at 0.01 m (plus 3 sigma, 0.6 mm here)
+    depth[10:50, 45:48] = 0.395
+    assert not blade_exclusion(depth, blade, 10, 0.0, 425.0)[10:50, 45:48].any()
+    assert blade_exclusion(depth, blade, 10, 0.01, 425.0)[10:50, 45:48].all()
+    assert np.array_equal(blade_exclusion(depth, blade, 0, 0.0, 425.0), blade)
+    # flying pixels between a nearer blade and a farther one lie in front of the farther
+    # one, but not of every blade near them: hidden
+    two = np.zeros((60, 80), np.float32)
+    two[10:50, 10:40] = 0.35  # the nearer blade
+    two[10:50, 44:70] = 0.45  # the farther one
+    both = two > 0
+    two[10:50, 40:44] = 0.40  # flying pixels between them
+    assert blade_exclusion(two, both, 10, 0.0, 425.0)[10:50, 40:44].all()
+
+
 def test_the_twig_prior_keeps_out_of_the_free_space_the_camera_saw_through() -> None:
     """A leaf's prior twig lies 0.5 m ahead of the camera (base = camera frame here). Where
     the camera saw a wall at 0.8 m behind it, no twig can be there: the points go; where
