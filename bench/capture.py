@@ -32,6 +32,12 @@ that part, how many of those seen pixels lie in perception's blade mask or in it
 and how far the target's petiole base is from the branch. It says whether a collision was
 perception's (a branch seen but left out with a blade) or the camera's (a branch not seen).
 
+`--images DIR` also writes a picture per scene of the defaults, `capture-<seed>.png`: the
+home camera's frame with perception's blade pixels tinted, every candidate's stem point (a
+cyan circle), and each viable leaf's cut point as a ring coloured by how it was judged
+(`JUDGED_COLOURS`: captured, or why not), labelled with its candidate id and that; the part
+of a branch a collision hit is drawn as red dots.
+
 `--bound` also prints, per viable leaf, the quickest the joint moves could be at all: out
 to the offset pose and home from the retreat pose (the short line back from the cut) over
 all of the check's 50 approaches and every IK branch found from 24 random seeds, with no
@@ -47,6 +53,7 @@ import argparse
 import sys
 import time
 from collections import Counter
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
@@ -63,6 +70,16 @@ MOVES = ("out_s", "in_s", "back_s")
 # with --bound: the quickest joint moves out and home over every approach and IK branch,
 # and the floor of the retrieval's actuation (robot seconds, mean per viable leaf)
 BOUNDS = ("out_min_s", "home_min_s", "floor_s")
+#: --images: each viable leaf's cut point, by how it was judged (FAILURES and "captured")
+JUDGED_COLOURS: dict[str, tuple[int, int, int]] = {
+    "captured": (40, 220, 40),
+    "collision": (235, 30, 30),
+    "flip": (170, 80, 255),
+    "width": (230, 60, 220),
+    "slot": (230, 60, 220),
+    "base out": (255, 150, 0),
+    "deep": (160, 160, 160),
+}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -88,6 +105,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="also the quickest moves any approach and IK branch allows (slow: about a "
         "second per viable leaf)",
+    )
+    p.add_argument(
+        "--images",
+        metavar="DIR",
+        help="also a picture per scene of the defaults here: capture-<seed>.png",
     )
 
 
@@ -177,10 +199,18 @@ def scene_frames(s: Setup, seeds: range):
         )
 
 
-def judge_view(s: Setup, canopy, frame, collisions: list[dict] | None = None) -> Counter:
+def judge_view(
+    s: Setup,
+    canopy,
+    frame,
+    collisions: list[dict] | None = None,
+    judged: list[dict] | None = None,
+) -> Counter:
     """Check every leaf of one view as the orchestrator does (what perception publishes,
     the size filter, the arm's check, the hidden outline); judge the viable ones. With
-    `collisions`, each collision's account (`explain_collision`) is appended to it."""
+    `collisions`, each collision's account (`explain_collision`) is appended to it; with
+    `judged`, each viable leaf's (`judge_leaf`), and the view's candidates as the first
+    entry ({"leaves": ...})."""
     from leafbot.schemas import Header
     from leafbot.services.arm.service import CloudCache, check_leaf
     from leafbot.services.orchestrator.retrieval import (
@@ -199,6 +229,8 @@ def judge_view(s: Setup, canopy, frame, collisions: list[dict] | None = None) ->
     cache.set_leaves(leaves)
     view = View(canopy, frame, leaves, cache)
     out: Counter = Counter()
+    if judged is not None:
+        judged.append({"leaves": leaves})
     o = cfg.orchestrator
     # the reachable leaves seen only in part that the orchestrator's fallback would try
     # (orchestrator.fallback_hidden_outline): judged only if no leaf seen whole was captured
@@ -227,21 +259,24 @@ def judge_view(s: Setup, canopy, frame, collisions: list[dict] | None = None) ->
             if is_fallback:
                 fallback.append((c, plan, res))
             continue
-        judge_leaf(s, view, c, plan, res, out, collisions)
+        judge_leaf(s, view, c, plan, res, out, collisions, judged)
     if fallback and not out["captured"]:
         for c, plan, res in fallback:  # until one is captured: then the trial has its leaf
             out["partly hidden"] -= 1
             out["fallback"] += 1
-            judge_leaf(s, view, c, plan, res, out, collisions)
+            judge_leaf(s, view, c, plan, res, out, collisions, judged)
             if out["captured"]:
                 break
     out["a leaf"] = int(out["captured"] > 0)
     return out
 
 
-def judge_leaf(s: Setup, view: View, c, plan, res, out: Counter, collisions) -> None:
+def judge_leaf(
+    s: Setup, view: View, c, plan, res, out: Counter, collisions, judged: list | None = None
+) -> None:
     """Judge one viable leaf at the cut pose the check chose, swept along the moves there;
-    count it (and how it failed, and its moves' robot seconds) in `out`."""
+    count it (and how it failed, and its moves' robot seconds) in `out`, and with `judged`
+    append {"candidate", "cut", "why", "hit_m"} (the branch axis points a collision hit)."""
     from scipy.spatial.transform import Rotation
 
     from leafbot.schemas import Pose
@@ -298,6 +333,8 @@ def judge_leaf(s: Setup, view: View, c, plan, res, out: Counter, collisions) -> 
     if target.leaf_id in j.captured_ids:
         out["captured"] += 1
         out["clean"] += j.category == "clean"
+        if judged is not None:
+            judged.append({"candidate": c, "cut": cut, "why": "captured", "hit_m": None})
         return
     r = Rotation.from_quat(cut.quat_array()).as_matrix()
     local = (target.blade_vertices_m - cut.position_array()) @ r
@@ -317,6 +354,71 @@ def judge_leaf(s: Setup, view: View, c, plan, res, out: Counter, collisions) -> 
     else:
         why = "deep"
     out[why] += 1
+    if judged is not None:
+        hit = None
+        if j.collision:
+            from leafbot.services.world.judge import touched_branch_points
+
+            branches = [b for b in canopy.branches if b.branch_id in set(j.collision_branch_ids)]
+            hit = np.concatenate(
+                [np.zeros((0, 3))] + [touched_branch_points(b, sweep) for b in branches]
+            )
+        judged.append({"candidate": c, "cut": cut, "why": why, "hit_m": hit})
+
+
+def capture_picture(frame, judged: list[dict], title: str) -> Any:
+    """A PIL image of one scene's judgement (see the module docs): `judged` as
+    `judge_view` fills it."""
+    from PIL import Image, ImageDraw
+    from scipy.spatial.transform import Rotation
+
+    from leafbot.images import depth_rgb, project_px
+
+    depth_m = frame.depth.to_numpy().astype(np.float32) * frame.depth_scale_m
+    k = frame.intrinsics
+    rgb = depth_rgb(depth_m)
+    leaves = judged[0]["leaves"] if judged and "leaves" in judged[0] else None
+    if leaves is not None and leaves.blade_mask_bits is not None:
+        try:
+            blade = leaves.blade_mask_bits.to_mask(depth_m.shape)
+        except ValueError:
+            blade = None
+        if blade is not None:
+            tint = np.array([40, 90, 160], np.uint16)
+            rgb[blade] = ((rgb[blade].astype(np.uint16) + tint) // 2).astype(np.uint8)
+    band = 16
+    image = Image.new("RGB", (depth_m.shape[1], depth_m.shape[0] + band))
+    image.paste(Image.fromarray(rgb), (0, band))
+    draw = ImageDraw.Draw(image)
+    r_cam = Rotation.from_quat(frame.camera_pose.quat_array())
+    p_cam = frame.camera_pose.position_array()
+
+    def uv(p_base: np.ndarray) -> tuple[float, float] | None:
+        q = project_px(r_cam.inv().apply(np.asarray(p_base) - p_cam), k.fx, k.fy, k.cx, k.cy)
+        return None if q is None else (q[0], q[1] + band)
+
+    if leaves is not None:
+        for c in leaves.candidates:
+            p = c.pose_base.position_array() if c.stem_base is None else np.asarray(c.stem_base)
+            if (q := uv(p)) is not None:
+                draw.ellipse([q[0] - 4, q[1] - 4, q[0] + 4, q[1] + 4], outline=(0, 220, 255))
+    counts: Counter = Counter()
+    for entry in judged:
+        if "why" not in entry:
+            continue
+        why, colour = entry["why"], JUDGED_COLOURS[entry["why"]]
+        counts[why] += 1
+        if entry["hit_m"] is not None:
+            for p in entry["hit_m"]:
+                if (q := uv(p)) is not None:
+                    draw.ellipse([q[0] - 2, q[1] - 2, q[0] + 2, q[1] + 2], fill=colour)
+        if (q := uv(entry["cut"].position_array())) is not None:
+            draw.ellipse([q[0] - 9, q[1] - 9, q[0] + 9, q[1] + 9], outline=colour, width=3)
+            draw.text((q[0] + 11, q[1] - 6), f"{entry['candidate'].candidate_id} {why}",
+                      fill=colour)  # fmt: skip
+    summary = ", ".join(f"{n} {why}" for why, n in counts.items()) or "no viable leaf"
+    draw.text((4, 2), f"{title}: {summary}", fill=(255, 255, 255))
+    return image
 
 
 def explain_collision(view: View, candidate, cut, sweeps, target, branch_ids) -> list[dict]:
@@ -397,10 +499,18 @@ def run(args: argparse.Namespace) -> int:
     seeds = range(args.seed, args.seed + args.count)
     totals = {name: Counter() for name in setups}
     collisions: list[dict] | None = [] if args.collisions else None
+    images = Path(args.images) if args.images else None
+    if images is not None:
+        images.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    for n, (_, canopy, frame) in enumerate(scene_frames(setups["defaults"], seeds), 1):
+    for n, (seed, canopy, frame) in enumerate(scene_frames(setups["defaults"], seeds), 1):
         for name, s in setups.items():
-            totals[name] += judge_view(s, canopy, frame, collisions if name == "defaults" else None)
+            ours = name == "defaults"
+            judged: list[dict] | None = [] if ours and images is not None else None
+            totals[name] += judge_view(s, canopy, frame, collisions if ours else None, judged)
+            if judged is not None and images is not None:
+                picture = capture_picture(frame, judged, f"seed {seed}, defaults")
+                picture.save(images / f"capture-{seed}.png")
         done = totals["defaults"]
         print(
             f"scene {n}/{args.count} (seed {seeds[n - 1]}): defaults so far viable "
@@ -439,6 +549,8 @@ def run(args: argparse.Namespace) -> int:
         )
         for row in collisions:
             print("  " + "  ".join(f"{k} {v}" for k, v in row.items()))
+    if images is not None:
+        print(f"pictures: {images}/capture-<seed>.png")
     return 0
 
 

@@ -48,18 +48,21 @@ def test_the_moves_robot_seconds_follow_the_speeds_and_the_way_back() -> None:
     assert slow["out_s"] > 2.0 * base["out_s"]
 
 
-def test_the_command_compares_a_setting_with_the_defaults() -> None:
+def test_the_command_compares_a_setting_with_the_defaults(tmp_path) -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "leafbot", "bench", "capture", "--count", "1",
          "--set", "orchestrator.max_hidden_outline=1.0",
-         "--set", "orchestrator.max_hidden_outline=1.0 arm.speed=driver_default"],
+         "--set", "orchestrator.max_hidden_outline=1.0 arm.speed=driver_default",
+         "--images", str(tmp_path)],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
     assert lines[0].startswith("first views of seeds 41-41")
     names = lines[1].replace("base out", "base_out").split()
-    rows = {line.split()[0]: dict(zip(names, line.split()[1:], strict=False)) for line in lines[2:]}
+    table, after = lines[2:-1], lines[-1]
+    assert after == f"pictures: {tmp_path}/capture-<seed>.png"
+    rows = {line.split()[0]: dict(zip(names, line.split()[1:], strict=False)) for line in table}
     both = "orchestrator.max_hidden_outline=1.0,arm.speed=driver_default"
     assert set(rows) == {"defaults", "orchestrator.max_hidden_outline=1.0", both}
     # without the hidden-outline filter nothing is left out as partly hidden or tried as
@@ -73,6 +76,11 @@ def test_the_command_compares_a_setting_with_the_defaults() -> None:
     assert rows[both]["hidden"] == "0" and int(one["viable"]) > 0
     assert float(rows[both]["out_s"]) > 1.5 * float(one["out_s"])
     assert "scene 1/1" in proc.stderr
+    # the defaults' picture of the scene: the frame and its caption band
+    from PIL import Image
+
+    with Image.open(tmp_path / "capture-41.png") as image:
+        assert image.size[0] == 848 and image.size[1] > 480
 
 
 def test_the_bound_is_no_slower_than_the_moves_the_check_chose() -> None:
@@ -118,3 +126,30 @@ def test_each_collision_is_explained_branch_by_branch() -> None:
         for k, v in judge_view(defaults, canopy, frame).items():
             again[k] = again.get(k, 0) + v
     assert again == total
+
+
+def test_the_picture_marks_every_viable_leaf_by_how_it_was_judged() -> None:
+    """Seeds 20-21 (as above): each viable leaf gets an entry, as the counts have it; a
+    collision's entry holds the branch points the chamber hit, drawn in its colour."""
+    import numpy as np
+
+    from leafbot.bench.capture import JUDGED_COLOURS, capture_picture
+
+    defaults = setup(config.load(overrides=["orchestrator.min_stem_confidence=0"]))
+    seen_collision = False
+    for seed, canopy, frame in scene_frames(defaults, range(20, 22)):
+        judged: list[dict] = []
+        counts = judge_view(defaults, canopy, frame, None, judged)
+        assert "leaves" in judged[0]
+        entries = judged[1:]
+        assert len(entries) == counts["viable"]
+        for why in ("captured", *FAILURES):
+            assert sum(e["why"] == why for e in entries) == counts[why]
+        for e in entries:
+            assert (e["hit_m"] is not None and len(e["hit_m"]) > 0) == (e["why"] == "collision")
+        rgb = np.asarray(capture_picture(frame, judged, f"seed {seed}").convert("RGB"))
+        assert rgb.shape[1] == 848 and rgb.shape[0] > 480
+        for why in {e["why"] for e in entries}:
+            assert np.all(rgb == JUDGED_COLOURS[why], axis=2).any(), why
+        seen_collision |= counts["collision"] > 0
+    assert seen_collision, "these seeds were chosen for their collisions"
