@@ -273,3 +273,29 @@ def test_check_searches_the_offset_poses_branches_for_the_quickest_move(model) -
     quick, plain = np.array(times[8]), np.array(times[0])
     assert np.all(quick <= plain + 1e-6), (quick, plain)  # never a slower choice
     assert (plain - quick).max() > 0.3, (quick, plain)  # and a much quicker one somewhere
+
+
+def test_a_joint_moves_clearance_is_tested_all_along_it(model) -> None:
+    """Points the chamber passes through only between two of 12 evenly spaced poses of a
+    long joint move: the check finds them (it tests every `move_check_step_s`)."""
+    planner = Planner(model, MAXIMUM, 0.2)
+    q0 = model.home_q
+    goal = q0 + np.array([1.2, -0.3, 0.4, 0.6, 0.5, 0.2])
+    move = planner.joint_move(q0, goal)
+    assert move.duration_s > 1.5  # as long as a move out to a leaf
+    coarse = np.linspace(0.0, move.duration_s, 12)
+    at = model.fk(move.sample(float(0.5 * (coarse[5] + coarse[6]))), "cutter")
+    # points just inside the chamber's corners at that moment (the chamber: x across its
+    # opening, y across its slot, z from its opening back to the body)
+    b, m = planner.box, planner.margin_m
+    half = np.array([b.width_m / 2 + m - 0.001, b.height_m / 2 + m - 0.001])
+    ends = (m - 0.001, -(b.depth_m + b.body_depth_m + m - 0.001))
+    corners = np.array([[sx * half[0], sy * half[1], z]
+                        for sx in (-1, 1) for sy in (-1, 1) for z in ends])  # fmt: skip
+    cloud = at.position + corners @ at.rotation_matrix().T
+    step = planner.move_check_step_s
+    planner.move_check_step_s = move.duration_s  # 12 poses: they slip between them
+    missed = [p for p in cloud if planner._joint_move_hits(move, p[None]) == 0]
+    assert len(missed) >= 4
+    planner.move_check_step_s = step
+    assert all(planner._joint_move_hits(move, p[None]) == 1 for p in missed)
