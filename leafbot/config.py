@@ -102,8 +102,8 @@ class ArmSection(_Section, frozen=True):
     # pixels, grown by blade_margin_px ("pixels"), or as each blade's bounding box ("boxes")
     clearance_blades: Literal["pixels", "boxes"] = "pixels"
     blade_margin_px: Annotated[int, msgspec.Meta(ge=0, le=20)] = 10
-    # ... except the margin's pixels nearer than their nearest blade pixel by more than this
-    # plus 3 sigma of the depth noise (a twig in front of a blade's edge); < 0: off
+    # ... except the margin's pixels nearer than every blade pixel within the margin by more
+    # than this plus 3 sigma of the depth noise (a twig in front of a blade's edge); < 0: off
     blade_front_m: Annotated[float, msgspec.Meta(ge=-1, le=0.1)] = -1.0
     # The target leaf's own blade and petiole are left out of its check: its box grown by
     # target_margin_m (and across the blade by target_band_m more) and its petiole's segment

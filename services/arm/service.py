@@ -558,9 +558,9 @@ class CloudCache:
         # later hit (the boxes kept 24); 4 px 17 and 30. The service takes
         # arm.blade_margin_px (10: see config/default.toml).
         self.blade_margin_px = 3
-        # ... but a pixel of that margin nearer than its nearest blade pixel by more than
-        # this plus 3 sigma of the depth noise stays (a twig in front of a blade's edge; a
-        # rim or flying pixel lies at the blade or behind it). < 0: off
+        # ... but a pixel of that margin nearer than every blade pixel within the margin
+        # by more than this plus 3 sigma of the depth noise stays (a twig in front of a
+        # blade's edge; see `blade_exclusion`). < 0: off
         self.blade_front_m = -1.0
         self.use_blade_pixels = True  # False: always the blade boxes
         self._cached: tuple[int, np.ndarray] | None = None
