@@ -27,10 +27,13 @@ orchestrator makes them: out to the offset pose, in along the line, back home.
 
 `--collisions` also prints a line per collision of the defaults: the branch hit (its radius),
 on which move (the joint move "out" or the line "in"), how many points of its hit part the
-camera saw, how many points of the frame's cloud and of the cloud the check tested lie near
-that part, how many of those seen pixels lie in perception's blade mask or in its margin,
-and how far the target's petiole base is from the branch. It says whether a collision was
-perception's (a branch seen but left out with a blade) or the camera's (a branch not seen).
+camera saw, how many points of the frame's cloud, of that cloud less the blades and of the
+cloud the check tested (less the target's own box and petiole too) lie near that part, how
+many of those seen pixels lie in perception's blade mask or in its margin, how far the
+target's petiole base is from the branch, and why the check let the move through
+(`collision_cause`), then a count of those causes. It says whether a collision was
+perception's (a branch seen but left out with a blade), the check's, or the camera's (a
+branch not seen).
 
 `--images DIR` also writes a picture per scene of the defaults, `capture-<seed>.png`: the
 home camera's frame with perception's blade pixels tinted, every candidate's stem point (a
@@ -435,7 +438,7 @@ def explain_collision(view: View, candidate, cut, sweeps, target, branch_ids) ->
     k, cam_pose = frame.intrinsics, frame.camera_pose
     r_cam = Rotation.from_quat(cam_pose.quat_array())
     seen_cloud = cache._cloud(frame)
-    tested = cache.obstacles()
+    tested = unmasked = cache.obstacles()
     if tested is not None:
         stem = None if c.stem_base is None else np.asarray(c.stem_base)
         tested = cache.without_target(tested, c.pose_base, c.size_m, stem, cut)
@@ -466,11 +469,36 @@ def explain_collision(view: View, candidate, cut, sweeps, target, branch_ids) ->
             "radius_mm": round(b.radius_m * 1000, 1), "move": move,
             "hit_points": len(hp), "seen": int(seen.sum()),
             "frame_cloud_near": _points_near(seen_cloud, hp, b.radius_m + 0.004),
+            "blade_free_cloud_near": _points_near(unmasked, hp, b.radius_m + 0.004),
             "tested_cloud_near": _points_near(tested, hp, b.radius_m + 0.004),
             "seen_in_blade_mask": in_mask, "seen_in_margin": in_margin,
             "petiole_base_to_branch_mm": round(1000 * _to_segment(target.petiole_base_m, b)),
         })  # fmt: skip
+        out[-1]["cause"] = collision_cause(out[-1], b.radius_m)
     return out
+
+
+#: Why the check let a move through a branch (`collision_cause`), in the order printed.
+CAUSES = ("unseen", "left out with the blades", "left out with the target", "in the tested cloud")
+
+
+def collision_cause(account: dict, radius_m: float) -> str:
+    """Why the check let the move through the branch of one `explain_collision` account:
+    no point of the frame's cloud near the part hit ("unseen"); some, but none left once
+    the blades' pixels were taken out ("left out with the blades"), or once the target's
+    own box and petiole were too ("left out with the target"); or some in the cloud the
+    check tested, too few to block ("in the tested cloud"). Where the target's petiole
+    hangs on that branch, " (its own twig)" is added."""
+    if account["frame_cloud_near"] == 0:
+        cause = CAUSES[0]
+    elif account["blade_free_cloud_near"] == 0:
+        cause = CAUSES[1]
+    elif account["tested_cloud_near"] == 0:
+        cause = CAUSES[2]
+    else:
+        cause = CAUSES[3]
+    own = account["petiole_base_to_branch_mm"] <= 1000 * radius_m + 2.0
+    return cause + (" (its own twig)" if own else "")
 
 
 def _to_segment(p: np.ndarray, branch) -> float:
@@ -549,6 +577,14 @@ def run(args: argparse.Namespace) -> int:
         )
         for row in collisions:
             print("  " + "  ".join(f"{k} {v}" for k, v in row.items()))
+        if collisions:
+            causes = [row["cause"] for row in collisions]
+            own = sum(c.endswith("(its own twig)") for c in causes)
+            print(
+                "branches hit, by why the check let the move through: "
+                + ", ".join(f"{sum(c.startswith(k) for c in causes)} {k}" for k in CAUSES)
+                + f"; {own} of them the twig the target hangs on"
+            )
     if images is not None:
         print(f"pictures: {images}/capture-<seed>.png")
     return 0

@@ -120,6 +120,17 @@ def test_each_collision_is_explained_branch_by_branch() -> None:
     # seed 21's branch: seen, and every seen pixel of it in a blade's margin (left out)
     seen = [a for a in accounts if a["seen"] > 0]
     assert any(a["seen_in_margin"] + a["seen_in_blade_mask"] == a["seen"] for a in seen)
+    # each account's cause follows from its counts (the tested cloud is the blade-free one
+    # less the target's points)
+    from leafbot.bench.capture import CAUSES
+
+    for a in accounts:
+        assert a["blade_free_cloud_near"] >= a["tested_cloud_near"], a
+        cause = a["cause"].removesuffix(" (its own twig)")
+        assert cause in CAUSES, a
+        assert (cause == "unseen") == (a["frame_cloud_near"] == 0), a
+        assert (cause == "in the tested cloud") == (a["tested_cloud_near"] > 0), a
+    assert any(a["cause"].startswith("left out with the blades") for a in seen)
     # the same judgement without accounts
     again = {}
     for _, canopy, frame in scene_frames(defaults, range(20, 22)):
