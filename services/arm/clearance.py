@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 
@@ -101,6 +102,16 @@ def points_in_box_at_poses(
     worst = 0
     half = np.array([box.width_m / 2 + margin_m, box.height_m / 2 + margin_m])
     z_lo = -(box.depth_m + box.body_depth_m + margin_m)
+    positions_m = np.asarray(positions_m, dtype=float).reshape(-1, 3)
+    if len(points_m) == 0 or len(positions_m) == 0:
+        return 0
+    # Only points within the box's reach (its farthest corner from the cutter's origin) of
+    # some pose can lie in it: the rest are dropped once, with a tree over the poses.
+    reach = float(np.sqrt(half[0] ** 2 + half[1] ** 2 + max(margin_m, -z_lo) ** 2))
+    gap, _ = cKDTree(positions_m).query(points_m, distance_upper_bound=reach * (1 + 1e-9))
+    points_m = points_m[np.isfinite(gap)]
+    if len(points_m) == 0:
+        return 0
     for pos, rot in zip(positions_m, rotations, strict=True):
         local = (points_m - pos) @ rot
         inside = (

@@ -93,6 +93,34 @@ def test_joint_move_check_takes_the_worst_pose() -> None:
     assert points_in_box_at_poses(pts, positions, rotations, BOX, 0.0) == 1
 
 
+def test_the_move_check_counts_as_a_pose_by_pose_test_does() -> None:
+    """Only points within the chamber's reach of some pose are tested (a tree over the
+    poses drops the rest): the counts are those of testing every point at every pose."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    positions = np.cumsum(rng.normal(0.0, 0.02, (40, 3)), axis=0)
+    rotations = Rotation.random(40, random_state=4).as_matrix()
+    points = rng.uniform(-0.6, 0.6, (3000, 3))
+    half = np.array([BOX.width_m / 2 + 0.005, BOX.height_m / 2 + 0.005])
+    z_lo = -(BOX.depth_m + BOX.body_depth_m + 0.005)
+
+    def each_pose() -> int:
+        worst = 0
+        for pos, rot in zip(positions, rotations, strict=True):
+            local = (points - pos) @ rot
+            inside = (np.abs(local[:, :2]) <= half).all(axis=1) & (local[:, 2] <= 0.005)
+            worst = max(worst, int(np.count_nonzero(inside & (local[:, 2] >= z_lo))))
+        return worst
+
+    expected = each_pose()
+    assert expected > 0
+    assert points_in_box_at_poses(points, positions, rotations, BOX, 0.005) == expected
+    assert points_in_box_at_poses(points[:0], positions, rotations, BOX, 0.005) == 0
+    far = points + 10.0  # out of every pose's reach
+    assert points_in_box_at_poses(far, positions, rotations, BOX, 0.005) == 0
+
+
 def test_voxel_downsample_keeps_one_point_per_voxel() -> None:
     pts = np.array([[0.001, 0.001, 0.001], [0.002, 0.002, 0.002], [0.011, 0.0, 0.0]])
     assert len(voxel_downsample(pts, 0.005)) == 2
