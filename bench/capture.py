@@ -56,6 +56,7 @@ import argparse
 import sys
 import time
 from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
@@ -124,6 +125,15 @@ class View(NamedTuple):
     frame: Any
     leaves: Any
     cache: Any
+
+
+@dataclass
+class Judged:
+    """What `--images` draws of one view: what perception published from it (set by
+    `judge_view`), and per viable leaf {"candidate", "cut", "why", "hit_m"} (`judge_leaf`)."""
+
+    leaves: Any = None
+    viable: list[dict] = field(default_factory=list)
 
 
 class Setup(NamedTuple):
@@ -207,13 +217,12 @@ def judge_view(
     canopy,
     frame,
     collisions: list[dict] | None = None,
-    judged: list[dict] | None = None,
+    judged: Judged | None = None,
 ) -> Counter:
     """Check every leaf of one view as the orchestrator does (what perception publishes,
     the size filter, the arm's check, the hidden outline); judge the viable ones. With
     `collisions`, each collision's account (`explain_collision`) is appended to it; with
-    `judged`, each viable leaf's (`judge_leaf`), and the view's candidates as the first
-    entry ({"leaves": ...})."""
+    `judged`, the view's candidates and each viable leaf's judgement go there."""
     from leafbot.schemas import Header
     from leafbot.services.arm.service import CloudCache, check_leaf
     from leafbot.services.orchestrator.retrieval import (
@@ -233,7 +242,7 @@ def judge_view(
     view = View(canopy, frame, leaves, cache)
     out: Counter = Counter()
     if judged is not None:
-        judged.append({"leaves": leaves})
+        judged.leaves = leaves
     o = cfg.orchestrator
     # the reachable leaves seen only in part that the orchestrator's fallback would try
     # (orchestrator.fallback_hidden_outline): judged only if no leaf seen whole was captured
@@ -275,11 +284,12 @@ def judge_view(
 
 
 def judge_leaf(
-    s: Setup, view: View, c, plan, res, out: Counter, collisions, judged: list | None = None
+    s: Setup, view: View, c, plan, res, out: Counter, collisions, judged: Judged | None = None
 ) -> None:
     """Judge one viable leaf at the cut pose the check chose, swept along the moves there;
     count it (and how it failed, and its moves' robot seconds) in `out`, and with `judged`
-    append {"candidate", "cut", "why", "hit_m"} (the branch axis points a collision hit)."""
+    add {"candidate", "cut", "why", "hit_m"} (the branch axis points a collision hit) to
+    its viable leaves."""
     from scipy.spatial.transform import Rotation
 
     from leafbot.schemas import Pose
@@ -337,7 +347,7 @@ def judge_leaf(
         out["captured"] += 1
         out["clean"] += j.category == "clean"
         if judged is not None:
-            judged.append({"candidate": c, "cut": cut, "why": "captured", "hit_m": None})
+            judged.viable.append({"candidate": c, "cut": cut, "why": "captured", "hit_m": None})
         return
     r = Rotation.from_quat(cut.quat_array()).as_matrix()
     local = (target.blade_vertices_m - cut.position_array()) @ r
@@ -366,10 +376,10 @@ def judge_leaf(
             hit = np.concatenate(
                 [np.zeros((0, 3))] + [touched_branch_points(b, sweep) for b in branches]
             )
-        judged.append({"candidate": c, "cut": cut, "why": why, "hit_m": hit})
+        judged.viable.append({"candidate": c, "cut": cut, "why": why, "hit_m": hit})
 
 
-def capture_picture(frame, judged: list[dict], title: str) -> Any:
+def capture_picture(frame, judged: Judged, title: str) -> Any:
     """A PIL image of one scene's judgement (see the module docs): `judged` as
     `judge_view` fills it."""
     from PIL import Image, ImageDraw
@@ -380,7 +390,7 @@ def capture_picture(frame, judged: list[dict], title: str) -> Any:
     depth_m = frame.depth.to_numpy().astype(np.float32) * frame.depth_scale_m
     k = frame.intrinsics
     rgb = depth_rgb(depth_m)
-    leaves = judged[0]["leaves"] if judged and "leaves" in judged[0] else None
+    leaves = judged.leaves
     if leaves is not None and leaves.blade_mask_bits is not None:
         try:
             blade = leaves.blade_mask_bits.to_mask(depth_m.shape)
@@ -406,9 +416,7 @@ def capture_picture(frame, judged: list[dict], title: str) -> Any:
             if (q := uv(p)) is not None:
                 draw.ellipse([q[0] - 4, q[1] - 4, q[0] + 4, q[1] + 4], outline=(0, 220, 255))
     counts: Counter = Counter()
-    for entry in judged:
-        if "why" not in entry:
-            continue
+    for entry in judged.viable:
         why, colour = entry["why"], JUDGED_COLOURS[entry["why"]]
         counts[why] += 1
         if entry["hit_m"] is not None:
@@ -534,7 +542,7 @@ def run(args: argparse.Namespace) -> int:
     for n, (seed, canopy, frame) in enumerate(scene_frames(setups["defaults"], seeds), 1):
         for name, s in setups.items():
             ours = name == "defaults"
-            judged: list[dict] | None = [] if ours and images is not None else None
+            judged = Judged() if ours and images is not None else None
             totals[name] += judge_view(s, canopy, frame, collisions if ours else None, judged)
             if judged is not None and images is not None:
                 picture = capture_picture(frame, judged, f"seed {seed}, defaults")

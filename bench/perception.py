@@ -192,9 +192,10 @@ def scored_picture(scene: Scene, detections: Sequence[Any], frame: Any, method: 
 
     h, w = scene.depth_m.shape
     rgb = depth_rgb(scene.depth_m)
-    colours = []
+    colours, kinds = [], []
     for i, d in enumerate(detections):
         kind = "leaf" if i in frame.matches else frame.false_kinds.get(i, "other")
+        kinds.append(kind)
         colour = np.array(KIND_COLOURS[kind], np.uint8)
         colours.append(colour)
         if d.pixel_indices is None:
@@ -215,10 +216,7 @@ def scored_picture(scene: Scene, detections: Sequence[Any], frame: Any, method: 
     fx, fy, cx, cy = scene.intrinsics[:4]
     # (darker than the tint, to stand out on it)
     draw_midribs(draw, detections, (fx, fy, cx, cy + band), [c // 3 for c in colours])
-    kinds = [
-        frame.false_kinds.get(i, "other") for i in range(len(detections)) if i not in frame.matches
-    ]
-    false = ", ".join(f"{kinds.count(k)} {k}" for k in KIND_COLOURS if kinds.count(k))
+    false = ", ".join(f"{kinds.count(k)} {k}" for k in KIND_COLOURS if k != "leaf" and k in kinds)
     draw.text(
         (4, 2),
         f"{scene.range_name} seed {scene.seed} ({scene.distance_m:.2f} m), {method}: "
@@ -286,14 +284,13 @@ def format_table(results: dict[tuple[str, str], dict[str, float]]) -> str:
         if len(bins) > 1:
             lines.append(f"recall by depth ({method}, {range_name}; blade centre, leaves): "
                          + ", ".join(bins))  # fmt: skip
-        # what the false detections show (known only where they were scored by pixels)
-        dets = int(s.get("detections", 0))
-        false = dets - round(s["precision"] * dets) if dets else 0
+        # what the false detections show (known only where they were scored by pixels:
+        # then every false one has its kind)
         kinds = {k: int(s.get(f"false_{k}", 0)) for k in FALSE_KINDS}
-        if false and sum(kinds.values()):
+        if false := sum(kinds.values()):
             lines.append(
-                f"false detections ({method}, {range_name}): {false} of {dets}: "
-                + ", ".join(f"{n} {k}" for k, n in kinds.items())
+                f"false detections ({method}, {range_name}): {false} of "
+                f"{int(s['detections'])}: " + ", ".join(f"{n} {k}" for k, n in kinds.items())
             )
         flips = s.get("midrib_flips", float("nan"))
         if not math.isnan(flips):

@@ -1419,10 +1419,9 @@ class LeafSegDetector:
     ) -> np.ndarray:
         """Per region, the log-odds that it is no leaf (see `nonleaf_max_p`): from its area
         (`area_m2`, the points' footprint) against the median of the `good` regions' (the
-        frame's leaves), the roughness of its
-        points about h = a x^2 + b y^2 (`res2`, the curvature fit's weighted mean square
-        residual, over the depth noise along the normal: its root) and its thickness over
-        width."""
+        frame's leaves), the roughness of its points about h = a x^2 + b y^2 (`res2`, the
+        curvature fit's weighted mean square residual, over the depth noise along the
+        normal: its root) and its thickness over width."""
         p = self.params
         rough = np.sqrt(res2 / np.maximum(noise_var * np.square(zax[:, 2]), 1e-30))
         log_area = np.log(np.maximum(area_m2, 1e-12))

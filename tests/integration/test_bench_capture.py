@@ -144,15 +144,15 @@ def test_the_picture_marks_every_viable_leaf_by_how_it_was_judged() -> None:
     collision's entry holds the branch points the chamber hit, drawn in its colour."""
     import numpy as np
 
-    from leafbot.bench.capture import JUDGED_COLOURS, capture_picture
+    from leafbot.bench.capture import JUDGED_COLOURS, Judged, capture_picture
 
     defaults = setup(config.load(overrides=["orchestrator.min_stem_confidence=0"]))
     seen_collision = False
     for seed, canopy, frame in scene_frames(defaults, range(20, 22)):
-        judged: list[dict] = []
+        judged = Judged()
         counts = judge_view(defaults, canopy, frame, None, judged)
-        assert "leaves" in judged[0]
-        entries = judged[1:]
+        assert judged.leaves is not None
+        entries = judged.viable
         assert len(entries) == counts["viable"]
         for why in ("captured", *FAILURES):
             assert sum(e["why"] == why for e in entries) == counts[why]
