@@ -324,10 +324,12 @@ def progress_printer(stream=sys.stderr) -> Callable[[ReplayStats, float, float, 
 
 
 def _declare_ahead(
-    path: str, opts: ReplayOptions, publish, publishers: dict, settle_s: float = 1.0
+    path: str, opts: ReplayOptions, publish, publishers: dict, settle_s: float = 3.0
 ):
     """Declare every replayed key's publisher first and give Zenoh up to `settle_s` to match
-    them with the subscribers already there, so the first messages are not sent to no one."""
+    them with the subscribers already there, so the first messages are not sent to no one;
+    say which keys no subscriber matched by then (they are replayed all the same). On a
+    loaded machine matching can take over a second."""
     from .inspect import info
     from .reading import KeyFilter
 
@@ -344,6 +346,15 @@ def _declare_ahead(
         if all(p.matching_status.matching for p in publishers.values()):
             return
         time.sleep(0.02)
+    alone = sorted(key for key, p in publishers.items() if not p.matching_status.matching)
+    log.warning(
+        "no subscriber matched %d of %d replayed keys after %.1f s (%s): their first "
+        "messages may reach no one",
+        len(alone),
+        len(publishers),
+        settle_s,
+        ", ".join(alone[:4]) + (", ..." if len(alone) > 4 else ""),
+    )
 
 
 def replay_command(args) -> int:

@@ -164,7 +164,9 @@ def test_replayed_camera_gives_fresh_candidates_and_two_runs_diff_clean(
                     time.sleep(0.1)
                 sub.undeclare()
                 rec.close()
-                assert rec.received == 4, (tmp_path / "perception.log").read_text()[-2000:]
+                # the replay says which keys no subscriber had matched when it began
+                log = (tmp_path / "perception.log").read_text()[-2000:]
+                assert rec.received == 4, done.stderr[-2000:] + log
                 with Recording(out) as r:
                     msgs = [decode(m.data, LeafCandidates) for m in r.messages()]
                 assert [m.frame_stamp_ns for m in msgs] == stamps

@@ -19,6 +19,7 @@ from leafbot.services.recorder.replay import (
     PauseControl,
     Remapper,
     ReplayOptions,
+    _declare_ahead,
     attempt_range,
     replay,
 )
@@ -67,6 +68,34 @@ def test_replay_keeps_recorded_timing_scaled_by_rate(tmp_path: Path) -> None:
         assert stats.messages == 10 and {k for _, k in sent} == {"leafbot/r1/arm/state"}
         assert times == pytest.approx([i * 0.1 / rate for i in range(10)])
         assert stats.span_s == pytest.approx(0.9)
+
+
+class FakePublisher:
+    def __init__(self, matching: bool) -> None:
+        self.matching_status = type("Status", (), {"matching": matching})()
+
+
+def test_replay_declares_its_keys_first_and_names_those_no_subscriber_matched(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = arm_file(tmp_path / "a.mcap")
+    for matched in ({"leafbot/r1/arm/state", "leafbot/r1/camera/depth"}, {"leafbot/r1/arm/state"}):
+        publishers: dict[str, FakePublisher] = {}
+        caplog.clear()
+        _declare_ahead(
+            str(path),
+            ReplayOptions(),
+            lambda k, b, pubs=publishers, m=matched: pubs.setdefault(k, FakePublisher(k in m)),
+            publishers,
+            settle_s=0.05,
+        )
+        assert set(publishers) == {"leafbot/r1/arm/state", "leafbot/r1/camera/depth"}
+        warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+        if len(matched) == 2:
+            assert not warned
+        else:
+            assert len(warned) == 1 and "1 of 2" in warned[0], warned
+            assert "leafbot/r1/camera/depth" in warned[0] and "arm/state" not in warned[0]
 
 
 def test_replay_max_speed_range_remap_and_loop(tmp_path: Path) -> None:
