@@ -109,6 +109,10 @@ class ArmSection(_Section, frozen=True):
     # target_margin_m (and across the blade by target_band_m more) and its petiole's segment
     target_margin_m: Annotated[float, msgspec.Meta(ge=0, le=0.05)] = 0.012
     target_band_m: Annotated[float, msgspec.Meta(ge=0, le=0.05)] = 0.01
+    # The chamber, grown by clearance_margin_m on every side, may sweep at most
+    # max_cloud_hits points of that cloud (a few stray, flying, pixels are not a branch)
+    clearance_margin_m: Annotated[float, msgspec.Meta(ge=0, le=0.05)] = 0.005
+    max_cloud_hits: Annotated[int, msgspec.Meta(ge=0, le=50)] = 3
     # The viability check solves IK for at most this many clear approaches (of the 50 about
     # the nominal one) and validates the quickest retrieval first ("quickest") or the one
     # nearest the nominal approach first ("nearest")

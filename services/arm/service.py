@@ -121,7 +121,13 @@ class Planner:
     def from_config(cls, model: ArmModel, cfg: ArmSection, speed: str | None = None) -> Planner:
         """A planner with the `[arm]` section's speeds (or the preset `speed`) and its
         viability-check settings."""
-        planner = cls(model, SPEEDS[speed or cfg.speed], cfg.linear_speed_m_s)
+        planner = cls(
+            model,
+            SPEEDS[speed or cfg.speed],
+            cfg.linear_speed_m_s,
+            clearance_margin_m=cfg.clearance_margin_m,
+            max_cloud_hits=cfg.max_cloud_hits,
+        )
         planner.max_ik_variants = cfg.check_approaches
         planner.offset_ik_seeds = cfg.check_ik_seeds
         planner.prefer = cfg.prefer_approach

@@ -299,3 +299,24 @@ def test_a_joint_moves_clearance_is_tested_all_along_it(model) -> None:
     assert len(missed) >= 4
     planner.move_check_step_s = step
     assert all(planner._joint_move_hits(move, p[None]) == 1 for p in missed)
+
+
+def test_the_checks_berth_and_allowed_hits_come_from_the_arm_config(model) -> None:
+    """A point 7.5 mm beside the chamber at the cut pose: outside the default 5 mm berth,
+    inside a 10 mm one; with no hit allowed only the wider berth refuses the retrieval
+    (some approach passes it at 5 mm, none at 10 mm)."""
+    home = model.fk(model.home_q, "cutter")
+    r = home.rotation_matrix()
+    cut = Pose.from_arrays(home.position, home.quat_xyzw)
+    offset = Pose.from_arrays(home.position - 0.1 * r[:, 2], home.quat_xyzw)
+    beside = home.position + r @ np.array([0.055 + 0.0075, 0.0, -0.05])
+    viable = {}
+    for margin in (0.005, 0.01):
+        cfg = config.load(
+            overrides=[f"arm.clearance_margin_m={margin}", "arm.max_cloud_hits=0"], environ={}
+        )
+        configured = Planner.from_config(model, cfg.arm)
+        assert configured.margin_m == margin and configured.max_hits == 0
+        planner = Planner(model, MAXIMUM, 0.2, configured.margin_m, configured.max_hits)
+        viable[margin] = planner.check(model.home_q, cut, offset, beside[None]).viable
+    assert viable == {0.005: True, 0.01: False}
