@@ -293,6 +293,7 @@ def judge_leaf(
     from scipy.spatial.transform import Rotation
 
     from leafbot.schemas import Pose
+    from leafbot.services.arm.errors import PlanningError
     from leafbot.services.world.judge import judge_cut
 
     cfg, model, planner = s.cfg, s.model, s.planner
@@ -307,15 +308,19 @@ def judge_leaf(
     sweep = sweeps["out"] + sweeps["in"]
     # the robot time of the retrieval's moves, as the orchestrator makes them: out to
     # the offset pose, the line on to the cut pose, and back (the short line and home
-    # where the check found that clear, else back along the line and home)
-    if res.retreat_pose is not None:
-        back = planner.linear_move(line.goal, res.retreat_pose, "cutter")
-    else:
-        back = planner.linear_move(line.goal, res.offset_pose, "cutter")
-    home = planner.joint_move(back.goal, model.home_q)
+    # where the check found that clear, else back along the line and home; where that
+    # line cannot be planned, home from the cut pose, as the orchestrator goes)
+    back_s, back_goal = 0.0, line.goal
+    try:
+        to = res.offset_pose if res.retreat_pose is None else res.retreat_pose
+        back = planner.linear_move(line.goal, to, "cutter")
+        back_s, back_goal = back.duration_s, back.goal
+    except PlanningError:
+        out["home direct"] += 1
+    home = planner.joint_move(back_goal, model.home_q)
     out["out_s"] += to_offset.duration_s
     out["in_s"] += line.duration_s
-    out["back_s"] += back.duration_s + home.duration_s
+    out["back_s"] += back_s + home.duration_s
     if s.bound:
         travel = float(
             np.linalg.norm(plan.offset_pose.position_array() - plan.cut_pose.position_array())
@@ -579,6 +584,12 @@ def run(args: argparse.Namespace) -> int:
             base_rate = ref["captured"] / ref["viable"]
             line += f"   rate {rate / base_rate:.2f}x the defaults'"
         print(line)
+    for name, t in totals.items():
+        if t["home direct"]:
+            print(
+                f"{name}: the way back along the line could not be planned for "
+                f"{t['home direct']} viable leaves: home from the cut pose (its time counted)"
+            )
     if collisions is not None:
         print(
             f"collisions of the defaults: {len(collisions)} (a branch hit by a viable leaf's moves)"

@@ -164,3 +164,31 @@ def test_the_picture_marks_every_viable_leaf_by_how_it_was_judged() -> None:
             assert np.all(rgb == JUDGED_COLOURS[why], axis=2).any(), why
         seen_collision |= counts["collision"] > 0
     assert seen_collision, "these seeds were chosen for their collisions"
+
+
+def test_a_way_back_that_cannot_be_planned_goes_home_from_the_cut_pose(monkeypatch) -> None:
+    """Where the line back from the cut pose has no IK all along it, the bench counts the
+    move home from the cut pose (as the orchestrator goes) instead of stopping."""
+    import numpy as np
+
+    from leafbot.services.arm.errors import PlanningError
+
+    s = setup(config.load())
+    plan_line = s.planner.linear_move
+    ends: list = []
+
+    def linear_move(q0, goal, frame):  # any line that starts where the last one ended
+        if any(np.array_equal(q0, e) for e in ends):
+            raise PlanningError("no IK along the line back (test)")
+        traj = plan_line(q0, goal, frame)
+        ends.append(traj.goal)
+        return traj
+
+    monkeypatch.setattr(s.planner, "linear_move", linear_move)
+    total: dict[str, float] = {}
+    for _, canopy, frame in scene_frames(s, range(41, 43)):
+        for k, v in judge_view(s, canopy, frame).items():
+            total[k] = total.get(k, 0) + v
+    assert total.get("viable", 0) > 0 and total["home direct"] == total["viable"]
+    assert total["viable"] == total.get("captured", 0) + sum(total.get(f, 0) for f in FAILURES)
+    assert total["back_s"] > 0  # the joint move home from the cut pose
