@@ -167,6 +167,9 @@ class OrchestratorSection(_Section, frozen=True):
     fallback_hidden_outline: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.05
     # a leaf whose stem end perception is less sure of (stem_confidence) is not viable
     min_stem_confidence: Annotated[float, msgspec.Meta(ge=0, le=1)] = 0.9
+    # a target checked against an earlier view than the latest is checked again before it
+    # is tried: an attempt cuts and pushes leaves, and what they hid is seen now
+    recheck_stale: bool = False
     verify: bool = True
     resume_after_fault: bool = True
     resume_settle_s: NonNegative = 1.0

@@ -71,6 +71,8 @@ class Target:
     reason: str = ""
     tried: bool = False
     checked: bool = False
+    # the frame of the view the arm's check saw (its candidates' frame_seq; -1: none)
+    checked_frame: int = -1
     detail: dict[str, object] = field(default_factory=dict)
     # reachable, but partly hidden: tried only while the trial has no leaf (`promote_hidden`)
     hidden_fallback: bool = False

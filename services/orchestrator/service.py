@@ -40,7 +40,7 @@ from leafbot.services.arm.heartbeat import SILENT as ARM_SILENT
 from leafbot.services.bus import Latest, RequestError, RequestTimeout
 
 from .machine import RetrievalMachine
-from .retrieval import CandidateQueue, Target, reachable_verdict, size_ok
+from .retrieval import CandidateQueue, Target, plan_retrieval, reachable_verdict, size_ok
 
 log = logging.getLogger("leafbot.orchestrator")
 
@@ -79,6 +79,7 @@ class TrialRun:
     # where this attempt's actuation went (robot s): offset, approach, cut, retreat
     attempt_phases_s: dict[str, float] = field(default_factory=dict)
     attempt_start_ns: int = 0
+    frame_seq: int = -1  # the frame of the latest view the queue was refreshed from
     ended_because: str = ""
     auto_resumes: int = 0  # faults this trial resumed from by itself
 
@@ -500,6 +501,7 @@ class Orchestrator:
         msg = self.perceive_fresh()
         assert self.run is not None
         self.run.queue.refresh(msg.candidates)
+        self.run.frame_seq = msg.frame_seq
         checked = self.assess_new()
         self.send(
             "perceived",
@@ -539,6 +541,7 @@ class Orchestrator:
             stem_m=t.plan.stem_m,
         )  # (a request that fails raises: the leaf stays unchecked)
         t.checked = True
+        t.checked_frame = self.run.frame_seq if self.run is not None else -1
         t.detail = dict(reply.detail)
         t.planned_from = t.plan
         if reply.detail.get("candidate"):
@@ -603,6 +606,20 @@ class Orchestrator:
         t = run.target
         if not t.checked:
             self.assess(t)
+        elif self.cfg.recheck_stale and t.checked_frame != run.frame_seq:
+            # checked against an earlier view: what the attempts since cut or pushed aside
+            # may have hidden a branch that the latest view shows
+            promoted = t.promoted
+            t.plan = plan_retrieval(
+                t.candidate, run.queue.petiole_margin_m, run.queue.offset_beyond_tip_m
+            )
+            self.assess(t)
+            if promoted and t.hidden_fallback:  # still the fallback it was made
+                t.label = "viable"
+            if t.label != "viable":
+                log.info(
+                    "leaf %d not viable in the latest view: %s", t.candidate.candidate_id, t.reason
+                )
         if t.label != "viable":
             self.send("checked", f"not viable: {t.reason}")
             return
@@ -700,6 +717,7 @@ class Orchestrator:
         if self.cfg.verify:
             msg = self.perceive_fresh()
             run.queue.refresh(msg.candidates)
+            run.frame_seq = msg.frame_seq
             gone = not run.queue.still_there(before)
         else:  # orchestrator.verify = false: the cutter's report alone
             gone = cut_reported

@@ -769,3 +769,43 @@ def test_a_leaf_seen_whole_is_tried_before_any_partly_hidden_one():
     assert orch.run.target.candidate.candidate_id == 2
     assert "partly hidden" not in sent[-1][1]
     assert q.targets[0].label == "candidate" and q.targets[0].hidden_fallback
+
+
+def test_a_target_checked_in_an_earlier_view_is_checked_again_before_it_is_tried():
+    """orchestrator.recheck_stale: a leaf found viable in the first view is checked again
+    once a later view (after an attempt) is the latest; the arm's answer then decides,
+    and a leaf checked in the latest view is not checked twice. Off: the first answer."""
+    from leafbot.schemas import ArmReply, Header
+    from leafbot.services.orchestrator.service import TrialRun
+
+    h = Header(stamp_ns=0, seq=1, frame_id="base", source="arm")
+    for recheck in (True, False):
+        orch, sent = _checking_orchestrator(recheck_stale=recheck)
+        answers = iter([True, False])  # viable in the first view, blocked in the next
+        checks: list[int] = []
+
+        def arm(kind, answers=answers, checks=checks, **f):
+            viable = next(answers)
+            checks.append(int(viable))
+            return ArmReply(
+                header=h, command_id="c", accepted=True, viable=viable,
+                reason="" if viable else "collision: a branch", detail={"candidate": True},
+            )  # fmt: skip
+
+        orch.arm = arm
+        q = CandidateQueue()
+        q.refresh([leaf(1, (0.5, 0.0, 0.4), stem=(0.45, 0.0, 0.4))])
+        orch.run = TrialRun(trial=1, queue=q, frame_seq=10)
+        (t,) = q.targets
+        orch.assess(t)
+        assert t.label == "viable" and t.checked_frame == 10
+        orch.run.target = t
+        orch.do_check()  # the same view: no second check
+        assert checks == [1] and sent[-1] == ("checked", "viable")
+        orch.run.frame_seq = 11  # an attempt, then a fresh view
+        orch.do_check()
+        if recheck:
+            assert checks == [1, 0] and t.label == "candidate" and t.checked_frame == 11
+            assert sent[-1] == ("checked", "not viable: collision: a branch")
+        else:
+            assert checks == [1] and sent[-1] == ("checked", "viable")
