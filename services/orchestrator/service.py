@@ -526,7 +526,9 @@ class Orchestrator:
         return n
 
     def assess(self, t: Target) -> None:
-        t.hidden_fallback = False
+        # decided afresh: a leaf checked before (recheck_stale) keeps nothing of that answer
+        t.label, t.reason, t.hidden_fallback = "potential", "", False
+        t.offset_joints_rad = t.retreat_pose = None
         ok, why = size_ok(t.candidate, self.cfg.min_leaf_length_m, self.cfg.max_leaf_length_m)
         if not ok:
             t.checked, t.reason = True, why

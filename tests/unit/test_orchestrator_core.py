@@ -809,3 +809,32 @@ def test_a_target_checked_in_an_earlier_view_is_checked_again_before_it_is_tried
             assert sent[-1] == ("checked", "not viable: collision: a branch")
         else:
             assert checks == [1] and sent[-1] == ("checked", "viable")
+
+
+def test_a_recheck_keeps_nothing_of_the_first_answer():
+    """A target checked again whose latest detection is too small is not viable, and
+    keeps neither the offset joints nor the way back of its first check (they belonged to
+    the plan that check chose)."""
+    import msgspec
+
+    from leafbot.schemas import ArmReply, Header
+    from leafbot.services.orchestrator.service import TrialRun
+
+    orch, sent = _checking_orchestrator(recheck_stale=True)
+    h = Header(stamp_ns=0, seq=1, frame_id="base", source="arm")
+    orch.arm = lambda kind, **f: ArmReply(
+        header=h, command_id="c", accepted=True, viable=True, detail={"candidate": True},
+        offset_joints_rad=[0.1] * 6,
+    )  # fmt: skip
+    q = CandidateQueue()
+    first = leaf(1, (0.5, 0.0, 0.4), stem=(0.45, 0.0, 0.4))
+    q.refresh([first])
+    orch.run = TrialRun(trial=1, queue=q, frame_seq=10)
+    (t,) = q.targets
+    orch.assess(t)
+    assert t.label == "viable" and t.offset_joints_rad is not None
+    q.refresh([msgspec.structs.replace(first, size_m=[0.03, 0.02, 0.001])])  # seen smaller
+    orch.run.frame_seq, orch.run.target = 11, t
+    orch.do_check()
+    assert t.label != "viable" and "shorter" in t.reason and t.offset_joints_rad is None
+    assert sent[-1][0] == "checked" and sent[-1][1].startswith("not viable")
