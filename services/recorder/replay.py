@@ -328,8 +328,8 @@ def _declare_ahead(
 ):
     """Declare every replayed key's publisher first and give Zenoh up to `settle_s` to match
     them with the subscribers already there, so the first messages are not sent to no one;
-    say which keys no subscriber matched by then (they are replayed all the same). On a
-    loaded machine matching can take over a second."""
+    say which keys no subscriber matched by then (they are replayed all the same). A key
+    nobody subscribes to makes every replay of it start `settle_s` late."""
     from .inspect import info
     from .reading import KeyFilter
 
