@@ -377,7 +377,8 @@ def judge_leaf(
         if j.collision:
             from leafbot.services.world.judge import touched_branch_points
 
-            branches = [b for b in canopy.branches if b.branch_id in set(j.collision_branch_ids)]
+            hit_ids = set(j.collision_branch_ids)
+            branches = [b for b in canopy.branches if b.branch_id in hit_ids]
             hit = np.concatenate(
                 [np.zeros((0, 3))] + [touched_branch_points(b, sweep) for b in branches]
             )
@@ -391,8 +392,9 @@ def capture_picture(frame, judged: Judged, title: str) -> Any:
     from scipy.spatial.transform import Rotation
 
     from leafbot.images import depth_rgb, project_px
+    from leafbot.services.perception.service import frame_depth_m
 
-    depth_m = frame.depth.to_numpy().astype(np.float32) * frame.depth_scale_m
+    depth_m = frame_depth_m(frame)
     k = frame.intrinsics
     rgb = depth_rgb(depth_m)
     leaves = judged.leaves

@@ -34,6 +34,7 @@ from leafbot.schemas import (
     keys,
 )
 from leafbot.services.bus import RecentAnswers
+from leafbot.services.perception.occlusion import stereo_sigma_m
 
 from .backend import ArmBackend
 from .clearance import (
@@ -63,10 +64,6 @@ TWIG_STEP_M = 0.004
 TWIG_SAME_M = (
     0.02  # a candidate whose stem is this close to the target's is the target (frames differ)
 )
-
-# the D435i's depth noise, sigma(z) = z^2 * subpixel / (fx * baseline) (FACTS.md)
-D435_SUBPIXEL = 0.08
-D435_BASELINE_M = 0.050
 
 SPEEDS = {"maximum": MAXIMUM, "driver_default": DRIVER_DEFAULT}
 
@@ -525,7 +522,7 @@ def blade_exclusion(
     )
     ring = grown & ~blade & (depth_m > 0)
     z_blade = nearest[ring]
-    sigma = np.square(z_blade) * D435_SUBPIXEL / (fx_px * D435_BASELINE_M)
+    sigma = stereo_sigma_m(z_blade, fx_px)
     front = depth_m[ring] < z_blade - front_m - 3.0 * sigma
     out = grown.copy()
     out.reshape(-1)[np.flatnonzero(ring)[front]] = False
