@@ -1,6 +1,7 @@
 """Per-label sums over the pixels of a depth image's regions, the watershed, the pixels
-its seeds reach, the box filter, the range gate, the decimation's block statistics and
-the full-resolution pixels under decimated ones, in one compiled pass each.
+its seeds reach, the box filter, the range gate, the decimation's block statistics, the
+full-resolution pixels under decimated ones, the normals and the edge tests, in one
+compiled pass each.
 
 The default detector's fit (`leafseg`) reduces every region's points to a few sums: the
 weighted moments of the points, their offsets along a region's own axes, the normal
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import os
+from typing import NamedTuple
 
 import numpy as np
 
@@ -418,6 +420,16 @@ def _watershed_ift(cost, markers, out):  # type: ignore[no-untyped-def]
         lab[i] = label
         if label != 0:
             best[i] = 0
+            # A marker whose neighbours are all markers changes nothing when it is taken
+            # from the queue (a marker's cost 0 is never bettered): it stays out of it, and
+            # the others keep their order.
+            if (
+                (i < w or markers[i - w] != 0)
+                and (i < 1 or markers[i - 1] != 0)
+                and (i + 1 >= n or markers[i + 1] != 0)
+                and (i + w >= n or markers[i + w] != 0)
+            ):
+                continue
             if first[0] < 0:
                 first[0] = i
                 last[0] = i
@@ -800,6 +812,322 @@ def range_gate(z: np.ndarray, valid: np.ndarray, cutoff: float, top: float) -> n
     return gated
 
 
+# --- normals and edges --------------------------------------------------------------------
+
+
+def _shift(a: np.ndarray, dv: int, du: int, fill: float = 0.0) -> np.ndarray:
+    """out[v, u] = a[v + dv, u + du], `fill` outside."""
+    out = np.full_like(a, fill)
+    h, w = a.shape[:2]
+    vs = slice(max(0, -dv), min(h, h - dv))
+    us = slice(max(0, -du), min(w, w - du))
+    vs_src = slice(max(0, dv), min(h, h + dv))
+    us_src = slice(max(0, du), min(w, w + du))
+    out[vs, us] = a[vs_src, us_src]
+    return out
+
+
+def normals_numpy(
+    zs: np.ndarray, r: int, uu: np.ndarray, vv: np.ndarray, fx: np.float32, fy: np.float32
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`image_normals` in numpy passes (the reference)."""
+    zu = (_shift(zs, 0, r) - _shift(zs, 0, -r)) * np.float32(1.0 / (2 * r))
+    zv = (_shift(zs, r, 0) - _shift(zs, -r, 0)) * np.float32(1.0 / (2 * r))
+    uu, vv = np.reshape(uu, (1, -1)), np.reshape(vv, (-1, 1))
+    # Tangents of P(u, v) = z(u, v) * (uu, vv, 1): a = dP/du * fx, b = dP/dv * fy.
+    ax, ay, az = zs + uu * (zu * fx), vv * (zu * fx), zu * fx
+    bx, by, bz = uu * (zv * fy), zs + vv * (zv * fy), zv * fy
+    nx = ay * bz - az * by
+    ny = az * bx - ax * bz
+    nz = ax * by - ay * bx
+    inv = np.float32(-1.0) / (np.sqrt(nx * nx + ny * ny + nz * nz) + np.float32(1e-20))
+    inv = np.where(nz > 0, inv, -inv)  # towards the camera: nz < 0
+    return nx * inv, ny * inv, nz * inv
+
+
+@_jit
+def _normals(zs, r, uu, vv, fx, fy, half, tiny, nx_out, ny_out, nz_out):  # type: ignore[no-untyped-def]
+    h, w = zs.shape
+    zero = np.float32(0.0)
+    for row in range(h):
+        up, down = row - r, row + r
+        for c in range(w):
+            left, right = c - r, c + r
+            zr = zs[row, right] if right < w else zero
+            zl = zs[row, left] if left >= 0 else zero
+            zd = zs[down, c] if down < h else zero
+            zt = zs[up, c] if up >= 0 else zero
+            zu = (zr - zl) * half
+            zv = (zd - zt) * half
+            z = zs[row, c]
+            u, v = uu[c], vv[row]
+            zuf, zvf = zu * fx, zv * fy
+            ax, ay, az = z + u * zuf, v * zuf, zuf
+            bx, by, bz = u * zvf, z + v * zvf, zvf
+            nx = ay * bz - az * by
+            ny = az * bx - ax * bz
+            nz = ax * by - ay * bx
+            inv = np.float32(-1.0) / (np.sqrt(nx * nx + ny * ny + nz * nz) + tiny)
+            if not nz > 0:
+                inv = -inv
+            nx_out[row, c] = nx * inv
+            ny_out[row, c] = ny * inv
+            nz_out[row, c] = nz * inv
+
+
+def image_normals(
+    zs: np.ndarray, r: int, uu: np.ndarray, vv: np.ndarray, fx: float, fy: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit normals (towards the camera, nz < 0) of a float32 depth image `zs` from central
+    differences `r` pixels out (0 beyond the image), on the rays (uu[u], vv[v], 1) (float32
+    rows); the same float32 operations in the same order as `normals_numpy`, in one
+    compiled pass."""
+    fx32, fy32 = np.float32(fx), np.float32(fy)
+    uu = np.ascontiguousarray(uu, np.float32).reshape(-1)
+    vv = np.ascontiguousarray(vv, np.float32).reshape(-1)
+    if not COMPILED or zs.dtype != np.float32 or zs.ndim != 2:
+        return normals_numpy(zs, r, uu, vv, fx32, fy32)
+    zs = np.ascontiguousarray(zs)
+    out = tuple(np.empty(zs.shape, np.float32) for _ in range(3))
+    _normals(zs, r, uu, vv, fx32, fy32, np.float32(1.0 / (2 * r)), np.float32(1e-20), *out)
+    return out  # type: ignore[return-value]
+
+
+class EdgeTerms(NamedTuple):
+    """The edge test's numbers (float32 where they meet float32 images; see `edge_mask`)."""
+
+    window: int  # the smoothing window's side s
+    fx_px: float  # the (decimated) focal length
+    noise_coef: float  # sigma(z) = sqrt((z^2 * noise_coef)^2 + noise_floor) / decimation
+    noise_floor: float
+    decimation: int
+    bend_coef: float  # a blade's own curvature per pixel footprint: 0.05 s
+    min_cos: float  # the tilt's cosine is taken no smaller (tilt_power 0: no tilt term)
+    tilt_power: float
+    d2_sigmas: float  # the second difference's noise, in sigmas: depth_edge_sigmas 2.45 / s
+    cos_edge: float  # cos(normal_edge_deg): normals across the window closer than this
+    jump_sigmas: float
+    jump_pixels: float
+    jump_cap_px: float  # max_jump_sigma_px
+    grown: bool  # the window grew past max_window_m: shifts onto no surface say nothing
+
+
+def _sigma_numpy(z: np.ndarray, t: EdgeTerms) -> np.ndarray:
+    noise = np.square(z) * np.float32(t.noise_coef)
+    return np.sqrt(noise**2 + np.float32(t.noise_floor)) / np.float32(t.decimation)
+
+
+def edge_mask_numpy(
+    zs: np.ndarray,
+    z: np.ndarray,
+    valid: np.ndarray,
+    support: np.ndarray,
+    n: tuple[np.ndarray, np.ndarray, np.ndarray],
+    uu: np.ndarray,
+    vv: np.ndarray,
+    t: EdgeTerms,
+) -> tuple[np.ndarray, np.ndarray]:
+    """`edge_mask` in numpy passes (the reference)."""
+    s = t.window
+    sig = _sigma_numpy(zs, t)
+    pixel = zs / np.float32(t.fx_px)
+    bend = np.float32(t.bend_coef) * pixel
+    if t.tilt_power:
+        nx, ny, nz = n
+        uu, vv = np.reshape(uu, (1, -1)), np.reshape(vv, (-1, 1))
+        cos_v = np.abs(nx * uu + ny * vv + nz) / np.sqrt(uu * uu + vv * vv + np.float32(1.0))
+        bend = bend * np.maximum(cos_v, np.float32(t.min_cos)) ** np.float32(-t.tilt_power)
+    d2_thr = np.float32(t.d2_sigmas) * sig + bend
+    smooth = support & valid
+    grown = support if t.grown else None
+    step = s // 2 + 1
+    for dv, du in ((0, step), (step, 0)):
+        d2 = _shift(zs, dv, du) + _shift(zs, -dv, -du) - np.float32(2.0) * zs
+        edge = ~(np.abs(d2) <= d2_thr)
+        if grown is not None:
+            edge &= _shift(grown, dv, du, False) & _shift(grown, -dv, -du, False)
+        smooth &= ~edge
+    # Normals across the window (curvature and creases).
+    cos_t = np.float32(t.cos_edge)
+    r = max(1, s // 2)
+    if grown is not None:
+        # a normal says something where its differences at +-r all land on a surface
+        sure = grown.copy()
+        for dv, du in ((0, r), (r, 0), (0, -r), (-r, 0)):
+            sure &= _shift(grown, dv, du, False)
+    for dv, du in ((0, r), (r, 0)):
+        dot = sum(_shift(c, dv, du) * _shift(c, -dv, -du) for c in n)
+        edge = ~(dot >= cos_t)
+        if grown is not None:
+            edge &= _shift(sure, dv, du, False) & _shift(sure, -dv, -du, False)
+        smooth &= ~edge
+    # Raw jumps between neighbours mark the exact edge line.
+    pix_z = z / np.float32(t.fx_px)
+    cap = np.float32(t.jump_cap_px) * pix_z
+    sig_z = _sigma_numpy(z, t)
+    jump_thr = (
+        np.float32(t.jump_sigmas) * np.minimum(sig_z, cap) + np.float32(t.jump_pixels) * pix_z
+    )
+    jh = np.abs(z[:, 1:] - z[:, :-1]) > jump_thr[:, 1:]
+    jv = np.abs(z[1:, :] - z[:-1, :]) > jump_thr[1:, :]
+    smooth[:, 1:] &= ~jh
+    smooth[:, :-1] &= ~jh
+    smooth[1:, :] &= ~jv
+    smooth[:-1, :] &= ~jv
+    return smooth, jump_thr
+
+
+@_jit
+def _sigma32(z, coef, floor, d):  # type: ignore[no-untyped-def]
+    noise = (z * z) * coef
+    return np.sqrt(noise * noise + floor) / d
+
+
+@_jit
+def _min_nan(a, b):  # type: ignore[no-untyped-def]
+    """np.minimum of two scalars (a NaN in either wins)."""
+    return a if (a < b or a != a) else b
+
+
+@_jit
+def _sure(g, row, c, r):  # type: ignore[no-untyped-def]
+    """grown at (row, c) and at its four neighbours r out (False beyond the image)."""
+    h, w = g.shape
+    if row < 0 or row >= h or c < 0 or c >= w or not g[row, c]:
+        return False
+    return (
+        c + r < w and g[row, c + r] and c - r >= 0 and g[row, c - r]
+        and row + r < h and g[row + r, c] and row - r >= 0 and g[row - r, c]
+    )  # fmt: skip
+
+
+@_jit
+def _edge_mask(zs, z, valid, support, nx, ny, nz, uu, vv, s, fx, coef, floor, d, bend_coef,
+               min_cos, neg_power, tilt, d2_sigmas, cos_t, js, jp, jcap, grown,
+               smooth, jump_thr):  # type: ignore[no-untyped-def]  # fmt: skip
+    h, w = zs.shape
+    zero = np.float32(0.0)
+    two = np.float32(2.0)
+    one = np.float32(1.0)
+    step = s // 2 + 1
+    r = max(1, s // 2)
+    for row in range(h):
+        for c in range(w):
+            zc = zs[row, c]
+            ok = support[row, c] and valid[row, c]
+            if ok:
+                # the second differences across non-overlapping windows
+                sig = _sigma32(zc, coef, floor, d)
+                bend = bend_coef * (zc / fx)
+                thr = d2_sigmas * sig + bend
+                a = zs[row, c + step] if c + step < w else zero
+                b = zs[row, c - step] if c - step >= 0 else zero
+                d2u = a + b - two * zc
+                a = zs[row + step, c] if row + step < h else zero
+                b = zs[row - step, c] if row - step >= 0 else zero
+                d2v = a + b - two * zc
+                # (a grown window: a shift onto no surface says nothing)
+                says_u = not grown or (
+                    c + step < w and support[row, c + step]
+                    and c - step >= 0 and support[row, c - step]
+                )  # fmt: skip
+                says_v = not grown or (
+                    row + step < h and support[row + step, c]
+                    and row - step >= 0 and support[row - step, c]
+                )  # fmt: skip
+                ok = (abs(d2u) <= thr or not says_u) and (abs(d2v) <= thr or not says_v)
+                if tilt:
+                    u, v = uu[c], vv[row]
+                    cos_v = abs(nx[row, c] * u + ny[row, c] * v + nz[row, c]) / np.sqrt(
+                        u * u + v * v + one
+                    )
+                    if not (cos_v >= min_cos or cos_v != cos_v):
+                        cos_v = min_cos
+                    # The tilt only widens the allowance where cos_v <= 1 (its power is
+                    # >= 1 then): a pixel the plain allowance passes, it passes too, and
+                    # the power (a slow call) is taken only for the rest.
+                    if not ok or not (cos_v <= one and neg_power <= zero):
+                        thr = d2_sigmas * sig + bend * cos_v**neg_power
+                        ok = (abs(d2u) <= thr or not says_u) and (abs(d2v) <= thr or not says_v)
+            # the normals across the window
+            if ok:
+                if c + r < w and c - r >= 0:
+                    dot = (
+                        nx[row, c + r] * nx[row, c - r]
+                        + ny[row, c + r] * ny[row, c - r]
+                        + nz[row, c + r] * nz[row, c - r]
+                    )
+                else:
+                    dot = zero
+                says = not grown or (
+                    _sure(support, row, c + r, r) and _sure(support, row, c - r, r)
+                )
+                ok = dot >= cos_t or not says
+            if ok:
+                if row + r < h and row - r >= 0:
+                    dot = (
+                        nx[row + r, c] * nx[row - r, c]
+                        + ny[row + r, c] * ny[row - r, c]
+                        + nz[row + r, c] * nz[row - r, c]
+                    )
+                else:
+                    dot = zero
+                says = not grown or (
+                    _sure(support, row + r, c, r) and _sure(support, row - r, c, r)
+                )
+                ok = dot >= cos_t or not says
+            smooth[row, c] = ok
+            # the raw jump's threshold at the raw depth
+            zr = z[row, c]
+            pix = zr / fx
+            jump_thr[row, c] = js * _min_nan(_sigma32(zr, coef, floor, d), jcap * pix) + jp * pix
+    # raw jumps between neighbours mark the exact edge line
+    for row in range(h):
+        for c in range(w):
+            if c > 0 and abs(z[row, c] - z[row, c - 1]) > jump_thr[row, c]:
+                smooth[row, c] = False
+                smooth[row, c - 1] = False
+            if row > 0 and abs(z[row, c] - z[row - 1, c]) > jump_thr[row, c]:
+                smooth[row, c] = False
+                smooth[row - 1, c] = False
+
+
+def edge_mask(
+    zs: np.ndarray,
+    z: np.ndarray,
+    valid: np.ndarray,
+    support: np.ndarray,
+    n: tuple[np.ndarray, np.ndarray, np.ndarray],
+    uu: np.ndarray,
+    vv: np.ndarray,
+    t: EdgeTerms,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(smooth, jump_thr): the pixels of `support & valid` that no edge test marks, and each
+    pixel's raw depth step that is an edge (float32, from the raw depth `z`), from the
+    smoothed depth `zs`, its normals `n` and the rays (uu[u], vv[v], 1). The tests: second
+    differences across non-overlapping windows over their noise and a blade's own bend
+    (more where it is seen obliquely), normals across the window, raw jumps between
+    neighbours. In one compiled pass with the same float32 operations in the same order
+    as `edge_mask_numpy` (the mask the same bit for bit where the platform's powf is
+    numpy's), or in numpy."""
+    uu = np.ascontiguousarray(uu, np.float32).reshape(-1)
+    vv = np.ascontiguousarray(vv, np.float32).reshape(-1)
+    arrays = (zs, z, *n)
+    if not COMPILED or any(a.dtype != np.float32 or a.shape != zs.shape for a in arrays):
+        return edge_mask_numpy(zs, z, valid, support, n, uu, vv, t)
+    f32 = np.float32
+    smooth = np.empty(zs.shape, np.bool_)
+    jump_thr = np.empty(zs.shape, np.float32)
+    c = np.ascontiguousarray
+    _edge_mask(c(zs), c(z), c(valid, np.bool_), c(support, np.bool_), *(c(a) for a in n),
+               uu, vv, int(t.window), f32(t.fx_px), f32(t.noise_coef), f32(t.noise_floor),
+               f32(t.decimation), f32(t.bend_coef), f32(t.min_cos), f32(-t.tilt_power),
+               bool(t.tilt_power), f32(t.d2_sigmas), f32(t.cos_edge), f32(t.jump_sigmas),
+               f32(t.jump_pixels), f32(t.jump_cap_px), bool(t.grown),
+               smooth, jump_thr)  # fmt: skip
+    return smooth, jump_thr
+
+
 # --- the box filter ------------------------------------------------------------------------
 
 
@@ -1023,3 +1351,8 @@ def _compile_all() -> None:
     side, _ = split_sides(labels, pts, pts[:2], pts[:2], 2)
     group_fit_sums(labels, pts, ones, ones, side, pts[:2], pts[:2], pts[:2], np.ones(2), 2)
     block_pixels(labels, labels, labels, 2, np.ones((4, 4), bool), 8, (0, 0))
+    zs = np.ones((4, 4), np.float32)
+    normals = image_normals(zs, 1, np.zeros(4, np.float32), np.zeros(4, np.float32), 1.0, 1.0)
+    terms = EdgeTerms(3, 1.0, 1.0, 1.0, 1, 0.15, 0.3, 2.0, 4.0, 0.9, 6.0, 3.0, 1.0, True)
+    flags = np.ones((4, 4), bool)
+    edge_mask(zs, zs, flags, flags, normals, np.zeros(4), np.zeros(4), terms)

@@ -190,12 +190,15 @@ from scipy.spatial.transform import Rotation
 from .cloud import as_points, validate_intrinsics
 from .errors import CloudTooLargeError, IntrinsicsMismatchError, InvalidInputError, ParamsError
 from .kernels import (
+    EdgeTerms,
     block_pixels,
     block_stats,
     box_mean,
     curvature_sums,
     depth_in_range,
+    edge_mask,
     group_fit_sums,
+    image_normals,
     normal_sums,
     outline_system,
     project,
@@ -579,18 +582,6 @@ class _Clock:
         return self.timing_ms
 
 
-def _shift(a: np.ndarray, dv: int, du: int, fill: float = 0.0) -> np.ndarray:
-    """out[v, u] = a[v + dv, u + du], `fill` outside."""
-    out = np.full_like(a, fill)
-    h, w = a.shape[:2]
-    vs = slice(max(0, -dv), min(h, h - dv))
-    us = slice(max(0, -du), min(w, w - du))
-    vs_src = slice(max(0, dv), min(h, h + dv))
-    us_src = slice(max(0, du), min(w, w + du))
-    out[vs, us] = a[vs_src, us_src]
-    return out
-
-
 @dataclass
 class _Frame:
     """The per-image arrays the stages share; `z`, `valid`, `k` are decimated by `d`."""
@@ -830,79 +821,42 @@ class LeafSegDetector:
         f.smooth = count >= p.min_valid_fraction
 
     def _normals(self, f: _Frame) -> None:
-        r = f.window // 2
-        zs = f.zs
         k = f.k
-        zu = (_shift(zs, 0, r) - _shift(zs, 0, -r)) * np.float32(1.0 / (2 * r))
-        zv = (_shift(zs, r, 0) - _shift(zs, -r, 0)) * np.float32(1.0 / (2 * r))
-        uu, vv = _ray_grid(k, zs.shape)
-        fx, fy = np.float32(k.fx_px), np.float32(k.fy_px)
-        # Tangents of P(u, v) = z(u, v) * (uu, vv, 1): a = dP/du * fx, b = dP/dv * fy.
-        ax, ay, az = zs + uu * (zu * fx), vv * (zu * fx), zu * fx
-        bx, by, bz = uu * (zv * fy), zs + vv * (zv * fy), zv * fy
-        nx = ay * bz - az * by
-        ny = az * bx - ax * bz
-        nz = ax * by - ay * bx
-        inv = np.float32(-1.0) / (np.sqrt(nx * nx + ny * ny + nz * nz) + np.float32(1e-20))
-        inv = np.where(nz > 0, inv, -inv)  # towards the camera: nz < 0
-        f.n = (nx * inv, ny * inv, nz * inv)
+        uu, vv = _ray_grid(k, f.zs.shape)
+        f.n = image_normals(f.zs, f.window // 2, uu, vv, k.fx_px, k.fy_px)
 
     def _edges(self, f: _Frame) -> None:
+        """The smooth pixels: no depth edge, crease or raw jump in their window (the tests:
+        `kernels.edge_mask`), opened to cut bridges narrower than cut_width_m."""
         p = self.params
         k = f.k
         s = f.window
-        zs = f.zs
-        sig = f.sigma(p, zs).astype(np.float32)
-        pixel = zs / np.float32(k.fx_px)
-        # Second differences across non-overlapping windows: zero on any plane.
-        # The noise of three window means, and a blade's own curvature (per pixel, more
-        # where it is seen obliquely: see edge_tilt_max_deg).
-        bend = np.float32(0.05 * s) * pixel
-        if p.edge_tilt_max_deg > 0:
-            uu, vv = _ray_grid(k, zs.shape)
-            nx, ny, nz = f.n
-            cos_v = np.abs(nx * uu + ny * vv + nz) / np.sqrt(uu * uu + vv * vv + 1.0)
-            min_cos = np.float32(math.cos(math.radians(p.edge_tilt_max_deg)))
-            bend = bend * np.maximum(cos_v, min_cos) ** np.float32(-p.edge_tilt_power)
-        d2_thr = np.float32(p.depth_edge_sigmas * 2.45 / s) * sig + bend
-        smooth = f.smooth & f.valid
-        # A window grown past max_window_m (far frames) spans more than a narrow blade
-        # (31 mm wide at 1.3 m: 10 pixels): a shift that lands on no surface (its window
-        # under min_valid_fraction valid) says nothing of an edge there, and is not taken
-        # as one. Not where the window is not grown: indoors (tuning seeds 0-29) it cost
-        # precision 0.902 -> 0.891 for recall 0.918 -> 0.923, as branches beside invalid
-        # bands turned smooth.
-        support = f.smooth if f.window_grown else None
-        step = s // 2 + 1
-        for dv, du in ((0, step), (step, 0)):
-            d2 = _shift(zs, dv, du) + _shift(zs, -dv, -du) - 2.0 * zs
-            edge = ~(np.abs(d2) <= d2_thr)
-            if support is not None:
-                edge &= _shift(support, dv, du, False) & _shift(support, -dv, -du, False)
-            smooth &= ~edge
-        # Normals across the window (curvature and creases).
-        cos_t = np.float32(math.cos(math.radians(f.normal_edge_deg)))
-        r = max(1, s // 2)
-        if support is not None:
-            # a normal says something where its differences at +-r all land on a surface
-            sure = support.copy()
-            for dv, du in ((0, r), (r, 0), (0, -r), (-r, 0)):
-                sure &= _shift(support, dv, du, False)
-        for dv, du in ((0, r), (r, 0)):
-            dot = sum(_shift(c, dv, du) * _shift(c, -dv, -du) for c in f.n)
-            edge = ~(dot >= cos_t)
-            if support is not None:
-                edge &= _shift(sure, dv, du, False) & _shift(sure, -dv, -du, False)
-            smooth &= ~edge
-        # Raw jumps between neighbours mark the exact edge line.
-        z = f.z
-        jump_thr = f.jump_thr = p.jump_m(f.sigma(p, z), z / np.float32(k.fx_px))
-        jh = np.abs(z[:, 1:] - z[:, :-1]) > jump_thr[:, 1:]
-        jv = np.abs(z[1:, :] - z[:-1, :]) > jump_thr[1:, :]
-        smooth[:, 1:] &= ~jh
-        smooth[:, :-1] &= ~jh
-        smooth[1:, :] &= ~jv
-        smooth[:-1, :] &= ~jv
+        uu, vv = _ray_grid(k, f.zs.shape)
+        # Second differences across non-overlapping windows: zero on any plane. The noise
+        # of three window means, and a blade's own curvature (per pixel, more where it is
+        # seen obliquely: see edge_tilt_max_deg). A window grown past max_window_m (far
+        # frames) spans more than a narrow blade (31 mm wide at 1.3 m: 10 pixels): a shift
+        # that lands on no surface (its window under min_valid_fraction valid) says nothing
+        # of an edge there, and is not taken as one. Not where the window is not grown:
+        # indoors (tuning seeds 0-29) it cost precision 0.902 -> 0.891 for recall 0.918 ->
+        # 0.923, as branches beside invalid bands turned smooth.
+        terms = EdgeTerms(
+            window=s,
+            fx_px=k.fx_px,
+            noise_coef=p.subpixel * p.noise_factor / (f.full_k.fx_px * p.baseline_m),
+            noise_floor=p.depth_unit_m**2 / 12.0,
+            decimation=f.d,
+            bend_coef=0.05 * s,
+            min_cos=math.cos(math.radians(p.edge_tilt_max_deg)),
+            tilt_power=p.edge_tilt_power if p.edge_tilt_max_deg > 0 else 0.0,
+            d2_sigmas=p.depth_edge_sigmas * 2.45 / s,
+            cos_edge=math.cos(math.radians(f.normal_edge_deg)),
+            jump_sigmas=p.jump_sigmas,
+            jump_pixels=p.jump_pixels,
+            jump_cap_px=p.max_jump_sigma_px,
+            grown=f.window_grown,
+        )
+        smooth, f.jump_thr = edge_mask(f.zs, f.z, f.valid, f.smooth, f.n, uu, vv, terms)
         # Opening: cut bridges narrower than cut_width_m at z_ref.
         side = round(p.cut_width_m * k.fx_px / f.z_ref)
         if side >= 2:

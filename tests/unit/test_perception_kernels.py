@@ -104,6 +104,14 @@ def test_the_watershed_is_scipys_label_for_label(dtype: type) -> None:
         markers.reshape(-1)[-1] = -1 if markers.size > 1 else 1
         cases.append((cost, markers))
     cases.append((np.array([[0, top, 0], [top, 0, top]], dtype), np.array([[1, 0, 2], [0, 0, 0]])))
+    # markers in blobs, as the detector's seeds are (most of them inside a blob, which
+    # the compiled pass leaves out of its queue), and invalid plateaus at the top cost
+    for _ in range(40):
+        h, w = (int(v) for v in rng.integers(2, 50, 2))
+        blobs, _ = ndimage.label(ndimage.uniform_filter(rng.random((h, w)), 5) > 0.55)
+        cost = rng.integers(0, min(int(top), 200), (h, w)).astype(dtype)
+        cost[rng.random((h, w)) < 0.2] = top
+        cases.append((cost, blobs.astype(np.int32)))
     for cost, markers in cases:
         got = kernels.watershed_ift(cost, markers)
         want = ndimage.watershed_ift(cost, markers)
@@ -391,12 +399,83 @@ def test_the_box_mean_is_scipys_uniform_filter_to_the_last_bit(size: int) -> Non
 
 
 @needs_numba
+def _surface(seed: int, shape: tuple[int, int]) -> np.ndarray:
+    """A depth image of tilted planes with steps between them, noise and holes."""
+    rng = np.random.default_rng(seed)
+    h, w = shape
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float32)
+    z = 0.4 + 0.002 * uu - 0.001 * vv + 0.03 * (uu > w / 2) + 0.05 * (vv > h / 3)
+    # the right half steep and bent: its second differences need the tilt's allowance
+    z += (uu > w / 2) * (0.004 * uu + 1e-4 * (uu - 0.75 * w) ** 2)
+    z = (z + rng.normal(0.0, 0.0002, shape)).astype(np.float32)
+    v0, u0 = (int(x) for x in rng.integers(2, min(h, w) - 8, 2))
+    z[v0 : v0 + 4, u0 : u0 + 6] = 0.0  # a hole
+    return z
+
+
+def _edge_case(seed: int, grown: bool, tilt: float):  # type: ignore[no-untyped-def]
+    z = _surface(seed, (37, 53))
+    zs = ndimage.uniform_filter(z, 5, mode="constant").astype(np.float32)
+    uu = ((np.arange(53, dtype=np.float32) - 26.0) / 420.0)[None, :]
+    vv = ((np.arange(37, dtype=np.float32) - 18.0) / 420.0)[:, None]
+    n = kernels.image_normals(zs, 2, uu, vv, 420.0, 420.0)
+    support = ndimage.uniform_filter((z > 0).astype(np.float32), 5) > 0.6
+    terms = kernels.EdgeTerms(window=5, fx_px=420.0, noise_coef=0.01 / (420 * 0.05),
+                              noise_floor=1e-6 / 12, decimation=1, bend_coef=0.25,
+                              min_cos=0.3, tilt_power=tilt, d2_sigmas=5.0 * 2.45 / 5,
+                              cos_edge=float(np.cos(np.radians(10.0))), jump_sigmas=6.0,
+                              jump_pixels=3.0, jump_cap_px=1.0, grown=grown)  # fmt: skip
+    return zs, z, z > 0, support, n, uu, vv, terms
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(3))
+def test_the_normals_equal_the_numpy_passes_to_the_last_bit(seed: int) -> None:
+    zs = ndimage.uniform_filter(_surface(seed, (41, 67)), 3, mode="constant")
+    uu = (np.arange(67, dtype=np.float32) - 33.0) / 400.0
+    vv = (np.arange(41, dtype=np.float32) - 20.0) / 410.0
+    for r in (1, 3, 40):  # a reach past the image's side: 0 there
+        got = kernels.image_normals(zs, r, uu, vv, 400.0, 410.0)
+        want = kernels.normals_numpy(zs, r, uu, vv, np.float32(400.0), np.float32(410.0))
+        for a, b in zip(got, want, strict=True):
+            assert a.dtype == np.float32
+            np.testing.assert_array_equal(a, b)
+        assert np.all(got[2] <= 0.0)  # towards the camera
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize(("grown", "tilt"), [(False, 2.0), (True, 2.0), (False, 0.0)])
+def test_the_edge_mask_equals_the_numpy_passes_to_the_last_bit(
+    seed: int, grown: bool, tilt: float
+) -> None:
+    args = _edge_case(seed, grown, tilt)
+    smooth, jump_thr = kernels.edge_mask(*args)
+    want_smooth, want_thr = kernels.edge_mask_numpy(*args)
+    np.testing.assert_array_equal(jump_thr, want_thr)
+    np.testing.assert_array_equal(smooth, want_smooth)
+    # the case tests something: the step down the middle is an edge, the planes are
+    # smooth, and the bent right half only with the tilt's allowance (the power is taken)
+    assert not smooth[:, 26:28].any()
+    assert smooth[:, :24].mean() > 0.05
+    assert smooth[:, 30:].any() == bool(tilt)
+
+
+def test_without_numba_the_edges_are_the_numpy_passes(numpy_only: None) -> None:
+    args = _edge_case(0, True, 2.0)
+    smooth, jump_thr = kernels.edge_mask(*args)
+    want_smooth, want_thr = kernels.edge_mask_numpy(*args)
+    np.testing.assert_array_equal(smooth, want_smooth)
+    np.testing.assert_array_equal(jump_thr, want_thr)
+
+
 def test_views_of_an_image_compile_nothing_after_the_warm_up() -> None:
     # a detector's first frame takes as long as any other: a crop (a strided view) of a
     # depth image takes the form of the kernels compiled at the warm-up
     kernels.warm_up()
     compiled = [kernels._box_columns, kernels._box_rows, kernels._block_stats,
-                kernels._depth_in_range, kernels._range_gate]  # fmt: skip
+                kernels._depth_in_range, kernels._range_gate, kernels._normals,
+                kernels._edge_mask]  # fmt: skip
     before = [len(k.signatures) for k in compiled]
     image = _depth(1, (60, 90))
     view = image[5:50, 7:80]
@@ -405,4 +484,8 @@ def test_views_of_an_image_compile_nothing_after_the_warm_up() -> None:
     z, valid = kernels.depth_in_range(view.astype(np.float64), 0.1, 2.0)
     kernels.range_gate(z, valid, 1.0, 1.1)
     kernels.depth_in_range(image[:, ::2], 0.1, 2.0)
+    zs, z, valid, support, _, uu, vv, terms = _edge_case(0, True, 2.0)
+    n = kernels.image_normals(zs[3:30, 2:40], 2, uu[:, 2:40], vv[3:30], 420.0, 420.0)
+    kernels.edge_mask(zs[3:30, 2:40], z[3:30, 2:40], valid[3:30, 2:40], support[3:30, 2:40],
+                      n, uu[:, 2:40], vv[3:30], terms)  # fmt: skip
     assert [len(k.signatures) for k in compiled] == before
