@@ -1131,6 +1131,72 @@ def edge_mask(
     return smooth, jump_thr
 
 
+# --- a label image's counts, depth sums and boxes -----------------------------------------
+
+
+def label_stats_numpy(
+    labels: np.ndarray, z: np.ndarray, m: int
+) -> tuple[np.ndarray, np.ndarray, list[tuple[slice, slice] | None]]:
+    """`label_stats` in numpy passes (the reference)."""
+    from scipy import ndimage
+
+    flat = labels.reshape(-1)
+    counts = np.bincount(flat, minlength=m)
+    zsum = np.bincount(flat, z.reshape(-1), m)
+    boxes = ndimage.find_objects(labels, m - 1)
+    return counts, zsum, [None, *boxes]
+
+
+@_jit
+def _label_stats(labels, z, counts, zsum, box):  # type: ignore[no-untyped-def]
+    h, w = labels.shape
+    for row in range(h):
+        for c in range(w):
+            lab = labels[row, c]
+            counts[lab] += 1
+            zsum[lab] += np.float64(z[row, c])
+    # the boxes: first and last row, then the columns, of every label but 0
+    for lab in range(counts.shape[0]):
+        box[lab, 0] = h
+        box[lab, 2] = w
+    for row in range(h):
+        for c in range(w):
+            lab = labels[row, c]
+            if lab == 0:
+                continue
+            if box[lab, 0] == h:
+                box[lab, 0] = row
+            box[lab, 1] = row
+            if c < box[lab, 2]:
+                box[lab, 2] = c
+            if c > box[lab, 3]:
+                box[lab, 3] = c
+
+
+def label_stats(
+    labels: np.ndarray, z: np.ndarray, m: int
+) -> tuple[np.ndarray, np.ndarray, list[tuple[slice, slice] | None]]:
+    """Per label in [0, m) of a 2-D label image: its pixel count (int64), the sum of `z`
+    over its pixels (float64, summed in raster order as `np.bincount` sums) and its
+    bounding box as `scipy.ndimage.find_objects` gives it (None for label 0 and for a
+    label with no pixel), in one compiled pass."""
+    labels = np.asarray(labels)
+    if not COMPILED or labels.ndim != 2 or z.shape != labels.shape:
+        return label_stats_numpy(labels, z, m)
+    if labels.size and (int(labels.min()) < 0 or int(labels.max()) >= m):
+        raise ValueError(f"labels outside [0, {m})")
+    counts = np.zeros(m, np.int64)
+    zsum = np.zeros(m)
+    box = np.zeros((m, 4), np.int64)
+    _label_stats(np.ascontiguousarray(labels), np.ascontiguousarray(z), counts, zsum, box)
+    out: list[tuple[slice, slice] | None] = [
+        (slice(b[0], b[1] + 1), slice(b[2], b[3] + 1)) if n else None
+        for b, n in zip(box.tolist(), counts.tolist(), strict=True)
+    ]
+    out[0] = None  # (find_objects has no box of label 0)
+    return counts, zsum, out
+
+
 # --- the box filter ------------------------------------------------------------------------
 
 
@@ -1354,6 +1420,7 @@ def _compile_all() -> None:
     side, _ = split_sides(labels, pts, pts[:2], pts[:2], 2)
     group_fit_sums(labels, pts, ones, ones, side, pts[:2], pts[:2], pts[:2], np.ones(2), 2)
     block_pixels(labels, labels, labels, 2, np.ones((4, 4), bool), 8, (0, 0))
+    label_stats(np.array([[0, 1], [2, 1]], np.int32), np.ones((2, 2), np.float32), 3)
     zs = np.ones((4, 4), np.float32)
     normals = image_normals(zs, 1, np.zeros(4, np.float32), np.zeros(4, np.float32), 1.0, 1.0)
     terms = EdgeTerms(3, 1.0, 1.0, 1.0, 1, 0.15, 0.3, 2.0, 4.0, 0.9, 6.0, 3.0, 1.0, True)

@@ -199,6 +199,7 @@ from .kernels import (
     edge_mask,
     group_fit_sums,
     image_normals,
+    label_stats,
     normal_sums,
     outline_system,
     project,
@@ -912,9 +913,8 @@ class LeafSegDetector:
         if n_regions == 0:
             return [], rejected
         w = labels.shape[1]
-        flat = labels.reshape(-1)
-        counts = np.bincount(flat, minlength=n_regions + 1)
-        zmean = np.bincount(flat, f.z.reshape(-1), n_regions + 1) / np.maximum(counts, 1)
+        counts, zsum, boxes = label_stats(labels, f.z, n_regions + 1)
+        zmean = zsum / np.maximum(counts, 1)
         pix = np.maximum(zmean, 1e-3) / k.fx_px
         # Speckle: fewer pixels than a small fraction of the smallest leaf at its depth.
         min_area = p.min_area_fraction * p.min_length_m * p.min_width_m
@@ -931,7 +931,7 @@ class LeafSegDetector:
         n = len(ids)
         # Split regions too big or too long for one leaf (few: a loop is fine).
         area = counts[ids] * pix[ids] ** 2
-        slices = ndimage.find_objects(lab)
+        slices = [boxes[i] for i in ids]
         extent = np.array([max(s[0].stop - s[0].start, s[1].stop - s[1].start) for s in slices])
         extent_m = extent * pix[ids]
         big = (area > 0.75 * p.max_length_m * p.max_width_m) | (extent_m > p.max_length_m)

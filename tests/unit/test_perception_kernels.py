@@ -469,6 +469,32 @@ def test_without_numba_the_edges_are_the_numpy_passes(numpy_only: None) -> None:
     np.testing.assert_array_equal(jump_thr, want_thr)
 
 
+@needs_numba
+@pytest.mark.parametrize("dtype", [np.int32, np.int64])
+def test_the_label_stats_equal_bincount_and_find_objects(dtype: type) -> None:
+    rng = np.random.default_rng(4)
+    labels, _ = ndimage.label(rng.random((45, 70)) > 0.6)
+    labels = labels.astype(dtype)
+    m = int(labels.max()) + 3  # two labels with no pixel
+    z = _depth(2, labels.shape)
+    counts, zsum, boxes = kernels.label_stats(labels, z, m)
+    want_counts, want_zsum, want_boxes = kernels.label_stats_numpy(labels, z, m)
+    np.testing.assert_array_equal(counts, want_counts)
+    np.testing.assert_array_equal(zsum, want_zsum)  # summed in the same order
+    assert boxes == want_boxes
+    assert boxes[0] is None and boxes[-1] is None and boxes[1] is not None
+    with pytest.raises(ValueError, match="outside"):
+        kernels.label_stats(labels, z, int(labels.max()))
+
+
+def test_without_numba_the_label_stats_are_the_numpy_passes(numpy_only: None) -> None:
+    labels = np.array([[0, 1, 1], [2, 0, 1]], np.int32)
+    counts, zsum, boxes = kernels.label_stats(labels, np.ones((2, 3), np.float32), 4)
+    assert counts.tolist() == [2, 3, 1, 0]
+    assert zsum.tolist() == [2.0, 3.0, 1.0, 0.0]
+    assert boxes == [None, (slice(0, 2), slice(1, 3)), (slice(1, 2), slice(0, 1)), None]
+
+
 def test_views_of_an_image_compile_nothing_after_the_warm_up() -> None:
     # a detector's first frame takes as long as any other: a crop (a strided view) of a
     # depth image takes the form of the kernels compiled at the warm-up
