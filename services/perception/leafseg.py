@@ -1295,22 +1295,23 @@ class LeafSegDetector:
         # only the leaves' labels: where a window holds three (a sliver region between a
         # blade and what lies behind it), `_ring` leaves the middle one out
         lab = np.where(good[lab], lab, 0)
-        _, hi_gap, lo_gap, _ = _window_labels(lab, p.outline_gap_px)
+        # (every other row and column of the band: a sample per pixel of outline; the
+        # windows are taken there only)
+        _, hi_gap, lo_gap, _ = _window_labels(lab, p.outline_gap_px, grid=True)
         hi_gap, lo_gap = hi_gap.reshape(-1), lo_gap.reshape(-1)
-        # (every other row and column of the band: a sample per pixel of outline)
-        grid = np.zeros(lab.shape, bool)
-        grid[::2, ::2] = True
-        masks = [f.valid & grid]
+        masks = [f.valid[::2, ::2]]
         if f.gated is not None and f.gated.any():
-            masks.append(f.gated & grid)
-        rings = _ring(lab, p.outline_ring_px, *masks)
+            masks.append(f.gated[::2, ::2])
+        rings = _ring(lab, p.outline_ring_px, *masks, grid=True)
         z_flat = f.z.reshape(-1)
         w = lab.shape[1]
+        w_grid = (w + 1) // 2
         labels_all, x_all, y_all = [], [], []
-        for which, (ring_l, ring_q) in enumerate(rings):
-            band = (hi_gap[ring_q] != ring_l) & (lo_gap[ring_q] != ring_l) & good[ring_l]
-            ring_l, ring_q = ring_l[band], ring_q[band]
-            rq, cq = np.divmod(ring_q, w)
+        for which, (ring_l, ring_g) in enumerate(rings):
+            band = (hi_gap[ring_g] != ring_l) & (lo_gap[ring_g] != ring_l) & good[ring_l]
+            ring_l, ring_g = ring_l[band], ring_g[band]
+            rq, cq = 2 * (ring_g // w_grid), 2 * (ring_g % w_grid)
+            ring_q = rq * w + cq
             rays = np.stack(
                 [(cq - k.cx_px) / k.fx_px, (rq - k.cy_px) / k.fy_px, np.ones(len(rq))], 1
             )
@@ -1885,41 +1886,67 @@ def _eigh(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.linalg.eigh(cov + np.eye(3) * 1e-18)
 
 
-def _window_extreme(a: np.ndarray, radius: int, op: np.ufunc) -> np.ndarray:
+def _window_extreme(a: np.ndarray, radius: int, op: np.ufunc, grid: bool = False) -> np.ndarray:
     """Maximum or minimum (`op` = np.maximum / np.minimum) over the (2 radius + 1)^2 window
     of each pixel, the window clipped at the image's border (the same as scipy.ndimage's
     'reflect' for these, and as 'constant' with a value that never wins): shifted ufuncs,
-    rows then columns, several times quicker than `ndimage.maximum_filter` here."""
-    rows = a.copy()
+    rows then columns, several times quicker than `ndimage.maximum_filter` here. With
+    `grid`, only at every other row and column (the result's [::2, ::2]), for a quarter
+    of the output and half of the passes' work."""
+    step = 2 if grid else 1
+    rows = a[::step].copy()
     for k in range(1, min(radius, a.shape[0] - 1) + 1):
-        op(rows[k:], a[:-k], out=rows[k:])
-        op(rows[:-k], a[k:], out=rows[:-k])
-    out = rows.copy()
+        _take_shifted(rows, a, k, step, 0, op)
+    out = rows[:, ::step].copy()
     for k in range(1, min(radius, a.shape[1] - 1) + 1):
-        op(out[:, k:], rows[:, :-k], out=out[:, k:])
-        op(out[:, :-k], rows[:, k:], out=out[:, :-k])
+        _take_shifted(out, rows, k, step, 1, op)
     return out
 
 
-def _window_labels(lab: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+def _take_shifted(
+    out: np.ndarray, a: np.ndarray, k: int, step: int, axis: int, op: np.ufunc
+) -> None:
+    """out[i] = op(out[i], a[step i + k], a[step i - k]) along `axis`, where those exist."""
+
+    def along(x: np.ndarray, sl: slice) -> np.ndarray:
+        return x[sl] if axis == 0 else x[:, sl]
+
+    n_out = out.shape[axis]
+    ahead = along(a, slice(k, None, step))  # a[step i + k], for the first len of them
+    n = min(n_out, ahead.shape[axis])
+    op(along(out, slice(0, n)), along(ahead, slice(0, n)), out=along(out, slice(0, n)))
+    i0 = -(-k // step)  # the first i with step i - k >= 0
+    if i0 < n_out:
+        behind = along(a, slice(step * i0 - k, None, step))
+        op(along(out, slice(i0, None)), along(behind, slice(0, n_out - i0)),
+           out=along(out, slice(i0, None)))  # fmt: skip
+
+
+def _window_labels(
+    lab: np.ndarray, radius: int, grid: bool = False
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """The labels (`own`), and per pixel the highest and the lowest label (0: none) within
-    `radius` pixels (Chebyshev); the lowest is `big` where there is none."""
+    `radius` pixels (Chebyshev); the lowest is `big` where there is none. With `grid`,
+    at every other row and column only (`own` too)."""
     big = int(lab.max()) + 1  # stands for "no label" in the minimum
     # (16-bit labels where they fit: the rank filters move half the bytes)
     own = lab.astype(np.uint16) if big < 65536 else lab
-    hi = _window_extreme(own, radius, np.maximum)
-    lo = _window_extreme(np.where(own > 0, own, big).astype(own.dtype), radius, np.minimum)
-    return own, hi, lo, big
+    hi = _window_extreme(own, radius, np.maximum, grid)
+    lo = _window_extreme(np.where(own > 0, own, big).astype(own.dtype), radius, np.minimum, grid)
+    return (own[::2, ::2] if grid else own), hi, lo, big
 
 
-def _ring(lab: np.ndarray, radius: int, *masks: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+def _ring(
+    lab: np.ndarray, radius: int, *masks: np.ndarray, grid: bool = False
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per mask, (label, flat pixel) pairs: pixels of the mask not of the label within
     `radius` pixels (Chebyshev) of one of its pixels, each pair once. Per pixel, the
     highest and the lowest label in its window stand for the labels near it: a third one,
     where three regions meet within the window, is left out (a few pixels of a region's
     ring), which costs two rank filters (shared by the masks) instead of a pass per offset
-    and a sort of all the pairs."""
-    own, hi, lo, big = _window_labels(lab, radius)
+    and a sort of all the pairs. With `grid`, the masks are of every other row and column
+    (`lab[::2, ::2]`'s shape) and so are the flat pixel indices."""
+    own, hi, lo, big = _window_labels(lab, radius, grid)
     near_hi = (hi > 0) & (hi != own)
     near_lo = (lo != big) & (lo != own) & (lo != hi)
     out = []
