@@ -860,9 +860,9 @@ def _normals(zs, r, uu, vv, fx, fy, half, tiny, nx_out, ny_out, nz_out):  # type
             zl = zs[row, left] if left >= 0 else zero
             zd = zs[down, c] if down < h else zero
             zt = zs[up, c] if up >= 0 else zero
+            z = zs[row, c]
             zu = (zr - zl) * half
             zv = (zd - zt) * half
-            z = zs[row, c]
             u, v = uu[c], vv[row]
             zuf, zvf = zu * fx, zv * fy
             ax, ay, az = z + u * zuf, v * zuf, zuf
@@ -870,6 +870,13 @@ def _normals(zs, r, uu, vv, fx, fy, half, tiny, nx_out, ny_out, nz_out):  # type
             nx = ay * bz - az * by
             ny = az * bx - ax * bz
             nz = ax * by - ay * bx
+            if nx == zero and ny == zero and nz == zero:
+                # no surface about it (the most of a far frame): the signed zeros times
+                # the positive 1e20 the division gives, without it
+                nx_out[row, c] = nx
+                ny_out[row, c] = ny
+                nz_out[row, c] = nz
+                continue
             inv = np.float32(-1.0) / (np.sqrt(nx * nx + ny * ny + nz * nz) + tiny)
             if not nz > 0:
                 inv = -inv
@@ -1014,6 +1021,7 @@ def _edge_mask(zs, z, valid, support, nx, ny, nz, uu, vv, s, fx, coef, floor, d,
     one = np.float32(1.0)
     step = s // 2 + 1
     r = max(1, s // 2)
+    sig_zero = _sigma32(zero, coef, floor, d)  # (the most of a far frame is no depth)
     for row in range(h):
         for c in range(w):
             zc = zs[row, c]
@@ -1083,7 +1091,8 @@ def _edge_mask(zs, z, valid, support, nx, ny, nz, uu, vv, s, fx, coef, floor, d,
             # the raw jump's threshold at the raw depth
             zr = z[row, c]
             pix = zr / fx
-            jump_thr[row, c] = js * _min_nan(_sigma32(zr, coef, floor, d), jcap * pix) + jp * pix
+            sig_r = sig_zero if zr == zero else _sigma32(zr, coef, floor, d)
+            jump_thr[row, c] = js * _min_nan(sig_r, jcap * pix) + jp * pix
     # raw jumps between neighbours mark the exact edge line
     for row in range(h):
         for c in range(w):

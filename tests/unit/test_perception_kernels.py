@@ -439,7 +439,7 @@ def test_the_normals_equal_the_numpy_passes_to_the_last_bit(seed: int) -> None:
         want = kernels.normals_numpy(zs, r, uu, vv, np.float32(400.0), np.float32(410.0))
         for a, b in zip(got, want, strict=True):
             assert a.dtype == np.float32
-            np.testing.assert_array_equal(a, b)
+            np.testing.assert_array_equal(a.view(np.uint32), b.view(np.uint32))  # zeros' signs
         assert np.all(got[2] <= 0.0)  # towards the camera
 
 
@@ -452,7 +452,7 @@ def test_the_edge_mask_equals_the_numpy_passes_to_the_last_bit(
     args = _edge_case(seed, grown, tilt)
     smooth, jump_thr = kernels.edge_mask(*args)
     want_smooth, want_thr = kernels.edge_mask_numpy(*args)
-    np.testing.assert_array_equal(jump_thr, want_thr)
+    np.testing.assert_array_equal(jump_thr.view(np.uint32), want_thr.view(np.uint32))
     np.testing.assert_array_equal(smooth, want_smooth)
     # the case tests something: the step down the middle is an edge, the planes are
     # smooth, and the bent right half only with the tilt's allowance (the power is taken)
