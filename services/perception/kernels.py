@@ -1152,6 +1152,7 @@ def label_stats_numpy(
     flat = labels.reshape(-1)
     counts = np.bincount(flat, minlength=m)
     zsum = np.bincount(flat, z.reshape(-1), m)
+    zsum[0] = 0.0
     boxes = ndimage.find_objects(labels, m - 1)
     return counts, zsum, [None, *boxes]
 
@@ -1159,20 +1160,18 @@ def label_stats_numpy(
 @_jit
 def _label_stats(labels, z, counts, zsum, box):  # type: ignore[no-untyped-def]
     h, w = labels.shape
-    for row in range(h):
-        for c in range(w):
-            lab = labels[row, c]
-            counts[lab] += 1
-            zsum[lab] += np.float64(z[row, c])
-    # the boxes: first and last row, then the columns, of every label but 0
     for lab in range(counts.shape[0]):
         box[lab, 0] = h
         box[lab, 2] = w
+    zeros = 0
     for row in range(h):
         for c in range(w):
             lab = labels[row, c]
             if lab == 0:
+                zeros += 1
                 continue
+            counts[lab] += 1
+            zsum[lab] += np.float64(z[row, c])
             if box[lab, 0] == h:
                 box[lab, 0] = row
             box[lab, 1] = row
@@ -1180,15 +1179,17 @@ def _label_stats(labels, z, counts, zsum, box):  # type: ignore[no-untyped-def]
                 box[lab, 2] = c
             if c > box[lab, 3]:
                 box[lab, 3] = c
+    counts[0] = zeros
 
 
 def label_stats(
     labels: np.ndarray, z: np.ndarray, m: int
 ) -> tuple[np.ndarray, np.ndarray, list[tuple[slice, slice] | None]]:
     """Per label in [0, m) of a 2-D label image: its pixel count (int64), the sum of `z`
-    over its pixels (float64, summed in raster order as `np.bincount` sums) and its
-    bounding box as `scipy.ndimage.find_objects` gives it (None for label 0 and for a
-    label with no pixel), in one compiled pass."""
+    over its pixels (float64, summed in raster order as `np.bincount` sums; 0 for label 0,
+    "no region", whose depths are not summed) and its bounding box as
+    `scipy.ndimage.find_objects` gives it (None for label 0 and for a label with no
+    pixel), in one compiled pass."""
     labels = np.asarray(labels)
     if not COMPILED or labels.ndim != 2 or z.shape != labels.shape:
         return label_stats_numpy(labels, z, m)

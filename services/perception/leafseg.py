@@ -1294,7 +1294,7 @@ class LeafSegDetector:
         k = f.k
         # only the leaves' labels: where a window holds three (a sliver region between a
         # blade and what lies behind it), `_ring` leaves the middle one out
-        lab = np.where(good[lab], lab, 0)
+        lab = np.where(good, np.arange(m, dtype=lab.dtype), 0)[lab]  # (one gather)
         # (every other row and column of the band: a sample per pixel of outline; the
         # windows are taken there only)
         _, hi_gap, lo_gap, _ = _window_labels(lab, p.outline_gap_px, grid=True)
@@ -1531,8 +1531,8 @@ class LeafSegDetector:
         big = np.uint16(65535) if small else np.int32(np.iinfo(np.int32).max)
         hi = _window_extreme(lab_w, g, np.maximum)
         lo = _window_extreme(np.where(lab_w > 0, lab_w, big).astype(lab_w.dtype), g, np.minimum)
-        sel = (lo < hi) & (hi > 0)
-        pair = lo[sel].astype(np.int64) * m + hi[sel]
+        sel = np.flatnonzero((lo < hi) & (hi > 0))  # (flat: one pass over the mask)
+        pair = lo.reshape(-1)[sel].astype(np.int64) * m + hi.reshape(-1)[sel]
         key = np.unique(pair)
         a, b = key // m, key % m
         # Planes that agree: normals and each centroid against the other's plane.
@@ -1554,7 +1554,7 @@ class LeafSegDetector:
         # Where the two meet, each one's pixels lie on the other's plane carried on: one
         # surface (a crease, or a thin occluder in front). An overlap puts the front
         # blade's margin in front of the rear one's plane by their separation.
-        rr, cc = np.nonzero(sel)
+        rr, cc = np.divmod(sel, lab.shape[1])
         at = np.searchsorted(key, pair)
         hit = key[np.minimum(at, len(key) - 1)] == pair
         rr, cc, at = rr[hit], cc[hit], at[hit]
@@ -1647,9 +1647,12 @@ class LeafSegDetector:
         p = self.params
         sub = lab[::2, ::2]  # a view: it follows the splits
         r = max(1, round(f.window * p.plane_split_interior / 2))
-        interior = (_window_extreme(sub, r, np.maximum) == _window_extreme(sub, r, np.minimum)) & (
-            sub > 0
-        )
+        # (the windows on a contiguous 16-bit copy where the labels fit: the same extremes)
+        top = int(sub.max()) if sub.size else 0
+        sub_w = np.ascontiguousarray(sub, np.uint16 if top < 65536 else sub.dtype)
+        interior = (
+            _window_extreme(sub_w, r, np.maximum) == _window_extreme(sub_w, r, np.minimum)
+        ) & (sub > 0)
         sel = np.flatnonzero(interior.reshape(-1))
         ls = sub.reshape(-1)[sel].astype(np.int64)
         vv, uu = np.divmod(sel, sub.shape[1])

@@ -137,14 +137,9 @@ class Detection:
             if pix is not None:
                 pix = np.asarray(pix, dtype=np.int64).reshape(-1)
                 pix.setflags(write=False)
-            for name, value in (
-                ("position_m", pos[i]),
-                ("quat_xyzw", quat[i]),
-                ("stem_m", stem[i]),
-                ("pixel_indices", pix),
-                *fields.items(),
-            ):
-                object.__setattr__(d, name, value)
+            # (the frozen fields set at once, as the dataclass's own __init__ would)
+            d.__dict__.update(position_m=pos[i], quat_xyzw=quat[i], stem_m=stem[i],
+                              pixel_indices=pix, **fields)  # fmt: skip
             out.append(d)
         return out
 

@@ -491,7 +491,7 @@ def test_without_numba_the_label_stats_are_the_numpy_passes(numpy_only: None) ->
     labels = np.array([[0, 1, 1], [2, 0, 1]], np.int32)
     counts, zsum, boxes = kernels.label_stats(labels, np.ones((2, 3), np.float32), 4)
     assert counts.tolist() == [2, 3, 1, 0]
-    assert zsum.tolist() == [2.0, 3.0, 1.0, 0.0]
+    assert zsum.tolist() == [0.0, 3.0, 1.0, 0.0]  # (label 0: not summed)
     assert boxes == [None, (slice(0, 2), slice(1, 3)), (slice(1, 2), slice(0, 1)), None]
 
 
