@@ -410,7 +410,7 @@ def _watershed_ift(cost, markers, out):  # type: ignore[no-untyped-def]
     maxval = 0
     for i in range(n):
         if cost[i] > maxval:
-            maxval = cost[i]
+            maxval = np.int64(cost[i])
     first = np.full(maxval + 1, -1, np.int32)
     last = np.full(maxval + 1, -1, np.int32)
     nxt = np.full(n, -1, np.int32)
@@ -460,7 +460,7 @@ def _watershed_ift(cost, markers, out):  # type: ignore[no-untyped-def]
                 p = v + step
                 if p < 0 or p >= n or done[p]:
                     continue
-                d = cost[p] - cost[v]
+                d = np.int64(cost[p]) - np.int64(cost[v])  # (unsigned: no wrap)
                 if d < 0:
                     d = -d
                 top = best[v] if best[v] > d else d
@@ -516,12 +516,80 @@ def watershed_ift(cost: np.ndarray, markers: np.ndarray) -> np.ndarray:
     if cost.size >= 2**31:  # the queue's links are int32
         raise ValueError(f"an image of {cost.size} pixels is too large")
     out = np.empty(cost.shape, markers.dtype)
+    # (in their own types: no widened copies of the images)
     _watershed_ift(
-        np.ascontiguousarray(cost).reshape(-1).astype(np.int32),
-        np.ascontiguousarray(markers).reshape(-1).astype(np.int64),
-        out,
+        np.ascontiguousarray(cost).reshape(-1), np.ascontiguousarray(markers).reshape(-1), out
     )
     return out
+
+
+# --- connected components ----------------------------------------------------------------
+
+
+@_jit
+def _find(parent, i):  # type: ignore[no-untyped-def]
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i
+
+
+@_jit
+def _label4(mask, out):  # type: ignore[no-untyped-def]
+    h, w = mask.shape
+    parent = np.empty(h * w // 2 + 2, np.int32)  # (at most one new label per two pixels)
+    n = 0
+    for r in range(h):
+        for c in range(w):
+            if not mask[r, c]:
+                out[r, c] = 0
+                continue
+            up = out[r - 1, c] if r > 0 else 0
+            left = out[r, c - 1] if c > 0 else 0
+            if up == 0 and left == 0:
+                n += 1
+                parent[n] = n
+                out[r, c] = n
+            elif up == 0 or left == 0 or up == left:
+                out[r, c] = up if left == 0 else left
+            else:
+                a = _find(parent, up)
+                b = _find(parent, left)
+                if a < b:
+                    parent[b] = a
+                elif b < a:
+                    parent[a] = b
+                out[r, c] = left
+    # each set's root is its smallest label, the first its raster scan met: numbered in
+    # that order, the components come out as scipy numbers them
+    final = np.zeros(n + 1, np.int32)
+    k = 0
+    for i in range(1, n + 1):
+        root = _find(parent, i)
+        if root == i:
+            k += 1
+            final[i] = k
+        else:
+            final[i] = final[root]
+    for r in range(h):
+        for c in range(w):
+            out[r, c] = final[out[r, c]]
+    return k
+
+
+def label4(mask: np.ndarray) -> tuple[np.ndarray, int]:
+    """`scipy.ndimage.label(mask)` of a 2-D mask (4-connectivity, its default): int32
+    labels numbered in the raster order of each component's first pixel, and their
+    count; by union-find in one compiled pass and a relabelling."""
+    mask = np.asarray(mask, bool)
+    if not COMPILED or mask.ndim != 2 or mask.size >= 2**31:
+        from scipy import ndimage
+
+        labels, n = ndimage.label(mask)
+        return labels, int(n)
+    out = np.empty(mask.shape, np.int32)
+    n = _label4(np.ascontiguousarray(mask), out)
+    return out, int(n)
 
 
 # --- the pixels a seed reaches ----------------------------------------------------------
@@ -1422,6 +1490,7 @@ def _compile_all() -> None:
     for dtype in (np.int32, np.int16):
         watershed_ift(cost, np.array([[1, 0], [0, 0]], dtype))
     block_stats(np.ones((4, 4), np.float32), 2)
+    label4(np.array([[1, 0], [1, 1]], bool))
     box_mean(np.ones((4, 4), np.float32), 3)
     for dtype in (np.float32, np.float64):
         z, valid = depth_in_range(np.ones((2, 2), dtype), 0.1, 2.0)

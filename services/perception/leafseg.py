@@ -199,6 +199,7 @@ from .kernels import (
     edge_mask,
     group_fit_sums,
     image_normals,
+    label4,
     label_stats,
     normal_sums,
     outline_system,
@@ -869,7 +870,7 @@ class LeafSegDetector:
         """Components of the smooth pixels, grown over the edge bands by a watershed on
         the raw depth's jumps (in units of their threshold): each band pixel joins the
         region it reaches over the smallest jumps. Invalid pixels stay unlabelled."""
-        seeds, n = ndimage.label(f.smooth)
+        seeds, n = label4(f.smooth)
         if n == 0:
             return seeds, 0
         z = f.z
@@ -896,7 +897,7 @@ class LeafSegDetector:
         # them, so that the two fragments of a blade it crosses are neighbours)
         f.flooded_by = np.where(stray, grown, 0)
         if self.params.stray_regions:
-            extra, n_extra = ndimage.label(stray)
+            extra, n_extra = label4(stray)
             grown[stray] = extra[stray] + n
             n += n_extra
         else:

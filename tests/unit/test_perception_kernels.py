@@ -495,6 +495,34 @@ def test_without_numba_the_label_stats_are_the_numpy_passes(numpy_only: None) ->
     assert boxes == [None, (slice(0, 2), slice(1, 3)), (slice(1, 2), slice(0, 1)), None]
 
 
+@needs_numba
+def test_the_components_are_scipys_label_for_label() -> None:
+    # blobs of every size, single rows and columns, one pixel, nothing, everything, and a
+    # checkerboard (the most components a mask can hold): the same numbers, dtype, count
+    rng = np.random.default_rng(5)
+    masks = [
+        ndimage.uniform_filter(rng.random((h, w)), size) > level
+        for h, w, size, level in zip(
+            rng.integers(1, 40, 300), rng.integers(1, 40, 300), rng.integers(1, 5, 300),
+            rng.uniform(0.3, 0.7, 300), strict=True,
+        )
+    ]  # fmt: skip
+    masks += [np.ones((1, 1), bool), np.zeros((3, 4), bool), np.ones((5, 6), bool)]
+    masks.append(np.add.outer(np.arange(33), np.arange(35)) % 2 == 0)
+    for mask in masks:
+        got, n = kernels.label4(mask)
+        want, n_want = ndimage.label(mask)
+        assert n == n_want
+        assert got.dtype == want.dtype
+        np.testing.assert_array_equal(got, want)
+
+
+def test_without_numba_the_components_are_scipys(numpy_only: None) -> None:
+    labels, n = kernels.label4(np.array([[1, 0, 1], [1, 0, 0]], bool))
+    assert n == 2
+    assert labels.tolist() == [[1, 0, 2], [1, 0, 0]]
+
+
 def test_views_of_an_image_compile_nothing_after_the_warm_up() -> None:
     # a detector's first frame takes as long as any other: a crop (a strided view) of a
     # depth image takes the form of the kernels compiled at the warm-up
