@@ -977,6 +977,7 @@ class LeafSegDetector:
         off = np.abs(project(lp, pts, centre, (normal,))[0])
         sig_p = f.sigma(p, zp)  # each point's depth noise
         inl = off <= 3.0 * sig_p + 0.002
+        inl = np.flatnonzero(inl)  # (the mask counted once for the five)
         lp, pts, zp, idx, sig_p = lp[inl], pts[inl], zp[inl], idx[inl], sig_p[inl]
         # Pass 2: each pixel covers an area ~ z^2 on the blade: weight by it.
         wts = zp**2
@@ -986,7 +987,10 @@ class LeafSegDetector:
         # Fragments of one blade (cut by an occluding petiole, twig or crease) join.
         lab_near = lab
         if f.flooded_by is not None:
-            lab_near = np.where(f.flooded_by > 0, remap[f.flooded_by], lab)
+            # (the few flooded pixels written over a copy: no pass over the whole image)
+            lab_near = lab.copy()
+            flooded = np.flatnonzero(f.flooded_by > 0)
+            lab_near.reshape(-1)[flooded] = remap[f.flooded_by.reshape(-1)[flooded]]
         # The depth noise's variance (weighted as the points) and the points per region.
         # Each normal's standard error, for the merge: the noise along it over the points'
         # spread across the blade (the tilt about the long axis, the less sure one).
