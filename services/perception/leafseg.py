@@ -1340,7 +1340,10 @@ class LeafSegDetector:
         reach = p.outline_reach_px * np.take(z_centre, ol) / k.fx_px
         # the blade's own boundary: its pixels with a 4-neighbour of another label
         on_edge = label_edges(lab).reshape(-1)[idx] & good[lp]
-        on_edge &= (idx // w + idx % w) % 2 == 0  # (a checkerboard: half of them)
+        # (a checkerboard: half of them; by a gather, not a division per pixel)
+        board = np.zeros(lab.shape, bool)
+        board[::2, ::2] = board[1::2, 1::2] = True
+        on_edge &= board.reshape(-1)[idx]
         il, ix, iy = lp[on_edge], sx[on_edge], sy[on_edge]
         ell, _ = _fit_outline(
             np.concatenate([ol, il]),
@@ -1741,7 +1744,7 @@ class LeafSegDetector:
         )
         nearest = groups[near[0], near[1]]
         nearest = _upsample2(nearest, (v1 - v0, u1 - u0))
-        comp, k = ndimage.label(mask & (nearest == 1))
+        comp, k = label4(mask & (nearest == 1))
         if k == 0:
             return None
         sizes = np.bincount(comp.reshape(-1))[1:]
