@@ -1,7 +1,7 @@
 """Per-label sums over the pixels of a depth image's regions, the watershed, the pixels
 its seeds reach, the box filter, the range gate, the decimation's block statistics, the
-full-resolution pixels under decimated ones, the normals and the edge tests, in one
-compiled pass each.
+full-resolution pixels under decimated ones, the normals, the edge tests, the connected
+components and each region's count, depth sum and box, in one compiled pass each.
 
 The default detector's fit (`leafseg`) reduces every region's points to a few sums: the
 weighted moments of the points, their offsets along a region's own axes, the normal
@@ -13,13 +13,15 @@ instead. The answers are the same either way: the moments, the curvature sums an
 watershed's labels bit for bit (the sums are taken in the same order), the projections
 to rounding (their dot products are not); the tests hold each kernel to its reference.
 The normals and the edge mask are float32 images, the same bit for bit too where the
-platform's powf is numpy's (the tilt's power). With them the detector runs 1.54x quicker
-indoors, 1.64x at the robot's home range and 1.49x outdoors (bench perception's held-out
-scenes, seeds 1000-1009, one core, the two ways interleaved frame by frame in one process,
-`kernels.COMPILED` switched between; the median of the per-frame ratios, two runs: 1.52
-and 1.54, 1.60 and 1.64, 1.49 and 1.49).
+platform's powf is numpy's (the tilt's power); the components and the region statistics
+are integers and ordered sums, the same as scipy's and numpy's. With them the detector
+runs 1.65x quicker indoors, 1.74x at the robot's home range and 1.68x outdoors (bench
+perception's held-out scenes, seeds 1000-1009, one core, the two ways interleaved frame by
+frame in one process, `kernels.COMPILED` switched between; the median of the per-frame
+ratios, two runs: 1.65 and 1.68, 1.74 and 1.74, 1.68 and 1.68).
 
-Labels are int64 in [0, m); label 0 is "no region" and is summed like any other.
+Labels are int64 in [0, m); label 0 is "no region" and is summed like any other (but for
+the depths `label_stats` leaves out).
 """
 
 from __future__ import annotations
