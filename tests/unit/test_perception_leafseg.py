@@ -733,6 +733,15 @@ def test_window_extremes_match_scipy_rank_filters() -> None:
             _window_extreme(lab, r, np.minimum),
             ndimage.minimum_filter(lab, size=size, mode="constant", cval=99),
         )
+    # on every other row and column only: the full windows' [::2, ::2], odd and even
+    # sides, radii past the image's side
+    for shape in ((37, 53), (36, 52), (1, 9), (9, 1), (3, 4)):
+        lab = rng.integers(0, 40, shape).astype(np.uint16)
+        for r in (1, 2, 3, 6):
+            for op in (np.maximum, np.minimum):
+                np.testing.assert_array_equal(
+                    _window_extreme(lab, r, op, grid=True), _window_extreme(lab, r, op)[::2, ::2]
+                )
 
 
 def test_batched_detections_check_every_row() -> None:
