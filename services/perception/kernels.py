@@ -517,12 +517,21 @@ def watershed_ift(cost: np.ndarray, markers: np.ndarray) -> np.ndarray:
         raise TypeError("only 8 and 16 unsigned inputs are supported")
     if cost.size >= 2**31:  # the queue's links are int32
         raise ValueError(f"an image of {cost.size} pixels is too large")
-    out = np.empty(cost.shape, markers.dtype)
-    # (in their own types: no widened copies of the images)
+    if markers.dtype.itemsize > 4 and markers.size:
+        info = np.iinfo(np.int32)
+        if int(markers.max()) > info.max or int(markers.min()) < info.min:
+            from scipy import ndimage
+
+            return ndimage.watershed_ift(cost, markers)
+    # (the cost in its own type and the markers as int32, as the detector's are: no
+    # widened copies of its images, and one compiled form per cost type)
+    out = np.empty(cost.shape, np.int32)
     _watershed_ift(
-        np.ascontiguousarray(cost).reshape(-1), np.ascontiguousarray(markers).reshape(-1), out
+        np.ascontiguousarray(cost).reshape(-1),
+        np.ascontiguousarray(markers, np.int32).reshape(-1),
+        out,
     )
-    return out
+    return out if markers.dtype == np.int32 else out.astype(markers.dtype)
 
 
 # --- connected components ----------------------------------------------------------------
