@@ -164,6 +164,17 @@ def test_the_compiled_passes_refuse_what_they_would_read_or_write_past() -> None
         kernels.curvature_sums(labels, *pts.T, np.ones(3), np.ones(2), np.ones(6), 6)
 
 
+@needs_numba
+def test_the_watershed_gives_wide_markers_back_in_their_type() -> None:
+    cost = np.array([[0, 3, 0], [5, 1, 2]], np.uint8)
+    for value in (7, 2**40):  # within int32, and past it (scipy's pass then)
+        markers = np.zeros((2, 3), np.int64)
+        markers[0, 0], markers[1, 2] = value, 2
+        got = kernels.watershed_ift(cost, markers)
+        assert got.dtype == np.int64
+        np.testing.assert_array_equal(got, ndimage.watershed_ift(cost, markers))
+
+
 def test_the_watershed_refuses_what_scipy_refuses() -> None:
     with pytest.raises(TypeError, match="unsigned"):
         kernels.watershed_ift(np.zeros((3, 3), np.float32), np.zeros((3, 3), np.int32))
