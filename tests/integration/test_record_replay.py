@@ -164,12 +164,20 @@ def test_replayed_camera_gives_fresh_candidates_and_two_runs_diff_clean(
                     time.sleep(0.1)
                 sub.undeclare()
                 rec.close()
-                # the replay says which keys no subscriber had matched when it began
-                log = (tmp_path / "perception.log").read_text()[-2000:]
-                assert rec.received == 4, done.stderr[-2000:] + log
                 with Recording(out) as r:
                     msgs = [decode(m.data, LeafCandidates) for m in r.messages()]
-                assert [m.frame_stamp_ns for m in msgs] == stamps
+                # on a failure: which frames came back, and what perception said it
+                # skipped (a frame replaced by a newer one before it was processed);
+                # the replay says which keys no subscriber had matched when it began
+                came = [
+                    (stamps.index(m.frame_stamp_ns) if m.frame_stamp_ns in stamps else None,
+                     m.dropped_frames)
+                    for m in msgs
+                ]  # fmt: skip
+                log = (tmp_path / "perception.log").read_text()[-2000:]
+                why = f"{out.name}: (frame, dropped so far) {came}\n{done.stderr[-2000:]}{log}"
+                assert rec.received == 4, why
+                assert [m.frame_stamp_ns for m in msgs] == stamps, why
                 for m in msgs:  # fresh: made now by the live perception, for recorded frames
                     assert m.header.source == "perception" and m.header.stamp_ns > started
                     assert len(m.candidates) == 3 and not m.error
