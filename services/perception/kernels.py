@@ -1498,8 +1498,7 @@ def _compile_all() -> None:
     outline_system(np.zeros((2, 5)), labels, *pts[:, :3].T, ones, np.zeros(3, bool))
     seed_reach(np.array([[1, 0], [1, 2]], np.int32), np.array([[1, 0], [0, 0]], bool))
     cost = np.zeros((2, 2), np.uint8)
-    for dtype in (np.int32, np.int16):
-        watershed_ift(cost, np.array([[1, 0], [0, 0]], dtype))
+    watershed_ift(cost, np.array([[1, 0], [0, 0]], np.int32))  # (any markers: as int32)
     block_stats(np.ones((4, 4), np.float32), 2)
     label4(np.array([[1, 0], [1, 1]], bool))
     box_mean(np.ones((4, 4), np.float32), 3)

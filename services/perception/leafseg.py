@@ -547,10 +547,16 @@ class LeafSegParams:
         cap = self.max_jump_sigma_px * pixel_m
         return self.jump_sigmas * np.minimum(sigma_m, cap) + self.jump_pixels * pixel_m
 
+    def noise_terms(self, fx_px: float) -> tuple[float, float]:
+        """(coef, floor) of the noise model: sigma(z) = sqrt((z^2 coef)^2 + floor)."""
+        coef = self.subpixel * self.noise_factor / (fx_px * self.baseline_m)
+        return coef, self.depth_unit_m**2 / 12.0
+
     def sigma_m(self, z_m: np.ndarray | float, fx_px: float) -> np.ndarray | float:
         """RMS depth noise at `z_m`, quantisation included."""
-        noise = np.square(z_m) * (self.subpixel * self.noise_factor / (fx_px * self.baseline_m))
-        return np.sqrt(noise**2 + self.depth_unit_m**2 / 12.0)
+        coef, floor = self.noise_terms(fx_px)
+        noise = np.square(z_m) * coef
+        return np.sqrt(noise**2 + floor)
 
 
 def parse_params(items: Sequence[str]) -> dict[str, Any]:
@@ -842,11 +848,12 @@ class LeafSegDetector:
         # of an edge there, and is not taken as one. Not where the window is not grown:
         # indoors (tuning seeds 0-29) it cost precision 0.902 -> 0.891 for recall 0.918 ->
         # 0.923, as branches beside invalid bands turned smooth.
+        noise_coef, noise_floor = p.noise_terms(f.full_k.fx_px)
         terms = EdgeTerms(
             window=s,
             fx_px=k.fx_px,
-            noise_coef=p.subpixel * p.noise_factor / (f.full_k.fx_px * p.baseline_m),
-            noise_floor=p.depth_unit_m**2 / 12.0,
+            noise_coef=noise_coef,
+            noise_floor=noise_floor,
             decimation=f.d,
             bend_coef=0.05 * s,
             min_cos=math.cos(math.radians(p.edge_tilt_max_deg)),

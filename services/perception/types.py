@@ -137,7 +137,8 @@ class Detection:
             if pix is not None:
                 pix = np.asarray(pix, dtype=np.int64).reshape(-1)
                 pix.setflags(write=False)
-            # (the frozen fields set at once, as the dataclass's own __init__ would)
+            # (the frozen fields written into the instance's dict at once, not one
+            # object.__setattr__ per field)
             d.__dict__.update(position_m=pos[i], quat_xyzw=quat[i], stem_m=stem[i],
                               pixel_indices=pix, **fields)  # fmt: skip
             out.append(d)

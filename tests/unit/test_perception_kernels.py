@@ -472,12 +472,19 @@ def test_the_edge_mask_equals_the_numpy_passes_to_the_last_bit(
     assert smooth[:, 30:].any() == bool(tilt)
 
 
-def test_without_numba_the_edges_are_the_numpy_passes(numpy_only: None) -> None:
-    args = _edge_case(0, True, 2.0)
+def test_without_numba_the_edges_are_the_numpy_passes(
+    numpy_only: None, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def compiled(*_: object) -> None:
+        raise AssertionError("a compiled pass ran with numba off")
+
+    monkeypatch.setattr(kernels, "_normals", compiled)
+    monkeypatch.setattr(kernels, "_edge_mask", compiled)
+    args = _edge_case(0, True, 2.0)  # (its normals through image_normals, numba off)
     smooth, jump_thr = kernels.edge_mask(*args)
-    want_smooth, want_thr = kernels.edge_mask_numpy(*args)
-    np.testing.assert_array_equal(smooth, want_smooth)
-    np.testing.assert_array_equal(jump_thr, want_thr)
+    assert not smooth[:, 26:28].any()  # the step down the middle
+    assert smooth[:, :24].mean() > 0.05
+    assert jump_thr.dtype == np.float32 and np.all(jump_thr >= 0)
 
 
 @needs_numba
