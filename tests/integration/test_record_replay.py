@@ -175,7 +175,11 @@ def test_replayed_camera_gives_fresh_candidates_and_two_runs_diff_clean(
                     for m in msgs
                 ]  # fmt: skip
                 log = (tmp_path / "perception.log").read_text()[-2000:]
-                why = f"{out.name}: (frame, dropped so far) {came}\n{done.stderr[-2000:]}{log}"
+                state = "running" if perception.poll() is None else f"exited {perception.poll()}"
+                why = (
+                    f"{out.name}: (frame, dropped so far) {came}; perception {state}\n"
+                    f"{done.stderr[-2000:]}{log}"
+                )
                 assert rec.received == 4, why
                 assert [m.frame_stamp_ns for m in msgs] == stamps, why
                 for m in msgs:  # fresh: made now by the live perception, for recorded frames
