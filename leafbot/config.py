@@ -75,6 +75,8 @@ class CameraSection(_Section, frozen=True):
 class PerceptionSection(_Section, frozen=True):
     method: Literal["paper", "default"] = "default"
     max_points: Annotated[int, msgspec.Meta(gt=0)] = 2_000_000
+    # a warning in the log once no depth frame has come for this long (0: never)
+    silence_warn_s: Annotated[float, msgspec.Meta(ge=0)] = 3.0
     paper: dict[str, Any] = {}
     # the default method's parameters for the robot's service (and bench capture), over
     # the detector's own defaults (which `leafbot detect` and bench perception use)

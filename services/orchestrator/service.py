@@ -468,6 +468,7 @@ class Orchestrator:
         t0_ns = time.time_ns()
         t0 = time.monotonic()
         deadline = t0 + self.cfg.perception_timeout_s
+        count0 = self.candidates.count
         while True:
             self.check_interrupt()
             msg = self.candidates.wait_for(lambda m: m.frame_stamp_ns > t0_ns, timeout_s=0.1)
@@ -483,8 +484,28 @@ class Orchestrator:
             if time.monotonic() > deadline:
                 raise StepFailed(
                     f"no fresh candidates within {self.cfg.perception_timeout_s:.0f} s "
-                    "(perception or camera silent)"
+                    f"(perception or camera silent: {self._candidates_seen(t0_ns, count0)})"
                 )
+
+    def _candidates_seen(self, t0_ns: int, count0: int) -> str:
+        """What came from perception while waiting for a frame taken after `t0_ns`."""
+        n = self.candidates.count - count0
+        last = self.candidates.get()
+        if n == 0:
+            return (
+                "no candidates message came"
+                if last is None
+                else (
+                    f"no candidates message came; the last, before the wait, was for frame "
+                    f"{last.frame_seq}"
+                )
+            )
+        assert last is not None
+        age_s = (t0_ns - last.frame_stamp_ns) / 1e9
+        return (
+            f"{n} candidates messages came, all for frames taken before the request; the "
+            f"newest, frame {last.frame_seq}, {age_s:.1f} s before it"
+        )
 
     # --- state actions ------------------------------------------------------------------
     def do_home(self) -> None:

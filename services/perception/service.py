@@ -164,6 +164,8 @@ def run(ctx: ServiceContext) -> None:
     cond = threading.Condition()
     counters = {"dropped": 0, "processed": 0}
 
+    watch = FrameWatch(cfg.silence_warn_s)
+
     def on_frame(frame: DepthFrame) -> None:
         with cond:
             if slot[0] is not None:
@@ -178,8 +180,45 @@ def run(ctx: ServiceContext) -> None:
         with cond:
             if slot[0] is None:
                 cond.wait(0.1)
+                if slot[0] is None:
+                    watch.check(time.monotonic())
                 continue
             frame, slot[0] = slot[0], None
             dropped = counters["dropped"]
+        watch.arrived(frame.header.seq, time.monotonic())
         pub.put(process(detector, frame, pub.header("camera"), dropped))
         counters["processed"] += 1
+
+
+class FrameWatch:
+    """Says in the log when depth frames stop coming (once, after `warn_after_s`) and when
+    they come back, with the gap and the frames on either side of it: a lost link or a stuck
+    camera shows in perception's log, not only as an orchestrator's timeout."""
+
+    def __init__(self, warn_after_s: float) -> None:
+        self.warn_after_s = warn_after_s
+        self.last_seq: int | None = None
+        self.last_t: float | None = None
+        self.warned = False
+
+    def check(self, now: float) -> bool:
+        """True (and a warning) the first time the silence passes `warn_after_s`."""
+        if self.warned or self.last_t is None or self.warn_after_s <= 0:
+            return False
+        silent_s = now - self.last_t
+        if silent_s < self.warn_after_s:
+            return False
+        self.warned = True
+        log.warning("no depth frame for %.1f s (the last was frame %d)", silent_s, self.last_seq)
+        return True
+
+    def arrived(self, seq: int, now: float) -> None:
+        if self.warned and self.last_t is not None:
+            log.info(
+                "depth frames back after %.1f s: frame %d (the last before the gap was %d)",
+                now - self.last_t,
+                seq,
+                self.last_seq,
+            )
+        self.warned = False
+        self.last_seq, self.last_t = seq, now

@@ -451,7 +451,7 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
         report(record_property, "link_up_trial_resumed_after_s", round(resumed["t"] - up, 2))
     trial.join(200.0)
     assert result and isinstance(result[0], dict), f"the trial did not end: {result}"
-    assert not result[0]["ended_because"].startswith("fault"), result[0]
+    assert not result[0]["ended_because"].startswith("fault"), f"{result[0]}\n{hosts.logs(40)}"
     # and a next trial runs over the restored link
     summary = hosts.conduct(trial=2, seed=8)
     assert summary["trial"] == 2

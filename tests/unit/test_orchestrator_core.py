@@ -838,3 +838,59 @@ def test_a_recheck_keeps_nothing_of_the_first_answer():
     orch.do_check()
     assert t.label != "viable" and "shorter" in t.reason and t.offset_joints_rad is None
     assert sent[-1][0] == "checked" and sent[-1][1].startswith("not viable")
+
+
+def test_a_perception_timeout_says_what_came_while_it_waited() -> None:
+    """No fresh candidates in time: the fault's reason tells a silent perception (nothing
+    came) from one answering only for stale frames (a camera or link that lags), with the
+    newest frame's age; a frame taken after the request ends the wait."""
+    import threading
+    import time
+
+    import msgspec
+
+    from leafbot.schemas import Header, LeafCandidates
+    from leafbot.services.orchestrator.service import StepFailed
+
+    orch = _offline_orchestrator()
+    orch.cfg = msgspec.structs.replace(orch.cfg, perception_timeout_s=0.3)
+
+    def answer(seq: int, stamp_ns: int) -> LeafCandidates:
+        return LeafCandidates(header=Header(stamp_ns=0, seq=seq, frame_id="camera", source="t"),
+                              frame_seq=seq, frame_stamp_ns=stamp_ns,
+                              camera_pose=Pose(position=(0, 0, 0)), method="t", candidates=[],
+                              timing_ms={"total": 10.0})  # fmt: skip
+
+    with pytest.raises(StepFailed) as silent:
+        orch.perceive_fresh()
+    assert "no candidates message came)" in str(silent.value)
+    stale_ns = time.time_ns() - 2_000_000_000  # a frame taken 2 s before the request
+    orch.candidates.set(answer(4, stale_ns))
+    with pytest.raises(StepFailed) as before:
+        orch.perceive_fresh()
+    assert "the last, before the wait, was for frame 4" in str(before.value)
+    stop = threading.Event()
+
+    def stale_answers() -> None:
+        seq = 5
+        while not stop.wait(0.05):
+            orch.candidates.set(answer(seq, stale_ns))
+            seq += 1
+
+    feeder = threading.Thread(target=stale_answers)
+    feeder.start()
+    try:
+        with pytest.raises(StepFailed) as lagging:
+            orch.perceive_fresh()
+    finally:
+        stop.set()
+        feeder.join()
+    why = str(lagging.value)
+    assert "candidates messages came, all for frames taken before the request" in why
+    newest = orch.candidates.get()
+    assert newest is not None and f"frame {newest.frame_seq}, " in why
+    age_s = float(why.split(f"frame {newest.frame_seq}, ")[1].split(" s before")[0])
+    assert 1.9 < age_s < 10.0  # 2 s and the two timeouts before this wait
+    fresh = answer(99, time.time_ns() + 1_000_000)
+    threading.Timer(0.05, orch.candidates.set, (fresh,)).start()
+    assert orch.perceive_fresh() is fresh

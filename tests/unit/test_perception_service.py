@@ -67,3 +67,30 @@ def test_a_detector_that_raises_costs_one_frame_not_the_service(caplog) -> None:
     assert out.error.startswith("detector failed: IndexError")
     assert "total" in out.timing_ms
     assert any("frame 7" in r.getMessage() and r.exc_info for r in caplog.records)
+
+
+def test_frame_watch_warns_once_per_gap_and_says_when_frames_come_back(caplog) -> None:
+    import logging
+
+    from leafbot.services.perception.service import FrameWatch
+
+    w = FrameWatch(3.0)
+    assert not w.check(100.0)  # nothing has come yet: no gap to speak of
+    w.arrived(7, 100.0)
+    with caplog.at_level(logging.INFO, logger="leafbot.perception"):
+        assert not w.check(102.9)
+        assert w.check(103.1)
+        assert not w.check(110.0)  # one warning per gap
+        w.arrived(9, 111.0)
+        w.arrived(10, 111.1)  # no gap: nothing said
+        assert not w.check(113.0)
+        assert w.check(114.2)  # a second gap warns again
+    said = [r.getMessage() for r in caplog.records]
+    assert said == [
+        "no depth frame for 3.1 s (the last was frame 7)",
+        "depth frames back after 11.0 s: frame 9 (the last before the gap was 7)",
+        "no depth frame for 3.1 s (the last was frame 10)",
+    ]
+    off = FrameWatch(0.0)  # 0: never warns
+    off.arrived(1, 0.0)
+    assert not off.check(1e9)
