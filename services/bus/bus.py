@@ -30,6 +30,11 @@ T = TypeVar("T")
 
 log = logging.getLogger("leafbot.bus")
 
+# A put that takes longer than this is logged: a publisher that blocks when congested waits
+# while the link is full or down (until Zenoh closes the transport), and a service whose
+# loop stalls there should say so.
+SLOW_PUT_S = 0.5
+
 
 @dataclass
 class BusStats:
@@ -71,7 +76,16 @@ class TypedPublisher:
         self.put_bytes(encode(message))
 
     def put_bytes(self, payload: bytes) -> None:
+        t0 = time.monotonic()
         self._publisher.put(payload, encoding=ENCODING)
+        took_s = time.monotonic() - t0
+        if took_s > SLOW_PUT_S:  # a blocking put waited on a full link: say so
+            log.warning(
+                "a put on %s waited %.1f s (%d bytes): the link is congested or down",
+                self.key,
+                took_s,
+                len(payload),
+            )
         self._bus.stats.published[self.key] += 1
 
     def close(self) -> None:

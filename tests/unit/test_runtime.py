@@ -88,3 +88,36 @@ def test_recent_answers_keep_the_last_few_by_id() -> None:
     assert answers.get("c0") is None  # the oldest went
     assert [answers.get(f"c{i}") for i in (1, 2, 3)] == [1, 2, 3]
     assert answers.get("") is None
+
+
+def test_a_put_that_waits_on_the_link_is_logged(caplog) -> None:
+    """A blocking put that waits (a full or lost link) says so with the key and the wait; a
+    quick one says nothing. Either way the message counts as published."""
+    import logging
+    import time
+    from types import SimpleNamespace
+
+    from leafbot.services.bus import bus as busmod
+
+    class Publisher:
+        def __init__(self, wait_s: float) -> None:
+            self.wait_s = wait_s
+
+        def put(self, payload: bytes, encoding: object) -> None:
+            time.sleep(self.wait_s)
+
+    stats = busmod.BusStats()
+    fake_bus = SimpleNamespace(key=lambda suffix: f"leafbot/r1/{suffix}", stats=stats)
+    slow = busmod.TypedPublisher(
+        fake_bus, "perception/candidates", Publisher(busmod.SLOW_PUT_S + 0.1)
+    )
+    quick = busmod.TypedPublisher(fake_bus, "camera/depth", Publisher(0.0))
+    with caplog.at_level(logging.WARNING, logger="leafbot.bus"):
+        quick.put_bytes(b"x" * 10)
+        assert not caplog.records
+        slow.put_bytes(b"x" * 1234)
+    (said,) = [r.getMessage() for r in caplog.records]
+    assert said.startswith("a put on leafbot/r1/perception/candidates waited ")
+    assert "s (1234 bytes): the link is congested or down" in said
+    assert stats.published["leafbot/r1/perception/candidates"] == 1
+    assert stats.published["leafbot/r1/camera/depth"] == 1
