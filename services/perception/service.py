@@ -186,8 +186,16 @@ def run(ctx: ServiceContext) -> None:
             frame, slot[0] = slot[0], None
             dropped = counters["dropped"]
         watch.arrived(frame.header.seq, time.monotonic())
-        pub.put(process(detector, frame, pub.header("camera"), dropped))
+        result = process(detector, frame, pub.header("camera"), dropped)
+        pub.put(result)
         counters["processed"] += 1
+        log.debug(
+            "frame %d: %d candidates in %.1f ms, published (%d skipped so far)",
+            frame.header.seq,
+            len(result.candidates),
+            result.timing_ms.get("total", 0.0),
+            dropped,
+        )
 
 
 class FrameWatch:

@@ -123,7 +123,8 @@ def test_replayed_camera_gives_fresh_candidates_and_two_runs_diff_clean(
             w.write("leafbot/r1/camera/depth", encode(synthetic.leaf_frame(i + 1, t)), t)
             w.write("leafbot/r1/arm/state", encode(synthetic.arm_state(i + 1, t)), t)
     perception = _start(
-        [*leafbot_cmd, "perception", "--connect", router],
+        # at debug it logs each frame it answers: a failure shows which it never got
+        [*leafbot_cmd, "perception", "--connect", router, "--set", 'log_level="debug"'],
         child_env,
         tmp_path / "perception.log",
     )
