@@ -84,6 +84,14 @@ def register(subparsers, mcap_subparsers) -> None:
         "--attempt", metavar="N", help="only retrieval attempt N (or TRIAL.N) of the recording"
     )
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument(
+        "--linger",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="keep the session open this long after the last message, so the router reads "
+        "it before the connection closes (default 1.0 s)",
+    )
     p.set_defaults(func=_replay)
 
     p = subparsers.add_parser(

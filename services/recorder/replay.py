@@ -416,6 +416,12 @@ def replay_command(args) -> int:
                     control=control,
                     progress=progress_printer() if not args.quiet else None,
                 )
+            # Closing right after the last put lost that message (a 0.8 MB frame) in 1 of 40
+            # replays on a loaded machine: it never reached a subscriber. Zenoh has no
+            # flush; the session stays open a while, so the router reads it first. (A
+            # likely cause, not proven: a socket closed with unread data resets the
+            # connection, and the router loses what it had not read yet.)
+            time.sleep(max(0.0, args.linger))
             for p in publishers.values():
                 p.undeclare()
     except RecorderError as exc:
