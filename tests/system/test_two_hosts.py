@@ -23,6 +23,9 @@ from pathlib import Path
 
 import pytest
 
+from leafbot.schemas import keys
+from leafbot.services.recorder.reading import Recording
+
 pytestmark = pytest.mark.system
 
 REPO = Path(__file__).resolve().parents[2]
@@ -315,13 +318,28 @@ def report(record_property: object, name: str, value: object) -> None:
     record_property(name, value)  # type: ignore[operator]
 
 
+def _tx_bytes(ns: str, dev: str) -> int:
+    return int(_sh("ip", "netns", "exec", ns, "cat", f"/sys/class/net/{dev}/statistics/tx_bytes")
+               .stdout)  # fmt: skip
+
+
 def test_a_trial_completes_across_the_link(hosts: TwoHosts, record_property: object) -> None:
+    sent_before = _tx_bytes(hosts.robot, hosts.robot_dev)
     t0 = time.monotonic()
     summary = hosts.conduct(trial=1, seed=5)
     assert summary["trial"] == 1
     report(record_property, "trial_s", round(time.monotonic() - t0, 1))
     for name, p in hosts.procs.items():
         assert p.poll() is None, f"{name} exited\n{hosts.logs()}"
+    # The depth frames cross the link as they would between two machines: at least the
+    # ones the laptop recorded did (Zenoh's shared memory, on by default within one host,
+    # once carried them around it: 1 MB crossed for 100 MB of frames).
+    hosts.kill_all()  # the recorder closes its file
+    with Recording(hosts.tmp / "laptop.mcap") as r:
+        frames = sum(1 for _ in r.messages(keys=[f"**/{keys.CAMERA_DEPTH}"]))
+    sent = _tx_bytes(hosts.robot, hosts.robot_dev) - sent_before
+    report(record_property, "link_mb_per_recorded_frame", round(sent / 1e6 / max(frames, 1), 2))
+    assert frames > 10 and sent > frames * 800_000, (frames, sent)
 
 
 def test_kill_9_of_each_service_is_seen_within_1_s_and_it_rejoins(
