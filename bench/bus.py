@@ -79,9 +79,10 @@ def make_frame(depth: np.ndarray, header: object) -> object:
 def _bus(endpoint: str, service: str) -> object:
     from leafbot.services.bus import Bus, ZenohSettings
 
-    settings = ZenohSettings(
-        mode="client", connect=(endpoint,), extra={"connect/timeout_ms": 10000}
-    )
+    extra: dict[str, object] = {"connect/timeout_ms": 10000}
+    if os.environ.get(NO_SHM_ENV):  # as two hosts: no shared memory between the sessions
+        extra["transport/shared_memory/enabled"] = False
+    settings = ZenohSettings(mode="client", connect=(endpoint,), extra=extra)
     return Bus.open(settings, ROBOT, service)
 
 
@@ -187,8 +188,14 @@ def _spawn(prefix: list[str], args: list[str]) -> subprocess.Popen[str]:
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        env=dict(os.environ, PYTHONUNBUFFERED="1", **({NO_SHM_ENV: "1"} if prefix else {})),
     )
+
+
+# Set for the veth measurement's processes: Zenoh's shared memory, on by default between
+# the processes of one host (and network namespaces are one host), would carry the frames
+# around the veth link.
+NO_SHM_ENV = "LEAFBOT_BENCH_NO_SHM"
 
 
 def _role_args(role: str, endpoint: str, frames: int, rate_hz: float) -> list[str]:

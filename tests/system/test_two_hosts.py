@@ -34,6 +34,7 @@ ENDPOINT = f"tcp/{ROBOT_ADDR}:7447"
 ROBOT_SERVICES = ("world", "arm", "cutter", "camera")
 LAPTOP_SERVICES = ("recorder", "perception", "orchestrator")
 TIME_SCALE = 10
+NO_SHM = "no shared memory"  # a third `hosts` parameter: see the fixture
 
 # Runs in a namespace: prints one JSON line per liveliness change, orchestrator state,
 # cutter arming and arm motion change (with time.time()), so the test can time what it
@@ -141,6 +142,8 @@ class TwoHosts:
     tmp: Path
     time_scale: float = TIME_SCALE
     sets: tuple[str, ...] = ()  # more configuration for every service
+    # every client's Zenoh config: the laptop's, or (`no_shm`) a copy without shared memory
+    zcfg: Path = REPO / "config" / "zenoh" / "laptop-client.json5"
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
     helpers: list[subprocess.Popen[str]] = field(default_factory=list)
 
@@ -152,7 +155,7 @@ class TwoHosts:
 
     def start(self, name: str) -> None:
         ns = self.ns_of(name)
-        zcfg = REPO / "config" / "zenoh" / "laptop-client.json5"
+        zcfg = self.zcfg
         cmd = [*self.exec_prefix(ns), sys.executable, "-m", "leafbot", name]
         sets = [
             f"sim.time_scale={self.time_scale}",
@@ -187,7 +190,7 @@ class TwoHosts:
                 time.sleep(0.1)
 
     def observer(self, ns: str) -> Observer:
-        zcfg = REPO / "config" / "zenoh" / "laptop-client.json5"
+        zcfg = self.zcfg
         p = subprocess.Popen(
             [*self.exec_prefix(ns), sys.executable, "-c", OBSERVER, ENDPOINT, str(zcfg)],
             stdin=subprocess.PIPE,
@@ -202,7 +205,7 @@ class TwoHosts:
         return obs
 
     def conduct(self, trial: int, seed: int, timeout_s: float = 240.0, reset: bool = False) -> dict:
-        zcfg = REPO / "config" / "zenoh" / "laptop-client.json5"
+        zcfg = self.zcfg
         done = subprocess.run(
             [
                 *self.exec_prefix(self.laptop),
@@ -253,8 +256,16 @@ class TwoHosts:
 @pytest.fixture
 def hosts(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[TwoHosts]:
     """The two hosts, up; a test may ask for another time scale and more configuration
-    (`@pytest.mark.parametrize("hosts", [(1.0, ("key=value",))], indirect=True)`)."""
-    time_scale, sets = getattr(request, "param", (TIME_SCALE, ()))
+    (`@pytest.mark.parametrize("hosts", [(1.0, ("key=value",))], indirect=True)`), and for
+    no shared memory (a third element, `NO_SHM`).
+
+    Zenoh uses shared memory between the processes of one host, which two network
+    namespaces are: with it, the depth frames do not cross the veth link at all (0.84 MB
+    crossed for 131 recorded frames). Without it they cross as between two machines, but
+    then the link-down test fails 3 runs in 5 (see its docstring), so only the trial test
+    runs that way for now."""
+    time_scale, sets, *rest = getattr(request, "param", (TIME_SCALE, ()))
+    no_shm = bool(rest) and rest[0] == NO_SHM
     if os.geteuid() != 0:
         pytest.skip("needs root (ip netns)")
     if not shutil.which("ip"):
@@ -269,6 +280,13 @@ def hosts(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[TwoHosts]:
         time_scale,
         tuple(sets),
     )
+    if no_shm:
+        text = h.zcfg.read_text()
+        assert text.count("link: {") == 1, "the laptop config's layout changed"
+        h.zcfg = tmp_path / "laptop-client-no-shm.json5"
+        h.zcfg.write_text(
+            text.replace("link: {", "shared_memory: { enabled: false },\n    link: {")
+        )
     try:
         _sh("ip", "netns", "add", h.robot)
         _sh("ip", "netns", "add", h.laptop)
@@ -323,6 +341,7 @@ def _tx_bytes(ns: str, dev: str) -> int:
                .stdout)  # fmt: skip
 
 
+@pytest.mark.parametrize("hosts", [(TIME_SCALE, (), NO_SHM)], indirect=True)
 def test_a_trial_completes_across_the_link(hosts: TwoHosts, record_property: object) -> None:
     sent_before = _tx_bytes(hosts.robot, hosts.robot_dev)
     t0 = time.monotonic()
@@ -332,8 +351,7 @@ def test_a_trial_completes_across_the_link(hosts: TwoHosts, record_property: obj
     for name, p in hosts.procs.items():
         assert p.poll() is None, f"{name} exited\n{hosts.logs()}"
     # The depth frames cross the link as they would between two machines: at least the
-    # ones the laptop recorded did (Zenoh's shared memory, on by default within one host,
-    # once carried them around it: 1 MB crossed for 100 MB of frames).
+    # ones the laptop recorded did (with shared memory this fails: 0.84 MB for 131 frames).
     hosts.kill_all()  # the recorder closes its file
     with Recording(hosts.tmp / "laptop.mcap") as r:
         frames = sum(1 for _ in r.messages(keys=[f"**/{keys.CAMERA_DEPTH}"]))
@@ -386,6 +404,13 @@ def test_trial_completes_with_100_ms_latency_and_5_percent_loss(
 def test_link_down_5_s_faults_safely_and_the_system_recovers(
     hosts: TwoHosts, record_property: object
 ) -> None:
+    """Runs with shared memory (see `hosts`): its frames do not cross the link. Without it
+    (2026-12-24) this failed 3 runs of 5, twice more with the frames at a lower priority
+    than the states: "the cutter stayed armed with the orchestrator gone". The cutter had
+    disarmed 1.0 s after the cut (its log), but its status did not reach the robot's own
+    observer within 2 s: the robot's router, forwarding into the dead laptop sessions,
+    held it, and the camera's puts waited 2.9-5.0 s. In another of those runs the trial
+    summary after the resume reached the laptop's recorder but not the conductor."""
     robot_side = hosts.observer(hosts.robot)
     laptop_side = hosts.observer(hosts.laptop)
     assert robot_side.wait(60.0, kind="armed"), "no cutter status on the robot's side"
@@ -577,7 +602,7 @@ s.close()
 def test_garbage_on_every_key_is_counted_and_every_service_keeps_serving(
     hosts: TwoHosts, record_property: object
 ) -> None:
-    zcfg = REPO / "config" / "zenoh" / "laptop-client.json5"
+    zcfg = hosts.zcfg
     done = subprocess.run(
         [*hosts.exec_prefix(hosts.laptop), sys.executable, "-c", GARBAGE, ENDPOINT, str(zcfg)],
         capture_output=True,
