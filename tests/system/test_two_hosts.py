@@ -405,12 +405,13 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     hosts: TwoHosts, record_property: object
 ) -> None:
     """Runs with shared memory (see `hosts`): its frames do not cross the link. Without it
-    (2026-12-24) this failed 3 runs of 5, twice more with the frames at a lower priority
-    than the states: "the cutter stayed armed with the orchestrator gone". The cutter had
-    disarmed 1.0 s after the cut (its log), but its status did not reach the robot's own
-    observer within 2 s: the robot's router, forwarding into the dead laptop sessions,
-    held it, and the camera's puts waited 2.9-5.0 s. In another of those runs the trial
-    summary after the resume reached the laptop's recorder but not the conductor."""
+    (2026-12-24) this failed 3 runs of 5, and 3 of 5 again with the frames at a lower
+    priority than the states. Five of those six said "the cutter stayed armed with the
+    orchestrator gone": the cutter had disarmed 1.0 s after the cut (its log), but its
+    status did not reach the robot's own observer within 2 s. The robot's router held it
+    while it forwarded into the dead laptop sessions, and the camera's puts waited
+    2.9-5.0 s. In the sixth, the trial summary after the resume reached the laptop's
+    recorder but not the conductor."""
     robot_side = hosts.observer(hosts.robot)
     laptop_side = hosts.observer(hosts.laptop)
     assert robot_side.wait(60.0, kind="armed"), "no cutter status on the robot's side"
