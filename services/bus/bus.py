@@ -102,6 +102,8 @@ class Bus:
         self.service = service
         self.stats = BusStats()
         self._entities: list[Any] = []
+        # full key -> [handler, zenoh subscriber] of each typed subscription (for `renew`)
+        self._typed_subs: dict[str, list[list[Any]]] = {}
         self._closed = False
         self._seq = 0
         self._seq_lock = threading.Lock()
@@ -196,7 +198,30 @@ class Bus:
 
         sub = self.session.declare_subscriber(full, on_sample)
         self._entities.append(sub)
+        self._typed_subs.setdefault(full, []).append([on_sample, sub])
         return sub
+
+    def renew(self, suffix: str) -> int:
+        """Declare this bus's subscriptions on ``leafbot/<robot>/<suffix>`` afresh (undeclare,
+        then declare with the same handler); the number renewed.
+
+        For a subscription that has gone quiet although its publisher is alive: after a lost
+        link came back, a laptop session's subscriber now and then got nothing more on one
+        key while the session was back (perception's depth frames; a demo conductor's trial
+        summary, which the laptop's recorder did get). A fresh declaration tells the router
+        again."""
+        renewed = 0
+        for entry in self._typed_subs.get(self.key(suffix), []):
+            on_sample, old = entry
+            try:
+                old.undeclare()
+            except Exception as exc:  # already gone with its session: declare anew anyway
+                log.debug("renew %s: undeclare: %s", suffix, exc)
+            new = self.session.declare_subscriber(self.key(suffix), on_sample)
+            self._entities = [new if e is old else e for e in self._entities]
+            entry[1] = new
+            renewed += 1
+        return renewed
 
     def subscribe_raw(self, key_expr: str, callback: Callable[[zenoh.Sample], None]) -> Any:
         """Every sample on a full key expression, undecoded (the recorder's view)."""

@@ -469,6 +469,7 @@ class Orchestrator:
         t0 = time.monotonic()
         deadline = t0 + self.cfg.perception_timeout_s
         count0 = self.candidates.count
+        renewed = False
         while True:
             self.check_interrupt()
             msg = self.candidates.wait_for(lambda m: m.frame_stamp_ns > t0_ns, timeout_s=0.1)
@@ -481,6 +482,17 @@ class Orchestrator:
                     self.run.perception_s += spent
                     self.run.attempt_perception_s += spent
                 return msg
+            quiet = self.candidates.count == count0
+            if quiet and not renewed and time.monotonic() > t0 + self.cfg.perception_timeout_s / 2:
+                # nothing at all from perception for half the wait: declare the
+                # subscription afresh, in case the router lost it (see `Bus.renew`)
+                renewed = True
+                n = self.ctx.bus.renew(keys.PERCEPTION_CANDIDATES)
+                log.warning(
+                    "no candidates message for %.1f s: renewed %d subscription(s)",
+                    time.monotonic() - t0,
+                    n,
+                )
             if time.monotonic() > deadline:
                 raise StepFailed(
                     f"no fresh candidates within {self.cfg.perception_timeout_s:.0f} s "

@@ -181,7 +181,15 @@ def run(ctx: ServiceContext) -> None:
             if slot[0] is None:
                 cond.wait(0.1)
                 if slot[0] is None:
-                    watch.check(time.monotonic())
+                    now = time.monotonic()
+                    watch.check(now)
+                    if watch.renew_due(now):
+                        n = ctx.bus.renew(keys.CAMERA_DEPTH)
+                        log.warning(
+                            "still no depth frame after %.1f s: renewed %d subscription(s)",
+                            now - (watch.last_t or now),
+                            n,
+                        )
                 continue
             frame, slot[0] = slot[0], None
             dropped = counters["dropped"]
@@ -203,11 +211,27 @@ class FrameWatch:
     they come back, with the gap and the frames on either side of it: a lost link or a stuck
     camera shows in perception's log, not only as an orchestrator's timeout."""
 
-    def __init__(self, warn_after_s: float) -> None:
+    def __init__(self, warn_after_s: float, renew_max_s: float = 60.0) -> None:
         self.warn_after_s = warn_after_s
+        self.renew_max_s = renew_max_s
         self.last_seq: int | None = None
         self.last_t: float | None = None
         self.warned = False
+        self._renew_at: float | None = None
+
+    def renew_due(self, now: float) -> bool:
+        """True when the subscription should be declared afresh: at twice the warning's
+        silence, then after each doubled wait (capped at `renew_max_s`), until a frame
+        comes (see `Bus.renew`)."""
+        if self.last_t is None or self.warn_after_s <= 0:
+            return False
+        if self._renew_at is None:
+            self._renew_at = self.last_t + 2 * self.warn_after_s
+        if now < self._renew_at:
+            return False
+        wait = min(2 * (self._renew_at - self.last_t), self.renew_max_s)
+        self._renew_at = now + wait
+        return True
 
     def check(self, now: float) -> bool:
         """True (and a warning) the first time the silence passes `warn_after_s`."""
@@ -229,4 +253,5 @@ class FrameWatch:
                 self.last_seq,
             )
         self.warned = False
+        self._renew_at = None
         self.last_seq, self.last_t = seq, now

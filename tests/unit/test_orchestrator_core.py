@@ -285,8 +285,15 @@ def _offline_orchestrator(published: list | None = None, all_alive: bool = False
     put = published.append if published is not None else (lambda m: None)
 
     class Bus:
+        def __init__(self) -> None:
+            self.renewed: list[str] = []
+
         def publisher(self, key):
             return SimpleNamespace(put=put, header=lambda f="": None)
+
+        def renew(self, suffix):
+            self.renewed.append(suffix)
+            return 1
 
     ctx = SimpleNamespace(
         config=config.load(environ={}), bus=Bus(), stop=threading.Event(), **ctx_fields
@@ -849,7 +856,7 @@ def test_a_perception_timeout_says_what_came_while_it_waited() -> None:
 
     import msgspec
 
-    from leafbot.schemas import Header, LeafCandidates
+    from leafbot.schemas import Header, LeafCandidates, keys
     from leafbot.services.orchestrator.service import StepFailed
 
     orch = _offline_orchestrator()
@@ -861,14 +868,18 @@ def test_a_perception_timeout_says_what_came_while_it_waited() -> None:
                               camera_pose=Pose(position=(0, 0, 0)), method="t", candidates=[],
                               timing_ms={"total": 10.0})  # fmt: skip
 
+    orch.ctx.bus.renewed = []
     with pytest.raises(StepFailed) as silent:
         orch.perceive_fresh()
     assert "no candidates message came)" in str(silent.value)
+    # half the wait with nothing at all: the subscription was declared afresh, once
+    assert orch.ctx.bus.renewed == [keys.PERCEPTION_CANDIDATES]
     stale_ns = time.time_ns() - 2_000_000_000  # a frame taken 2 s before the request
     orch.candidates.set(answer(4, stale_ns))
     with pytest.raises(StepFailed) as before:
         orch.perceive_fresh()
     assert "the last, before the wait, was for frame 4" in str(before.value)
+    orch.ctx.bus.renewed = []
     stop = threading.Event()
 
     def stale_answers() -> None:
@@ -887,6 +898,7 @@ def test_a_perception_timeout_says_what_came_while_it_waited() -> None:
         feeder.join()
     why = str(lagging.value)
     assert "candidates messages came, all for frames taken before the request" in why
+    assert orch.ctx.bus.renewed == []  # messages came: the subscription works
     newest = orch.candidates.get()
     assert newest is not None and f"frame {newest.frame_seq}, " in why
     age_s = float(why.split(f"frame {newest.frame_seq}, ")[1].split(" s before")[0])

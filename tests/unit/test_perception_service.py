@@ -94,3 +94,19 @@ def test_frame_watch_warns_once_per_gap_and_says_when_frames_come_back(caplog) -
     off = FrameWatch(0.0)  # 0: never warns
     off.arrived(1, 0.0)
     assert not off.check(1e9)
+
+
+def test_frame_watch_renews_the_subscription_at_doubling_waits_until_a_frame_comes() -> None:
+    from leafbot.services.perception.service import FrameWatch
+
+    w = FrameWatch(3.0, renew_max_s=20.0)
+    assert not w.renew_due(1e6)  # no frame yet: nothing to renew
+    w.arrived(1, 0.0)
+    due = [t for t in (x * 0.5 for x in range(0, 200)) if w.renew_due(t)]
+    # 6 s of silence, then 12 s later, then 20 s (the cap) apart
+    assert due == [6.0, 18.0, 38.0, 58.0, 78.0, 98.0]
+    w.arrived(2, 100.0)  # frames again: the schedule starts over from this frame
+    assert not w.renew_due(105.5) and w.renew_due(106.0)
+    off = FrameWatch(0.0)
+    off.arrived(1, 0.0)
+    assert not off.renew_due(1e6)

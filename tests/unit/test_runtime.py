@@ -121,3 +121,40 @@ def test_a_put_that_waits_on_the_link_is_logged(caplog) -> None:
     assert "s (1234 bytes): the link is congested or down" in said
     assert stats.published["leafbot/r1/perception/candidates"] == 1
     assert stats.published["leafbot/r1/camera/depth"] == 1
+
+
+def test_renew_declares_a_typed_subscription_afresh_with_the_same_handler() -> None:
+    """After `renew` the handler gets each message once (the old subscriber is gone, the
+    new one delivers); other keys' subscriptions are left alone."""
+    import json
+    import time
+
+    import zenoh
+
+    from leafbot.schemas import OrchestratorCommand, keys
+    from leafbot.services.bus import Bus
+
+    conf = zenoh.Config.from_json5(
+        json.dumps({"mode": "peer", "scouting": {"multicast": {"enabled": False}}})
+    )
+    got: list[int] = []
+    other: list[int] = []
+    with Bus(zenoh.open(conf), "r1", "t") as bus:
+        msg = OrchestratorCommand
+        bus.subscribe(keys.ORCHESTRATOR_CMD, msg, lambda m: got.append(m.header.seq))
+        bus.subscribe(keys.ARM_STATE, msg, lambda m: other.append(m.header.seq))
+        pub = bus.publisher(keys.ORCHESTRATOR_CMD)
+
+        def send() -> None:
+            pub.put(msg(header=pub.header("base"), command_id="c", kind="reset"))
+
+        send()
+        assert bus.renew(keys.ORCHESTRATOR_CMD) == 1
+        send()
+        assert bus.renew(keys.ORCHESTRATOR_STATE) == 0  # nothing subscribed there
+        deadline = time.monotonic() + 5
+        while len(got) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.2)
+        assert got == [1, 2] and other == []
+        assert len(bus._typed_subs[bus.key(keys.ARM_STATE)]) == 1
