@@ -39,6 +39,10 @@ ROBOT = "bench"
 STAMP = struct.Struct("<qq")  # seq, send time (UNIX ns): the raw stream's attachment
 WARMUP = 10  # frames of each stream left out of the figures
 VETH_NET = ("192.0.2.1", "192.0.2.2")  # TEST-NET-1 (RFC 5737), inside our namespaces only
+# Set for the veth measurement's processes: Zenoh's shared memory, on by default between
+# the processes of one host (and network namespaces are one host), would carry the frames
+# around the veth link.
+NO_SHM_ENV = "LEAFBOT_BENCH_NO_SHM"
 
 
 # --- the frames ----------------------------------------------------------------------------
@@ -190,12 +194,6 @@ def _spawn(prefix: list[str], args: list[str]) -> subprocess.Popen[str]:
         text=True,
         env=dict(os.environ, PYTHONUNBUFFERED="1", **({NO_SHM_ENV: "1"} if prefix else {})),
     )
-
-
-# Set for the veth measurement's processes: Zenoh's shared memory, on by default between
-# the processes of one host (and network namespaces are one host), would carry the frames
-# around the veth link.
-NO_SHM_ENV = "LEAFBOT_BENCH_NO_SHM"
 
 
 def _role_args(role: str, endpoint: str, frames: int, rate_hz: float) -> list[str]:

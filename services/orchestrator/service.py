@@ -503,16 +503,13 @@ class Orchestrator:
         """What came from perception while waiting for a frame taken after `t0_ns`."""
         n = self.candidates.count - count0
         last = self.candidates.get()
+        if last is None:
+            return "no candidates message came"
         if n == 0:
             return (
-                "no candidates message came"
-                if last is None
-                else (
-                    f"no candidates message came; the last, before the wait, was for frame "
-                    f"{last.frame_seq}"
-                )
+                "no candidates message came; the last, before the wait, was for frame "
+                f"{last.frame_seq}"
             )
-        assert last is not None
         age_s = (t0_ns - last.frame_stamp_ns) / 1e9
         return (
             f"{n} candidates messages came, all for frames taken before the request; the "

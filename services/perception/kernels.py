@@ -1473,8 +1473,8 @@ _warm = False
 def warm_up() -> None:
     """Compile (or load from Numba's cache) every kernel for the types the detector
     passes, once per process: a detector's first frame then takes as long as any other
-    (cold, the compilation takes about 5 s on this project's 2-core machine; cached,
-    about 0.3 s)."""
+    (cold, the compilation takes about 10 s on this project's 2-core machine, 9.5 s
+    measured with an empty `NUMBA_CACHE_DIR`; cached, about 0.3 s)."""
     global _warm, COMPILED
     if _warm or not COMPILED:
         return
