@@ -284,6 +284,50 @@ def test_robot_router_listens_on_tcp_7447_and_the_laptop_connects_to_it() -> Non
     assert json.loads(secure.get_json("access_control/default_permission")) == "deny"
 
 
+@pytest.mark.parametrize("name", ["robot-router.json5", "robot-router-secure.json5"])
+def test_robot_routers_drop_what_a_dead_link_cannot_take(name: str) -> None:
+    """Without these rules a dead laptop link stalled the robot's own traffic for up to 5 s
+    and the laptop's sessions now and then lost a key after reconnecting (docs/deploy.md,
+    "A dying link")."""
+    rules = json.loads(zenoh.Config.from_file(str(ZENOH_DIR / name)).get_json("qos/network"))
+    by_id = {r["id"]: r for r in rules}
+    large, every = by_id["large-last"], by_id["never-wait-on-a-link"]
+    assert rules.index(large) < rules.index(every)  # the frames' rule before the catch-all
+    for rule in (large, every):
+        assert rule["flows"] == ["egress"] and rule["messages"] == ["put"]
+        assert rule["overwrite"]["congestion_control"] == "drop"
+        assert not rule.get("interfaces") and not rule.get("link_protocols")  # every link
+    # (Zenoh gives the open range back as "65536..0"; the file says "65536..")
+    assert large["payload_size"].startswith("65536..")
+    assert large["overwrite"]["priority"] == "data_low"
+
+
+def test_the_robot_router_sends_large_puts_at_the_lowest_data_priority() -> None:
+    """The rules act: through a router on robot-router.json5, a frame-sized put arrives at
+    DATA_LOW and a small one at the publisher's DATA."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = zenoh.Config.from_file(str(ZENOH_DIR / "robot-router.json5"))
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    got: list[tuple[int, zenoh.Priority]] = []
+    with zenoh.open(conf):
+        client = zenoh.Config()
+        client.insert_json5("mode", '"client"')
+        client.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        client.insert_json5("scouting/multicast/enabled", "false")
+        client.insert_json5("transport/shared_memory/enabled", "false")
+        with zenoh.open(client) as pub, zenoh.open(client) as sub:
+            sub.declare_subscriber(
+                "leafbot/r1/x", lambda s: got.append((len(s.payload.to_bytes()), s.priority))
+            )
+            time.sleep(0.5)
+            for size in (100, 800_000):
+                pub.put("leafbot/r1/x", bytes(size))
+            deadline = time.monotonic() + 5.0
+            while len(got) < 2 and time.monotonic() < deadline:
+                time.sleep(0.05)
+    assert sorted(got) == [(100, zenoh.Priority.DATA), (800_000, zenoh.Priority.DATA_LOW)]
+
+
 # --- the secured router on loopback ---------------------------------------------------------
 
 

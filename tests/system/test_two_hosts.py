@@ -34,7 +34,6 @@ ENDPOINT = f"tcp/{ROBOT_ADDR}:7447"
 ROBOT_SERVICES = ("world", "arm", "cutter", "camera")
 LAPTOP_SERVICES = ("recorder", "perception", "orchestrator")
 TIME_SCALE = 10
-NO_SHM = "no shared memory"  # a third `hosts` parameter: see the fixture
 
 # Runs in a namespace: prints one JSON line per liveliness change, orchestrator state,
 # cutter arming and arm motion change (with time.time()), so the test can time what it
@@ -142,7 +141,7 @@ class TwoHosts:
     tmp: Path
     time_scale: float = TIME_SCALE
     sets: tuple[str, ...] = ()  # more configuration for every service
-    # every client's Zenoh config: the laptop's, or (`no_shm`) a copy without shared memory
+    # every client's Zenoh config: the fixture's copy of the laptop's, without shared memory
     zcfg: Path = REPO / "config" / "zenoh" / "laptop-client.json5"
     procs: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
     helpers: list[subprocess.Popen[str]] = field(default_factory=list)
@@ -256,16 +255,13 @@ class TwoHosts:
 @pytest.fixture
 def hosts(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[TwoHosts]:
     """The two hosts, up; a test may ask for another time scale and more configuration
-    (`@pytest.mark.parametrize("hosts", [(1.0, ("key=value",))], indirect=True)`), and for
-    no shared memory (a third element, `NO_SHM`).
+    (`@pytest.mark.parametrize("hosts", [(1.0, ("key=value",))], indirect=True)`).
 
-    Zenoh uses shared memory between the processes of one host, which two network
-    namespaces are: with it, the depth frames do not cross the veth link at all (0.84 MB
-    crossed for 131 recorded frames). Without it they cross as between two machines, but
-    then the link-down test fails 3 runs in 5 (see its docstring), so only the trial test
-    runs that way for now."""
-    time_scale, sets, *rest = getattr(request, "param", (TIME_SCALE, ()))
-    no_shm = bool(rest) and rest[0] == NO_SHM
+    Every service runs without Zenoh's shared memory, which is on by default between the
+    processes of one host, as two network namespaces are: with it the depth frames did not
+    cross the veth link at all (0.84 MB crossed for 131 recorded frames). Without it they
+    cross as between two machines."""
+    time_scale, sets = getattr(request, "param", (TIME_SCALE, ()))
     if os.geteuid() != 0:
         pytest.skip("needs root (ip netns)")
     if not shutil.which("ip"):
@@ -280,13 +276,10 @@ def hosts(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[TwoHosts]:
         time_scale,
         tuple(sets),
     )
-    if no_shm:
-        text = h.zcfg.read_text()
-        assert text.count("link: {") == 1, "the laptop config's layout changed"
-        h.zcfg = tmp_path / "laptop-client-no-shm.json5"
-        h.zcfg.write_text(
-            text.replace("link: {", "shared_memory: { enabled: false },\n    link: {")
-        )
+    text = h.zcfg.read_text()
+    assert text.count("link: {") == 1, "the laptop config's layout changed"
+    h.zcfg = tmp_path / "laptop-client-no-shm.json5"
+    h.zcfg.write_text(text.replace("link: {", "shared_memory: { enabled: false },\n    link: {"))
     try:
         _sh("ip", "netns", "add", h.robot)
         _sh("ip", "netns", "add", h.laptop)
@@ -341,7 +334,6 @@ def _tx_bytes(ns: str, dev: str) -> int:
                .stdout)  # fmt: skip
 
 
-@pytest.mark.parametrize("hosts", [(TIME_SCALE, (), NO_SHM)], indirect=True)
 def test_a_trial_completes_across_the_link(hosts: TwoHosts, record_property: object) -> None:
     sent_before = _tx_bytes(hosts.robot, hosts.robot_dev)
     t0 = time.monotonic()
@@ -404,14 +396,15 @@ def test_trial_completes_with_100_ms_latency_and_5_percent_loss(
 def test_link_down_5_s_faults_safely_and_the_system_recovers(
     hosts: TwoHosts, record_property: object
 ) -> None:
-    """Runs with shared memory (see `hosts`): its frames do not cross the link. Without it
-    (2026-12-24) this failed 3 runs of 5, and 3 of 5 again with the frames at a lower
-    priority than the states. Five of those six said "the cutter stayed armed with the
-    orchestrator gone": the cutter had disarmed 1.0 s after the cut (its log), but its
-    status did not reach the robot's own observer within 2 s. The robot's router held it
-    while it forwarded into the dead laptop sessions, and the camera's puts waited
-    2.9-5.0 s. In the sixth, the trial summary after the resume reached the laptop's
-    recorder but not the conductor."""
+    """The frames cross the link (no shared memory, see `hosts`). Before the robot's router
+    dropped what it cannot send on a dead link (`qos.network` in robot-router.json5,
+    docs/deploy.md "A dying link") this failed 3 runs of 5 without shared memory: "the
+    cutter stayed armed with the orchestrator gone" (the cutter had disarmed 1.0 s after
+    the cut, but the router held its status from the robot's own observer over 2 s while it
+    waited on the dead laptop sessions), or a laptop session got nothing more on a key after
+    it reconnected (perception's frames; the conductor's trial summary). With the rule, 5
+    runs of 5 passed (2026-12-24): the laptop's old sessions gone 3.0 s after the cut, every
+    service back 0.15-0.18 s after the link returned."""
     robot_side = hosts.observer(hosts.robot)
     laptop_side = hosts.observer(hosts.laptop)
     assert robot_side.wait(60.0, kind="armed"), "no cutter status on the robot's side"
@@ -429,14 +422,13 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     resumes_before = _logged_resumes(hosts)
     down, up = hosts.cut_link(5.0)
     # The robot side must not rely on liveliness to learn of the loss in time. Its router
-    # keeps the laptop's sessions until the link carries again: its sends to the laptop
-    # (depth frames) fill the socket within the lease, and Zenoh's close of an expired
-    # transport waits on the stuck send (eclipse-zenoh/zenoh#1896, #1886). The tokens go
-    # when the laptop's sessions reconnect and replace the old ones: 5.05-5.9 s after the
-    # cut in 19 of 20 runs (the link's return), not within 8 s in one, when the laptop's
-    # reconnect retry came later. What keeps the robot safe meanwhile are the cutter's and
-    # the arm's own heartbeats: once no orchestrator state has come for 1 s the cutter, if
-    # armed, disarms, and the arm stops the orchestrator's motion.
+    # drops the laptop's sessions at the 3 s lease now that it drops what it cannot send
+    # (3.0 s after the cut in 5 runs); before, Zenoh's close of an expired transport waited
+    # on a send of depth frames stuck on the full socket (eclipse-zenoh/zenoh#1896, #1886),
+    # and the tokens went only when the laptop's sessions reconnected (5.05-5.9 s after the
+    # cut in 19 of 20 runs, not within 8 s in one). What keeps the robot safe are the
+    # cutter's and the arm's own heartbeats: once no orchestrator state has come for 1 s the
+    # cutter, if armed, disarms, and the arm stops the orchestrator's motion.
     with robot_side.lock:
         armed_at_cut = [e["value"] for e in robot_side.events if e["kind"] == "armed"
                         and e["t"] < down][-1:] == [True]  # fmt: skip
