@@ -402,9 +402,9 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     cutter stayed armed with the orchestrator gone" (the cutter had disarmed 1.0 s after
     the cut, but the router held its status from the robot's own observer over 2 s while it
     waited on the dead laptop sessions), or a laptop session got nothing more on a key after
-    it reconnected (perception's frames; the conductor's trial summary). With the rule, 5
-    runs of 5 passed (2026-12-24): the laptop's old sessions gone 3.0 s after the cut, every
-    service back 0.15-0.18 s after the link returned."""
+    it reconnected (perception's frames; the conductor's trial summary). With the rules, 13
+    runs of 13 passed (2026-12-24; 4 on the config as shipped): the laptop's old sessions
+    gone 3.0 s after the cut, every service back 0.14-2.14 s after the link returned."""
     robot_side = hosts.observer(hosts.robot)
     laptop_side = hosts.observer(hosts.laptop)
     assert robot_side.wait(60.0, kind="armed"), "no cutter status on the robot's side"
