@@ -1,6 +1,7 @@
 """Depth-frame delivery through a Zenoh router: leafbot's Bus next to raw Zenoh, same run.
 
-``python -m leafbot.bench.bus [--frames N] [--rate-hz 30] [--width 848] [--veth]``
+``python -m leafbot.bench.bus [--frames N] [--rate-hz 30] [--width 848] [--veth]
+[--router-config FILE]``
 
 A router process, a publisher process and a subscriber process (clients of the router, as
 the camera and perception are). The publisher sends two interleaved streams at `rate_hz`
@@ -14,6 +15,8 @@ and leafbot minus raw (the goal: <= 1 ms at p50).
 With ``--veth`` (root, `ip`): the router and the publisher run in one network namespace
 ("robot"), the subscriber in another ("laptop"), joined by a veth pair with addresses from
 192.0.2.0/24 (TEST-NET-1, only inside these namespaces); both are removed at the end.
+``--router-config FILE`` then measures the veth path again with the router on that Zenoh
+config (the robot's, with its `qos.network` rules), and prints the raw p50 ratio of the two.
 """
 
 from __future__ import annotations
@@ -234,12 +237,16 @@ def measure(
     robot_prefix: list[str],
     laptop_prefix: list[str],
     host: str,
+    router_config: str | None = None,
 ) -> dict:
     port = _free_port() if not robot_prefix else 7447
     endpoint = f"tcp/{host}:{port}"
     procs: list[subprocess.Popen[str]] = []
+    router_args = ["-m", "leafbot", "router", "--listen", endpoint]
+    if router_config:
+        router_args += ["--zenoh-config", router_config]
     try:
-        router = _spawn(robot_prefix, ["-m", "leafbot", "router", "--listen", endpoint])
+        router = _spawn(robot_prefix, router_args)
         procs.append(router)
         _wait_for_line(router, "listening", 20.0, stream="stderr")
         sub = _spawn(
@@ -332,6 +339,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate-hz", type=float, default=30.0, help="rate of each path (default 30)")
     p.add_argument("--width", type=int, default=848, choices=(848, 640), help="image width")
     p.add_argument("--veth", action="store_true", help="also across a veth link (root, ip)")
+    p.add_argument(
+        "--router-config",
+        metavar="FILE",
+        help="with --veth: across the link again with the router on this Zenoh config "
+        "(e.g. config/zenoh/robot-router.json5), in the same run",
+    )
     p.add_argument("--json", metavar="FILE", help="write the figures as JSON")
     p.add_argument("--role", choices=("sub", "pub"), help=argparse.SUPPRESS)
     p.add_argument("--connect", help=argparse.SUPPRESS)
@@ -353,8 +366,17 @@ def run(args: argparse.Namespace) -> int:
         else:
             with veth_namespaces() as (robot, laptop, host):
                 across = measure(args.frames, args.rate_hz, args.width, robot, laptop, host)
-            where = "across a veth link (robot ns -> laptop ns)"
-            results.append(report(where, across, args.frames, args.rate_hz))
+                where = "across a veth link (robot ns -> laptop ns)"
+                results.append(report(where, across, args.frames, args.rate_hz))
+                if args.router_config:
+                    conf = os.path.abspath(args.router_config)
+                    with_conf = measure(
+                        args.frames, args.rate_hz, args.width, robot, laptop, host, conf
+                    )
+                    where = f"across the veth link, router on {args.router_config}"
+                    results.append(report(where, with_conf, args.frames, args.rate_hz))
+                    base, other = results[-2]["raw"]["p50"], results[-1]["raw"]["p50"]
+                    print(f"  raw p50 with / without that router config: {other / base:.2f}x")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

@@ -2,7 +2,8 @@
 
 The services split as in docker-compose.yml's profiles: the router, world, arm, cutter and
 camera in the "robot" namespace (192.0.2.1), perception, orchestrator and recorder in the
-"laptop" one (192.0.2.2), all clients of the robot's router. Addresses are from TEST-NET-1
+"laptop" one (192.0.2.2), all clients of the robot's router (the robot's on loopback, the
+laptop's over the veth). Addresses are from TEST-NET-1
 (RFC 5737) and exist only inside these namespaces; the namespaces are removed after every
 test, pass or fail. Each fault's figure is printed and kept as a junit property.
 """
@@ -30,7 +31,10 @@ pytestmark = pytest.mark.system
 
 REPO = Path(__file__).resolve().parents[2]
 ROBOT_ADDR, LAPTOP_ADDR = "192.0.2.1", "192.0.2.2"
-ENDPOINT = f"tcp/{ROBOT_ADDR}:7447"
+ENDPOINT = f"tcp/{ROBOT_ADDR}:7447"  # the laptop's way to the robot's router
+# the robot's own services' way, as in docker-compose.yml: loopback, where the router's
+# `qos.network` rules keep the publishers' blocking (config/zenoh/robot-router.json5)
+ROBOT_LOCAL = "tcp/127.0.0.1:7447"
 ROBOT_SERVICES = ("world", "arm", "cutter", "camera")
 LAPTOP_SERVICES = ("recorder", "perception", "orchestrator")
 TIME_SCALE = 10
@@ -152,6 +156,9 @@ class TwoHosts:
     def exec_prefix(self, ns: str) -> list[str]:
         return ["ip", "netns", "exec", ns]
 
+    def endpoint(self, ns: str) -> str:
+        return ROBOT_LOCAL if ns == self.robot else ENDPOINT
+
     def start(self, name: str) -> None:
         ns = self.ns_of(name)
         zcfg = self.zcfg
@@ -159,7 +166,7 @@ class TwoHosts:
         sets = [
             f"sim.time_scale={self.time_scale}",
             "camera.rate_hz=10",
-            f'zenoh.connect=["{ENDPOINT}"]',
+            f'zenoh.connect=["{self.endpoint(ns)}"]',
             f'zenoh.config_file="{zcfg}"',
             f'recorder.out="{self.tmp / "laptop.mcap"}"',
             *self.sets,
@@ -191,7 +198,7 @@ class TwoHosts:
     def observer(self, ns: str) -> Observer:
         zcfg = self.zcfg
         p = subprocess.Popen(
-            [*self.exec_prefix(ns), sys.executable, "-c", OBSERVER, ENDPOINT, str(zcfg)],
+            [*self.exec_prefix(ns), sys.executable, "-c", OBSERVER, self.endpoint(ns), str(zcfg)],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             stderr=(self.tmp / f"observer-{len(self.helpers)}.log").open("ab"),
@@ -302,7 +309,7 @@ def hosts(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[TwoHosts]:
                 "leafbot",
                 "router",
                 "--listen",
-                ENDPOINT,
+                "tcp/0.0.0.0:7447",  # as robot-router.json5: the veth and loopback
                 "--zenoh-config",
                 str(REPO / "config" / "zenoh" / "robot-router.json5"),
             ],
@@ -402,8 +409,8 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     cutter stayed armed with the orchestrator gone" (the cutter had disarmed 1.0 s after
     the cut, but the router held its status from the robot's own observer over 2 s while it
     waited on the dead laptop sessions), or a laptop session got nothing more on a key after
-    it reconnected (perception's frames; the conductor's trial summary). With the rules, 13
-    runs of 13 passed (2026-12-24; 4 on the config as shipped): the laptop's old sessions
+    it reconnected (perception's frames; the conductor's trial summary). With the rules, 17
+    runs of 17 passed (2026-12-24; 8 on the config as shipped): the laptop's old sessions
     gone 3.0 s after the cut, every service back 0.14-2.14 s after the link returned."""
     robot_side = hosts.observer(hosts.robot)
     laptop_side = hosts.observer(hosts.laptop)
