@@ -168,6 +168,11 @@ lets the D435i noise model set every scale, so one set of defaults serves 0.2 m 
    6.4 mm, midrib 18.5 -> 16.9 deg, stem median 9.5 -> 7.2 mm; at the robot's home
    range 8.3 -> 8.0 mm, 23.2 -> 23.0 deg, but 11.2 -> 12.2 mm; outdoors 8.8 -> 8.7 mm,
    24.0 -> 24.1 deg, 16.8 -> 16.2 mm.
+9. `dedup` (`_drop_duplicates`, `dedup_angle_deg` > 0): of two detections on one plane
+   whose union is no longer than a leaf (`dedup_max_length_m`), the one with fewer points
+   is dropped and its pixels stay blade. They are mostly a blade seen on both sides of an
+   occluder, which step 6's merge cannot join since the parts do not touch; they were the
+   largest share of the false detections.
 
 Detections are sorted by score, best first. `points` counts the (decimated) depth
 pixels of the blade fit; `pixel_indices` are the flat indices of the full-resolution
@@ -244,8 +249,9 @@ _MAY_BE_ZERO = (
     "nonleaf_area_weight",
     "nonleaf_rough_weight",
     "nonleaf_thickness_weight",
+    "dedup_angle_deg",
 )
-_EMPTY_STAGES = ("prepare", "smooth", "normals", "edges", "label", "fit")
+_EMPTY_STAGES = ("prepare", "smooth", "normals", "edges", "label", "fit", "dedup")
 
 
 @dataclass(frozen=True)
@@ -414,6 +420,21 @@ class LeafSegParams:
     merge_angle_se: float = 1.0
     merge_angle_max_deg: float = 30.0
     merge_offset_m: float = 0.003
+    # After the fit, two detections whose planes agree (normals within dedup_angle_deg,
+    # each centroid within dedup_offset_m of the other's plane) and whose union along the
+    # larger one's midrib is at most dedup_max_length_m are taken for parts of one leaf
+    # (mostly a blade seen on both sides of an occluder, which the region merge cannot
+    # join: the parts do not touch): the one with fewer points is dropped, its pixels kept
+    # as blade (`DetectionResult.blade_parts`). On the tuning seeds the duplicates lay a
+    # median 43 mm apart, 8.1 deg and 3.1 mm off each other's plane, against 106 mm,
+    # 41 deg and 54 mm for neighbouring leaves. Recall / precision, off -> on: indoor
+    # seeds 0-19 0.908 / 0.916 -> 0.908 / 0.934, 20-39 0.932 / 0.927 -> 0.931 / 0.942;
+    # home 0-19 0.889 / 0.898 -> 0.888 / 0.917; outdoor 0-19 0.761 / 0.858 -> 0.761 /
+    # 0.862 (with the offset grown by one sigma of the depth noise: 0.745 / 0.871, distinct
+    # far leaves dropped). dedup_angle_deg 0 turns it off.
+    dedup_angle_deg: float = 15.0
+    dedup_offset_m: float = 0.003
+    dedup_max_length_m: float = 0.12
     # Where two regions meet, at least this fraction of the pixels on one's plane must
     # lie on the other's plane too (3 sigma + merge_offset_m).
     merge_agree: float = 0.6
@@ -770,8 +791,52 @@ class LeafSegDetector:
         detections, rejected = self._fit(f, labels, int(n_regions))
         clock.lap("fit")
         detections.sort(key=lambda det: -det.score)
+        detections, parts = self._drop_duplicates(detections)
+        if parts:
+            rejected["duplicate"] = len(parts)
+            f.blade_parts = [*f.blade_parts, *parts]
+        clock.lap("dedup")
         return DetectionResult(detections, clock.total(), n_valid, dropped, int(n_regions),
                                rejected, f.blade_parts)  # fmt: skip
+
+    def _drop_duplicates(
+        self, detections: list[Detection]
+    ) -> tuple[list[Detection], list[tuple[int, np.ndarray]]]:
+        """Drop the smaller of two detections that are parts of one leaf (see
+        `LeafSegParams.dedup_angle_deg`); largest first (points, then the given order).
+        Returns the kept detections, in the given order, and the dropped ones' (region,
+        pixels) for `blade_parts`."""
+        p = self.params
+        n = len(detections)
+        if p.dedup_angle_deg <= 0 or n < 2:
+            return detections, []
+        pos = np.stack([d.position_m for d in detections])
+        frames = Rotation.from_quat(np.stack([d.quat_xyzw for d in detections])).as_matrix()
+        x, z = frames[:, :, 0], frames[:, :, 2]
+        half = 0.5 * np.array([d.size_m[0] for d in detections])
+        dv = pos[None, :, :] - pos[:, None, :]  # [i, j]: from i's centre to j's
+        off = np.maximum(
+            np.abs(np.einsum("ijk,ik->ij", dv, z)), np.abs(np.einsum("ijk,jk->ij", dv, z))
+        )
+        along = np.einsum("ijk,ik->ij", dv, x)  # j's centre along i's midrib
+        union = np.maximum(half[:, None], along + half[None, :]) - np.minimum(
+            -half[:, None], along - half[None, :]
+        )
+        same = (
+            (np.abs(z @ z.T) >= math.cos(math.radians(p.dedup_angle_deg)))
+            & (off <= p.dedup_offset_m)
+            & (union <= p.dedup_max_length_m)
+        )
+        order = np.argsort(-np.array([d.points for d in detections]), kind="stable")
+        kept = np.zeros(n, bool)
+        for j in order:
+            kept[j] = not (same[kept, j]).any()
+        parts = [
+            (d.region, d.pixel_indices)
+            for d, k in zip(detections, kept, strict=True)
+            if not k and d.pixel_indices is not None
+        ]
+        return [d for d, k in zip(detections, kept, strict=True) if k], parts
 
     def _prepare(self, f: _Frame) -> None:
         """Foreground depth; decimate by `d` (block means of consistent valid pixels)."""

@@ -58,7 +58,7 @@ def test_detections_are_well_formed(indoor, indoor_result) -> None:
         length, width, thickness = d.size_m
         assert length >= width >= 0 and thickness >= 0
         assert d.pixel_indices is not None and d.pixel_indices.max() < 848 * 480
-    stages = {"prepare", "smooth", "normals", "edges", "label", "fit", "total"}
+    stages = {"prepare", "smooth", "normals", "edges", "label", "fit", "dedup", "total"}
     assert set(indoor_result.timing_ms) == stages
 
 
@@ -109,7 +109,10 @@ def test_far_frames_keep_the_steps_between_leaves() -> None:
         frame = score_frame(result.detections, scene.leaves, leaf_id_image=scene.leaf_id)
         return Score([frame]).summary()["recall"]
 
-    uncapped, capped = recall({"max_jump_sigma_px": 100.0}), recall({})
+    # (the duplicates' drop off: it finds more in both, 0.792 -> 0.847, and the cap's gain
+    # is what this is about)
+    off = {"dedup_angle_deg": 0.0}
+    uncapped, capped = recall({"max_jump_sigma_px": 100.0, **off}), recall(off)
     # (0.722 -> 0.806; with the 12 mm window of before the far windows grew, 0.569 -> 0.708)
     assert capped >= uncapped + 0.06, (uncapped, capped)
 
@@ -988,3 +991,61 @@ def test_a_canopy_of_small_leaves_is_not_taken_for_fragments(monkeypatch) -> Non
             off.detections, scene.leaves, leaf_id_image=scene.leaf_id
         ).found_visible
     assert found_off > 200 and found_on >= found_off - 4, (found_on, found_off)
+
+
+def _flat_leaf(x_m: float, length_m: float, points: int, tilt_deg: float = 0.0):
+    from scipy.spatial.transform import Rotation
+
+    from leafbot.services.perception.types import Detection
+
+    # midrib along x, normal towards the camera (-z), the blade tilted about its midrib
+    frame = Rotation.from_euler("x", 180.0 + tilt_deg, degrees=True)
+    return Detection(
+        position_m=np.array([x_m, 0.0, 0.25]),
+        quat_xyzw=frame.as_quat(),
+        size_m=(length_m, 0.4 * length_m, 0.002),
+        stem_m=None,
+        points=points,
+        score=0.9,
+        pixel_indices=np.arange(points),
+        region=0,
+    )
+
+
+def test_the_smaller_part_of_one_leaf_is_dropped_and_stays_blade() -> None:
+    det = LeafSegDetector()
+    big, part = _flat_leaf(0.0, 0.06, 400), _flat_leaf(0.045, 0.03, 90)
+    kept, parts = det._drop_duplicates([part, big])
+    assert kept == [big]  # the one with more points stays, whatever the order
+    assert len(parts) == 1 and parts[0][1] is part.pixel_indices
+    # a neighbour whose union with it would be longer than a leaf, one at an angle, one
+    # off its plane: all kept
+    far = _flat_leaf(0.11, 0.06, 90)  # union 0.17 m
+    turned = _flat_leaf(0.045, 0.03, 90, tilt_deg=25.0)
+    lifted = _flat_leaf(0.045, 0.03, 90)
+    object.__setattr__(lifted, "position_m", np.array([0.045, 0.0, 0.26]))  # 10 mm behind
+    for other in (far, turned, lifted):
+        kept, parts = det._drop_duplicates([big, other])
+        assert kept == [big, other] and parts == []
+    # and 0 turns it off
+    off = LeafSegDetector(LeafSegParams(dedup_angle_deg=0.0))
+    assert off._drop_duplicates([big, part]) == ([big, part], [])
+
+
+def test_a_scene_with_duplicates_reports_them_and_keeps_their_pixels_as_blade() -> None:
+    scene = make_scene(0, "indoor")  # a tuning scene: it drops 3
+    on = LeafSegDetector().detect(scene.depth_m, scene.intrinsics)
+    off = LeafSegDetector(LeafSegParams(dedup_angle_deg=0.0)).detect(
+        scene.depth_m, scene.intrinsics
+    )
+    dropped = on.rejected_clusters["duplicate"]
+    assert dropped >= 1 and len(on.detections) == len(off.detections) - dropped
+    assert len(on.blade_parts) == len(off.blade_parts) + dropped
+    kept_px = {d.pixel_indices.tobytes() for d in on.detections}
+    gone = [d for d in off.detections if d.pixel_indices.tobytes() not in kept_px]
+    part_px = {px.tobytes() for _, px in on.blade_parts}
+    assert len(gone) == dropped and all(d.pixel_indices.tobytes() in part_px for d in gone)
+    on_frame = score_frame(on.detections, scene.leaves, leaf_id_image=scene.leaf_id)
+    off_frame = score_frame(off.detections, scene.leaves, leaf_id_image=scene.leaf_id)
+    assert on_frame.found_visible == off_frame.found_visible
+    assert on_frame.correct_detections == off_frame.correct_detections
