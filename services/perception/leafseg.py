@@ -791,21 +791,23 @@ class LeafSegDetector:
         detections, rejected = self._fit(f, labels, int(n_regions))
         clock.lap("fit")
         detections.sort(key=lambda det: -det.score)
-        detections, parts = self._drop_duplicates(detections)
-        if parts:
-            rejected["duplicate"] = len(parts)
-            f.blade_parts = [*f.blade_parts, *parts]
+        detections, duplicates = self._drop_duplicates(detections)
+        if duplicates:  # (their pixels stay blade, where they were traced)
+            rejected["duplicate"] = len(duplicates)
+            f.blade_parts = [
+                *f.blade_parts,
+                *((d.region, d.pixel_indices) for d in duplicates if d.pixel_indices is not None),
+            ]
         clock.lap("dedup")
         return DetectionResult(detections, clock.total(), n_valid, dropped, int(n_regions),
                                rejected, f.blade_parts)  # fmt: skip
 
     def _drop_duplicates(
         self, detections: list[Detection]
-    ) -> tuple[list[Detection], list[tuple[int, np.ndarray]]]:
+    ) -> tuple[list[Detection], list[Detection]]:
         """Drop the smaller of two detections that are parts of one leaf (see
         `LeafSegParams.dedup_angle_deg`); largest first (points, then the given order).
-        Returns the kept detections, in the given order, and the dropped ones' (region,
-        pixels) for `blade_parts`."""
+        Returns the kept detections and the dropped ones, each in the given order."""
         p = self.params
         n = len(detections)
         if p.dedup_angle_deg <= 0 or n < 2:
@@ -831,12 +833,8 @@ class LeafSegDetector:
         kept = np.zeros(n, bool)
         for j in order:
             kept[j] = not (same[kept, j]).any()
-        parts = [
-            (d.region, d.pixel_indices)
-            for d, k in zip(detections, kept, strict=True)
-            if not k and d.pixel_indices is not None
-        ]
-        return [d for d, k in zip(detections, kept, strict=True) if k], parts
+        pairs = list(zip(detections, kept, strict=True))
+        return [d for d, k in pairs if k], [d for d, k in pairs if not k]
 
     def _prepare(self, f: _Frame) -> None:
         """Foreground depth; decimate by `d` (block means of consistent valid pixels)."""

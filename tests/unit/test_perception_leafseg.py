@@ -1015,9 +1015,8 @@ def _flat_leaf(x_m: float, length_m: float, points: int, tilt_deg: float = 0.0):
 def test_the_smaller_part_of_one_leaf_is_dropped_and_stays_blade() -> None:
     det = LeafSegDetector()
     big, part = _flat_leaf(0.0, 0.06, 400), _flat_leaf(0.045, 0.03, 90)
-    kept, parts = det._drop_duplicates([part, big])
-    assert kept == [big]  # the one with more points stays, whatever the order
-    assert len(parts) == 1 and parts[0][1] is part.pixel_indices
+    kept, dropped = det._drop_duplicates([part, big])
+    assert kept == [big] and dropped == [part]  # the one with more points stays
     # a neighbour whose union with it would be longer than a leaf, one at an angle, one
     # off its plane: all kept
     far = _flat_leaf(0.11, 0.06, 90)  # union 0.17 m
@@ -1025,8 +1024,8 @@ def test_the_smaller_part_of_one_leaf_is_dropped_and_stays_blade() -> None:
     lifted = _flat_leaf(0.045, 0.03, 90)
     object.__setattr__(lifted, "position_m", np.array([0.045, 0.0, 0.26]))  # 10 mm behind
     for other in (far, turned, lifted):
-        kept, parts = det._drop_duplicates([big, other])
-        assert kept == [big, other] and parts == []
+        kept, dropped = det._drop_duplicates([big, other])
+        assert kept == [big, other] and dropped == []
     # and 0 turns it off
     off = LeafSegDetector(LeafSegParams(dedup_angle_deg=0.0))
     assert off._drop_duplicates([big, part]) == ([big, part], [])
@@ -1049,3 +1048,9 @@ def test_a_scene_with_duplicates_reports_them_and_keeps_their_pixels_as_blade() 
     off_frame = score_frame(off.detections, scene.leaves, leaf_id_image=scene.leaf_id)
     assert on_frame.found_visible == off_frame.found_visible
     assert on_frame.correct_detections == off_frame.correct_detections
+    # untraced pixels: still counted, no blade parts to keep
+    untraced = LeafSegDetector(LeafSegParams(trace_pixels=False)).detect(
+        scene.depth_m, scene.intrinsics
+    )
+    assert untraced.rejected_clusters["duplicate"] == dropped
+    assert len(untraced.detections) == len(on.detections)
