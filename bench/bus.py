@@ -208,9 +208,28 @@ def _sh(*cmd: str) -> None:
     subprocess.run(cmd, check=True, capture_output=True, text=True)
 
 
+@dataclass(frozen=True)
+class Veth:
+    """Two network namespaces joined by a veth pair (see `veth_namespaces`)."""
+
+    robot: str  # namespace names
+    laptop: str
+    robot_dev: str  # each one's end of the pair
+    laptop_dev: str
+    robot_addr: str = VETH_NET[0]
+
+    @property
+    def robot_prefix(self) -> list[str]:
+        return ["ip", "netns", "exec", self.robot]
+
+    @property
+    def laptop_prefix(self) -> list[str]:
+        return ["ip", "netns", "exec", self.laptop]
+
+
 @contextmanager
-def veth_namespaces() -> Iterator[tuple[list[str], list[str], str]]:
-    """Two namespaces joined by a veth pair: (robot prefix, laptop prefix, robot address)."""
+def veth_namespaces() -> Iterator[Veth]:
+    """Two namespaces joined by a veth pair with addresses from `VETH_NET`, removed after."""
     tag = f"{os.getpid() % 100000}"
     robot, laptop = f"lbb-robot-{tag}", f"lbb-laptop-{tag}"
     a, b = f"lbb{tag}a", f"lbb{tag}b"
@@ -224,7 +243,7 @@ def veth_namespaces() -> Iterator[tuple[list[str], list[str], str]]:
             _sh("ip", "-n", ns, "addr", "add", f"{addr}/24", "dev", dev)
             _sh("ip", "-n", ns, "link", "set", dev, "up")
             _sh("ip", "-n", ns, "link", "set", "lo", "up")
-        yield (["ip", "netns", "exec", robot], ["ip", "netns", "exec", laptop], VETH_NET[0])
+        yield Veth(robot, laptop, a, b)
     finally:
         for ns in (robot, laptop):
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
@@ -364,7 +383,8 @@ def run(args: argparse.Namespace) -> int:
         if os.geteuid() != 0:
             print("\nveth: skipped (needs root for ip netns)")
         else:
-            with veth_namespaces() as (robot, laptop, host):
+            with veth_namespaces() as net:
+                robot, laptop, host = net.robot_prefix, net.laptop_prefix, net.robot_addr
                 across = measure(args.frames, args.rate_hz, args.width, robot, laptop, host)
                 where = "across a veth link (robot ns -> laptop ns)"
                 results.append(report(where, across, args.frames, args.rate_hz))

@@ -34,9 +34,9 @@ import threading
 import time
 from typing import Any
 
+from leafbot.bench.bus import Veth, veth_namespaces
+
 REPO = pathlib.Path(__file__).resolve().parents[1]
-ROBOT_NS, LAPTOP_NS, ROBOT_DEV, LAPTOP_DEV = "lbprobe-r", "lbprobe-l", "lbprober", "lbprobel"
-ROBOT_ADDR, LAPTOP_ADDR = "10.33.0.1", "10.33.0.2"
 # (process, key) pairs whose return after a cut is timed
 WATCH = [
     ("perception", "r/frames"),
@@ -106,7 +106,8 @@ def role_router(config: str, sets: list[str]) -> None:
 class Probe:
     """The two namespaces and their processes; `lines[name]` holds what each printed."""
 
-    def __init__(self, args: argparse.Namespace, tmp: pathlib.Path) -> None:
+    def __init__(self, args: argparse.Namespace, tmp: pathlib.Path, net: Veth) -> None:
+        self.net = net
         self.procs: dict[str, subprocess.Popen[str]] = {}
         self.lines: dict[str, list[dict[str, Any]]] = {}
         self.last: dict[tuple[str, str], float] = {}
@@ -114,7 +115,7 @@ class Probe:
         router = pathlib.Path(args.router_config).read_text()
         assert router.count('"tcp/0.0.0.0:7447"') == 1, "the router config's listen changed"
         router = router.replace(
-            '"tcp/0.0.0.0:7447"', f'"tcp/{ROBOT_ADDR}:7447", "tcp/127.0.0.1:7447"'
+            '"tcp/0.0.0.0:7447"', f'"tcp/{net.robot_addr}:7447", "tcp/127.0.0.1:7447"'
         )
         (tmp / "router.json5").write_text(router)
         (tmp / "robot-client.json5").write_text(
@@ -123,7 +124,7 @@ class Probe:
         )
         laptop = (REPO / "config" / "zenoh" / "laptop-client.json5").read_text()
         assert laptop.count("link: {") == 1, "the laptop config's layout changed"
-        laptop = laptop.replace("robot.local", ROBOT_ADDR).replace(
+        laptop = laptop.replace("robot.local", net.robot_addr).replace(
             "link: {", "shared_memory: { enabled: false },\n    link: {"
         )
         (tmp / "laptop-client.json5").write_text(laptop)
@@ -133,29 +134,19 @@ class Probe:
         subprocess.run(cmd, check=check, capture_output=True, text=True)
 
     def up(self) -> None:
-        for ns in (ROBOT_NS, LAPTOP_NS):
-            self.sh("ip", "netns", "del", ns, check=False)
-            self.sh("ip", "netns", "add", ns)
-        self.sh("ip", "link", "add", ROBOT_DEV, "type", "veth", "peer", "name", LAPTOP_DEV)
-        for ns, dev, addr in (
-            (ROBOT_NS, ROBOT_DEV, ROBOT_ADDR),
-            (LAPTOP_NS, LAPTOP_DEV, LAPTOP_ADDR),
-        ):
-            self.sh("ip", "link", "set", dev, "netns", ns)
-            self.sh("ip", "-n", ns, "addr", "add", f"{addr}/24", "dev", dev)
-            self.sh("ip", "-n", ns, "link", "set", dev, "up")
-            self.sh("ip", "-n", ns, "link", "set", "lo", "up")
+        """Start the router and the clients (the namespaces are `veth_namespaces`')."""
+        robot, laptop = self.net.robot, self.net.laptop
         rc, lc = str(self.tmp / "robot-client.json5"), str(self.tmp / "laptop-client.json5")
-        self.start("router", ROBOT_NS, "router", str(self.tmp / "router.json5"), *self.router_sets)
+        self.start("router", robot, "router", str(self.tmp / "router.json5"), *self.router_sets)
         time.sleep(1.0)
-        self.start("camera", ROBOT_NS, "pub", rc, "r/frames:800000:15")
-        self.start("arm", ROBOT_NS, "pub", rc, "r/state:200:20")
-        self.start("world", ROBOT_NS, "pub", rc, "r/event:100:0.5")
-        self.start("operator", LAPTOP_NS, "pub", lc, "l/cmd:100:5")
-        self.start("robot-sub", ROBOT_NS, "sub", rc, "r/state", "l/cmd")
-        self.start("perception", LAPTOP_NS, "sub", lc, "r/frames")
-        self.start("recorder", LAPTOP_NS, "sub", lc, "r/**", "l/**")
-        self.start("conductor", LAPTOP_NS, "sub", lc, "r/event", "r/state")
+        self.start("camera", robot, "pub", rc, "r/frames:800000:15")
+        self.start("arm", robot, "pub", rc, "r/state:200:20")
+        self.start("world", robot, "pub", rc, "r/event:100:0.5")
+        self.start("operator", laptop, "pub", lc, "l/cmd:100:5")
+        self.start("robot-sub", robot, "sub", rc, "r/state", "l/cmd")
+        self.start("perception", laptop, "sub", lc, "r/frames")
+        self.start("recorder", laptop, "sub", lc, "r/**", "l/**")
+        self.start("conductor", laptop, "sub", lc, "r/event", "r/state")
         time.sleep(4.0)
 
     def start(self, name: str, ns: str, *args: str) -> None:
@@ -184,9 +175,9 @@ class Probe:
 
     def cut(self, seconds: float, wait_s: float) -> dict[str, Any]:
         t_cut = time.monotonic()
-        self.sh("ip", "-n", ROBOT_NS, "link", "set", ROBOT_DEV, "down")
+        self.sh("ip", "-n", self.net.robot, "link", "set", self.net.robot_dev, "down")
         time.sleep(seconds)
-        self.sh("ip", "-n", ROBOT_NS, "link", "set", ROBOT_DEV, "up")
+        self.sh("ip", "-n", self.net.robot, "link", "set", self.net.robot_dev, "up")
         t_up = time.monotonic()
         back: dict[tuple[str, str], float] = {}
         while time.monotonic() < t_up + wait_s and len(back) < len(WATCH):
@@ -213,25 +204,9 @@ class Probe:
         }
 
     def rate(self, tbf: str, over_s: float = 15.0) -> dict[str, Any]:
-        self.sh(
-            "ip",
-            "netns",
-            "exec",
-            ROBOT_NS,
-            "tc",
-            "qdisc",
-            "add",
-            "dev",
-            ROBOT_DEV,
-            "root",
-            "tbf",
-            "rate",
-            tbf,
-            "burst",
-            "256kbit",
-            "latency",
-            "200ms",
-        )
+        tbf_args = ["tbf", "rate", tbf, "burst", "256kbit", "latency", "200ms"]
+        self.sh(*self.net.robot_prefix, "tc", "qdisc", "add", "dev", self.net.robot_dev, "root",
+                *tbf_args)  # fmt: skip
         time.sleep(3.0)
         t0 = time.monotonic()
         time.sleep(over_s)
@@ -250,8 +225,6 @@ class Probe:
     def down(self) -> None:
         for p in self.procs.values():
             p.kill()
-        for ns in (ROBOT_NS, LAPTOP_NS):
-            self.sh("ip", "netns", "del", ns, check=False)
 
 
 def main() -> int:
@@ -279,8 +252,8 @@ def main() -> int:
     if os.geteuid() != 0:
         print("needs root (ip netns)", file=sys.stderr)
         return 2
-    with tempfile.TemporaryDirectory(prefix="lbprobe-") as tmp:
-        probe = Probe(args, pathlib.Path(tmp))
+    with tempfile.TemporaryDirectory(prefix="lbprobe-") as tmp, veth_namespaces() as net:
+        probe = Probe(args, pathlib.Path(tmp), net)
         try:
             probe.up()
             if args.mode == "rate":

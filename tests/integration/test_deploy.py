@@ -289,7 +289,8 @@ def test_robot_routers_drop_what_a_dead_link_cannot_take(name: str) -> None:
     """Without these rules a dead laptop link stalled the robot's own traffic for up to 5 s
     and the laptop's sessions now and then lost a key after reconnecting (docs/deploy.md,
     "A dying link")."""
-    rules = json.loads(zenoh.Config.from_file(str(ZENOH_DIR / name)).get_json("qos/network"))
+    conf = zenoh.Config.from_file(str(ZENOH_DIR / name))
+    rules = json.loads(conf.get_json("qos/network"))
     by_id = {r["id"]: r for r in rules}
     large, every, lo = by_id["large-last"], by_id["never-wait-on-a-link"], by_id["loopback-blocks"]
     # the last matching rule wins: loopback's blocking must come after the catch-all's drop
@@ -301,11 +302,7 @@ def test_robot_routers_drop_what_a_dead_link_cannot_take(name: str) -> None:
         assert not rule.get("interfaces") and not rule.get("link_protocols")  # every link
     assert lo["interfaces"] == ["lo"] and lo["overwrite"]["congestion_control"] == "block"
     # a frame's fragments may wait 200 ms for room (Zenoh's default starved a 20 Mbit/s link)
-    drop = json.loads(
-        zenoh.Config.from_file(str(ZENOH_DIR / name)).get_json(
-            "transport/link/tx/queue/congestion_control/drop"
-        )
-    )
+    drop = json.loads(conf.get_json("transport/link/tx/queue/congestion_control/drop"))
     assert drop["max_wait_before_drop_fragments"] == 200_000
     # (Zenoh gives the open range back as "65536..0"; the file says "65536..")
     assert large["payload_size"].startswith("65536..")

@@ -430,10 +430,11 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     down, up = hosts.cut_link(5.0)
     # The robot side must not rely on liveliness to learn of the loss in time. Its router
     # drops the laptop's sessions at the 3 s lease now that it drops what it cannot send
-    # (3.0 s after the cut in 5 runs); before, Zenoh's close of an expired transport waited
-    # on a send of depth frames stuck on the full socket (eclipse-zenoh/zenoh#1896, #1886),
-    # and the tokens went only when the laptop's sessions reconnected (5.05-5.9 s after the
-    # cut in 19 of 20 runs, not within 8 s in one). What keeps the robot safe are the
+    # (2.98-3.01 s after the cut in all 17 runs with the rules); before, Zenoh's close of
+    # an expired transport waited on a send of depth frames stuck on the full socket
+    # (eclipse-zenoh/zenoh#1896, #1886), and the tokens went only when the laptop's
+    # sessions reconnected (5.05-5.9 s after the cut in 19 of 20 runs, not within 8 s in
+    # one). What keeps the robot safe are the
     # cutter's and the arm's own heartbeats: once no orchestrator state has come for 1 s the
     # cutter, if armed, disarms, and the arm stops the orchestrator's motion.
     with robot_side.lock:
