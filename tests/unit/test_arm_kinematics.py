@@ -12,7 +12,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from leafbot.services.arm.errors import (
-    ArmError,
     InvalidJointsError,
     InvalidPoseError,
     UnknownFrameError,
@@ -94,9 +93,6 @@ def test_urdf_matches_the_joint_table(variant: str) -> None:
         )
         # child = parent * Trans(xyz) * Rz(yaw) Ry(pitch) Rx(roll): URDF's fixed-axis rpy.
         expected = Rotation.from_euler("ZYX", rpy[::-1]).as_matrix()
-        np.testing.assert_allclose(
-            Rotation.from_euler("xyz", rpy).as_matrix(), expected, atol=1e-12
-        )
         if k < 6:
             np.testing.assert_allclose(pm.jointPlacements[k + 1].rotation, expected, atol=1e-12)
             np.testing.assert_allclose(pm.jointPlacements[k + 1].translation, xyz, atol=1e-12)
@@ -301,7 +297,7 @@ def test_ik_rejects_malformed_targets(arm: ArmModel) -> None:
     assert length.value.reason == "bad_length"
     with pytest.raises(UnknownFrameError):
         arm.ik(p, unit, frame="gripper")
-    with pytest.raises(ArmError):
+    with pytest.raises(InvalidJointsError, match="6 joint angles"):
         arm.fk(np.zeros(7))
     with pytest.raises(UnknownVariantError):
         ArmModel("j2n7s300")

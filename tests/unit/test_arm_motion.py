@@ -212,7 +212,7 @@ def test_linear_move_cartesian_limit_binds_when_joints_are_fast(arm: ArmModel) -
     goal = Pose(start.position + np.array([0.0, 0.0, 0.1]), start.quat_xyzw)
     traj = plan_linear_move(arm, HOME_Q, goal, v_max_m_s=0.05, a_max_m_s2=0.5, limits=MAXIMUM)
     # 0.1 m at 0.05 m/s, 0.5 m/s^2: 0.1 s up, 1.9 s cruise, 0.1 s down (if joints allow).
-    assert traj.duration_s >= 2.1 - 1e-9
+    assert traj.duration_s == pytest.approx(2.1, abs=1e-6)
     slow = plan_linear_move(arm, HOME_Q, goal, v_max_m_s=0.05, a_max_m_s2=0.5)
     assert slow.duration_s >= traj.duration_s - 1e-9
 

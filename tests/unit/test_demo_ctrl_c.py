@@ -64,6 +64,7 @@ def test_without_a_bus_there_is_nothing_to_send() -> None:
         ctrl_c.handle(signal.SIGINT, None)
     ctrl_c.wait_sent(0.1)  # no sender: returns at once
     assert ctrl_c.pressed.is_set()
+    assert ctrl_c._sender is None  # no thread was started to send it
 
 
 def test_the_demos_waits_raise_a_swallowed_interrupt_again() -> None:

@@ -258,7 +258,9 @@ def test_reasons_for_not_viable_are_counted_by_kind() -> None:
     assert reason_kind("leaf 30 mm long is shorter than 40 mm") == "too small"
     assert reason_kind("leaf 200 mm long does not fit the chamber (max 175 mm)") == "too long"
     assert reason_kind("partly hidden: 20 % of its outline ...") == "partly hidden"
-    assert reason_kind("the leaf does not fit the chamber 10 mm inside its sides at any of 50")
+    assert reason_kind("the leaf does not fit the chamber 10 mm inside its sides at any of 50") == (
+        "does not fit the chamber turned"
+    )
     assert reason_kind("collision: the chamber would sweep at least 3 points") == "approach blocked"
     assert reason_kind("the move to the offset pose hits 9 points of the cloud") == (
         "move to the offset pose blocked"

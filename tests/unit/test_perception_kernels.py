@@ -253,6 +253,7 @@ def _outline_case(seed: int) -> tuple[np.ndarray, ...]:
     return params, labels, x, y, reach, rng.uniform(0.1, 2.0, n), rng.uniform(size=n) < 0.4
 
 
+@needs_numba
 @pytest.mark.parametrize("seed", range(3))
 def test_the_outline_system_equals_the_numpy_passes(seed: int) -> None:
     case = _outline_case(seed)
@@ -409,7 +410,6 @@ def test_the_box_mean_is_scipys_uniform_filter_to_the_last_bit(size: int) -> Non
         kernels.box_mean(z, 0)
 
 
-@needs_numba
 def _surface(seed: int, shape: tuple[int, int]) -> np.ndarray:
     """A depth image of tilted planes with steps between them, noise and holes."""
     rng = np.random.default_rng(seed)

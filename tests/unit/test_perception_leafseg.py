@@ -288,8 +288,14 @@ def test_bad_inputs_raise_clear_errors() -> None:
     assert detector.detect_points(np.zeros((0, 3))).detections == []
     nan_cloud = np.full((100, 3), np.nan)
     assert detector.detect_points(nan_cloud).detections == []
-    flat = np.c_[np.random.default_rng(0).uniform(-0.02, 0.02, (500, 2)), np.full(500, 0.3)]
-    assert isinstance(detector.detect_points(flat).detections, list)
+    # an exactly coplanar cloud (no thickness at all): a leaf-sized ellipse, 90 x 48 mm
+    xy = np.random.default_rng(0).uniform(-1.0, 1.0, (60000, 2))
+    xy = xy[np.sum(xy**2, axis=1) < 1.0] * [0.045, 0.024]
+    flat = detector.detect_points(np.c_[xy, np.full(len(xy), 0.3)]).detections
+    assert len(flat) == 1
+    np.testing.assert_allclose(flat[0].position_m, [0.0, 0.0, 0.3], atol=0.003)
+    np.testing.assert_allclose(flat[0].normal, [0.0, 0.0, -1.0], atol=0.01)
+    assert flat[0].size_m[1] == pytest.approx(0.048, abs=0.01) and flat[0].size_m[2] == 0.0
 
 
 def test_too_many_points_fail_fast() -> None:

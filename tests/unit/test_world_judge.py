@@ -3,7 +3,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from leafbot.services.world.canopy import Branch, Canopy, build_leaf, generate_canopy
-from leafbot.services.world.errors import InvalidParameterError, UnknownLeafError, WorldError
+from leafbot.services.world.errors import InvalidParameterError, UnknownLeafError
 from leafbot.services.world.judge import ideal_cut_pose, judge_cut
 
 
@@ -86,9 +86,8 @@ def test_shift_into_the_blade_gives_near_miss_then_middle():
     assert j.severed_ids == (0,) and j.captured_ids == ()
     p, q = _shift_into_blade(leaf, *ideal_cut_pose(leaf), 0.05)
     j = judge_cut(canopy, [0], p, q)
-    assert j.category in ("middle", "miss")
-    if j.category == "middle":
-        assert j.cut_distance_from_stem_m > 0.02
+    assert j.category == "middle"
+    assert j.cut_distance_from_stem_m > 0.02
 
 
 def test_petiole_cut_outside_the_clean_window_is_a_near_miss():
@@ -157,7 +156,7 @@ def test_bad_inputs_raise_world_errors():
         judge_cut(canopy, [0], (0.0, 1.0), q)
     with pytest.raises(InvalidParameterError, match="target_id"):
         judge_cut(canopy, [0], p, q, target_id=3)
-    with pytest.raises(WorldError):
+    with pytest.raises(InvalidParameterError, match="petiole_margin_m"):
         ideal_cut_pose(canopy.leaves[0], petiole_margin_m=-0.01)
 
 

@@ -68,13 +68,13 @@ def test_sunlight_factor_scales_the_noise():
 def test_left_band_is_invalid_and_the_rest_valid():
     renderer, cam, q = _wall_at(0.5)
     frame = renderer.render(cam, q, K848, None)
-    band_px = 425.0 * 0.050 / 0.5  # 42.5
+    # the band: 425 px x 0.050 m / 0.5 m = 42.5 px
     assert np.all(frame.depth_m[:, :42] == 0)
     assert np.all(frame.depth_m[:, 44:] > 0)
     no_band = DepthRenderer(
         Canopy(0, "avocado", CENTRE, FACING, (), ()), model=D435Model(left_band=False)
     ).render(cam, q, K848, None)
-    assert np.all(no_band.depth_m > 0) and band_px > 40
+    assert np.all(no_band.depth_m > 0)
 
 
 def test_inside_min_range_is_invalid():
@@ -187,5 +187,5 @@ def test_outdoor_background_and_bad_inputs(canopy):
         renderer.render(cam, q, (425.0, 425.0, 423.0), None)
     with pytest.raises(WorldError, match="unit quaternion"):
         renderer.render(cam, (0, 0, 0, 0.5), K848, None)
-    with pytest.raises(WorldError):
+    with pytest.raises(WorldError, match="background"):
         DepthRenderer(canopy, background="mars")

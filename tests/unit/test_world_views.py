@@ -10,7 +10,7 @@ import open3d as o3d
 import pytest
 
 from leafbot.cli import main
-from leafbot.services.world.errors import InvalidParameterError, WorldError
+from leafbot.services.world.errors import InvalidParameterError
 from leafbot.services.world.views import check_distance, render_view
 
 
@@ -85,5 +85,5 @@ def test_distance_checks() -> None:
     for bad in (float("nan"), -0.2, 0.05, 3.5):
         with pytest.raises(InvalidParameterError):
             check_distance(bad)
-    with pytest.raises(WorldError):
+    with pytest.raises(InvalidParameterError, match="width_px"):
         render_view(1, 0.3, width_px=1280)
