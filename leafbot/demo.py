@@ -137,12 +137,20 @@ class Cluster:
     overrides: list[str]
     log_dir: Path
     echo: bool = True
+    config_file: str | None = None  # the demo's --config, for every service too
     procs: dict[str, ServiceProcess] = field(default_factory=dict)
 
-    def start(self, name: str) -> ServiceProcess:
+    def command(self, name: str) -> list[str]:
+        """The command line of service `name`."""
         cmd = [sys.executable, "-m", "leafbot", name]
+        if self.config_file:
+            cmd += ["--config", self.config_file]
         for o in self.overrides:
             cmd += ["--set", o]
+        return cmd
+
+    def start(self, name: str) -> ServiceProcess:
+        cmd = self.command(name)
         log_path = self.log_dir / f"{name}.log"
         out = log_path.open("ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -514,8 +522,10 @@ def demo_config(args: argparse.Namespace, run_dir: Path, endpoint: str) -> tuple
     if args.method:
         children.append(f'perception.method="{args.method}"')
     cfg = load_config(args, children)
-    # what the children get: the user's --set values, then the demo's own
-    return cfg, [*args.overrides, *children]
+    # what the children get (with the demo's --config file): the user's --set values and
+    # robot id, then the demo's own
+    robot = [f"robot={json.dumps(args.robot)}"] if getattr(args, "robot", None) else []
+    return cfg, [*args.overrides, *robot, *children]
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -539,7 +549,8 @@ def run_demo(args: argparse.Namespace) -> int:
     router = open_router(endpoint)
     # named once it listens: a client may connect to it as soon as it reads this line
     print(f"  router {endpoint}; run folder {run_dir}", flush=True)
-    cluster = Cluster(overrides, run_dir / "logs")
+    config_file = str(Path(args.config).resolve()) if args.config else None
+    cluster = Cluster(overrides, run_dir / "logs", config_file=config_file)
     ctrl_c = CtrlC()
     previous_handler = signal.signal(signal.SIGINT, ctrl_c.handle)
     try:
