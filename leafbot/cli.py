@@ -62,6 +62,13 @@ def run_service(name: str, args: argparse.Namespace, extra: Sequence[str] = ()) 
     cfg = load_config(args, extra)
     setup_logging(cfg.log_level, name)
     module = importlib.import_module(SERVICES[name])
+    check = getattr(module, "check_config", None)  # what only the service can check
+    if check is not None:
+        try:
+            check(cfg)
+        except config_mod.ConfigError as exc:
+            logging.getLogger("leafbot").error("%s", exc)
+            return 2
     try:
         with service_context(name, cfg) as ctx:
             module.run(ctx)
@@ -106,7 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split-duration", type=float, metavar="S", help="new file past this time")
 
     p = sub.add_parser("router", help="run a Zenoh router (for running services by hand)")
-    p.add_argument("--listen", default="tcp/127.0.0.1:7447", help="endpoint to listen on")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable); default: the --zenoh-config "
+                   "file's listen.endpoints, else tcp/127.0.0.1:7447")  # fmt: skip
     p.add_argument("--zenoh-config", help="a Zenoh JSON5 router config")
 
     p = sub.add_parser("demo", help="the whole simulated system on this machine")
@@ -188,7 +197,11 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         return run_demo(args)
     if cmd == "config":
-        print(json.dumps(load_config(args).to_dict(), indent=2))
+        cfg = load_config(args)
+        from leafbot.services.perception.service import check_config
+
+        check_config(cfg)  # the detector's parameters too (a ConfigError: exit 2)
+        print(json.dumps(cfg.to_dict(), indent=2))
         return 0
     func = getattr(args, "func", None)
     if func is not None:

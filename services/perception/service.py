@@ -15,6 +15,7 @@ import time
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from leafbot.config import Config, ConfigError
 from leafbot.runtime import ServiceContext
 from leafbot.schemas import (
     DepthFrame,
@@ -154,6 +155,16 @@ def blade_mask_bits(
     if extra is not None:
         mask[extra] = True
     return NDArray.from_mask(mask.reshape(shape))
+
+
+def check_config(config: Config) -> None:
+    """Raise `ConfigError` if the configured method or its parameters cannot be used (called
+    before the service opens its session: a bad parameter stops it at start-up)."""
+    cfg = config.perception
+    try:
+        make_detector(cfg.method, cfg.params() or None)
+    except PerceptionError as exc:
+        raise ConfigError(f"perception.{cfg.method}: {exc}") from exc
 
 
 def run(ctx: ServiceContext) -> None:

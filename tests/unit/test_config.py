@@ -67,3 +67,30 @@ def test_perception_params_follow_the_method() -> None:
         overrides=["perception.method=paper", "perception.paper.eps_m=0.02"], environ={}
     )
     assert paper.perception.params() == {"eps_m": 0.02}
+
+
+@pytest.mark.parametrize(
+    ("sets", "message"),
+    [
+        (
+            ["perception.default.bogus=1"],
+            "perception.default: unknown LeafSegParams keys ['bogus']",
+        ),
+        (
+            ["perception.method=paper", "perception.paper.eps_mm=5"],
+            "perception.paper: unknown PaperParams keys ['eps_mm']",
+        ),
+    ],
+)
+def test_unknown_detector_parameters_stop_perception_before_it_opens_a_session(
+    sets: list[str], message: str, capfd: pytest.CaptureFixture[str]
+) -> None:
+    from leafbot.cli import main
+
+    args = [a for s in sets for a in ("--set", s)]
+    # (nothing listens on port 1: had it tried to open its session, it would say so)
+    assert main(["perception", *args, "--connect", "tcp/127.0.0.1:1"]) == 2
+    err = capfd.readouterr().err
+    assert message in err and "zenoh session" not in err
+    assert main(["config", *args]) == 2  # `leafbot config` checks them too
+    assert message in capfd.readouterr().err
