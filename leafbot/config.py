@@ -148,7 +148,6 @@ class CutterSection(_Section, frozen=True):
 
 
 class OrchestratorSection(_Section, frozen=True):
-    auto_start: bool = False
     command_timeout_s: Positive = 30.0
     check_timeout_s: Positive = 10.0
     perception_timeout_s: Positive = 20.0

@@ -6,4 +6,4 @@ Each module defines `register(subparsers, mcap_subparsers) -> None`: it adds its
 listed in `COMMANDS`, so importing one must be cheap: heavy imports go inside `func`.
 """
 
-COMMANDS: tuple[str, ...] = ("recording", "detect", "bench")
+COMMANDS: tuple[str, ...] = ("recording", "detect", "bench", "trial")

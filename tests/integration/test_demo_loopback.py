@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -375,3 +376,49 @@ def test_ctrl_c_of_the_demo_stops_the_arm_and_disarms_then_stops_every_service(
         except OSError:
             pass  # gone meanwhile
     assert not left, f"processes of the demo still running: {left}"
+
+
+def _trial_cli(endpoint: str, *args: str, timeout_s: float = 240.0) -> subprocess.CompletedProcess:
+    """`leafbot trial ARGS` against the router at `endpoint`, as an operator runs it."""
+    cmd = [sys.executable, "-m", "leafbot", "trial", *args, "--connect", endpoint]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+
+
+def test_leafbot_trial_starts_follows_and_stops_trials_from_a_terminal(tmp_path: Path) -> None:
+    run = _Cluster(tmp_path, "orchestrator.leaves_per_trial=1")
+    try:
+        services = tuple(n for n in START_ORDER if n != "recorder")
+        for name in services:
+            run.cluster.start(name)
+        run.conductor.wait_alive(services, run.cluster, 120)
+        run.conductor.reset_world(MOTION_SCENE, run.cluster)
+        paused = _trial_cli(run.endpoint, "pause")
+        assert paused.returncode == 1 and "pause refused: nothing to pause" in paused.stderr
+        # start and follow: the transitions as they come, then the robot's summary as JSON
+        done = _trial_cli(run.endpoint, "start", "--trial", "7")
+        assert done.returncode == 0, done.stderr
+        summary = json.loads(done.stdout)
+        assert summary["trial"] == 7 and summary["type"] == "TrialSummary"
+        assert summary["counts"]["viable"] >= 1 and summary["attempts"]
+        assert summary["ended_because"] == "leaf cut", summary["ended_because"]
+        assert "trial 7: HOME" in done.stderr and "trial 7: DONE" in done.stderr
+        assert [e.trial for e in run.events if e.to_state == "DONE"] == [7]
+        # start without following, then an e-stop and a reset, each its own command
+        started = _trial_cli(run.endpoint, "start", "--trial", "8", "--no-follow")
+        assert started.returncode == 0 and "trial 8 started" in started.stderr
+        assert started.stdout == ""
+        _wait(lambda: (s := run.conductor.state.get()) and s.trial == 8, 30, "trial 8 under way")
+        assert _trial_cli(run.endpoint, "estop").returncode == 0
+        _wait(lambda: (s := run.conductor.state.get()) and s.state == "E-STOP", 5, "E-STOP")
+        refused = _trial_cli(run.endpoint, "resume")
+        assert refused.returncode == 1 and "e-stopped: reset first" in refused.stderr
+        assert _trial_cli(run.endpoint, "reset").returncode == 0
+        _wait(lambda: (s := run.conductor.state.get()) and s.state == "IDLE", 10, "IDLE")
+    finally:
+        run.close()
+
+
+def test_leafbot_trial_says_when_no_orchestrator_answers(router: str) -> None:
+    done = _trial_cli(router, "estop", timeout_s=60)
+    assert done.returncode == 2
+    assert "no orchestrator answered on leafbot/r1/orchestrator/cmd" in done.stderr
