@@ -27,6 +27,13 @@ x-leafbot: &leafbot
     driver: json-file
     options: { max-size: "20m", max-file: "5" }
 
+# The laptop's services: a 3 s lease with keep-alives (a dead Wi-Fi link is noticed within
+# seconds) and reconnection for ever (config/zenoh/laptop-client.json5; --connect names
+# the robot).
+x-laptop-env: &laptop-env
+  <<: *leafbot-env
+  LEAFBOT_ZENOH__CONFIG_FILE: /etc/leafbot/config/zenoh/laptop-client.json5
+
 x-health-robot: &health-robot
   interval: 10s
   timeout: 8s
@@ -102,6 +109,7 @@ services:
     image: leafbot/perception:${LEAFBOT_TAG:-latest}
     build: { context: ., target: perception }
     profiles: [laptop, sim]
+    environment: *laptop-env
     command: ["perception", "--connect", "${LEAFBOT_ROBOT_PROTO:-tcp}/${LEAFBOT_ROBOT_HOST:-127.0.0.1}:${LEAFBOT_ROBOT_PORT:-7447}"]
     healthcheck:
       <<: *health-robot
@@ -120,6 +128,7 @@ services:
     image: leafbot/orchestrator:${LEAFBOT_TAG:-latest}
     build: { context: ., target: orchestrator }
     profiles: [laptop, sim]
+    environment: *laptop-env
     command: ["orchestrator", "--connect", "${LEAFBOT_ROBOT_PROTO:-tcp}/${LEAFBOT_ROBOT_HOST:-127.0.0.1}:${LEAFBOT_ROBOT_PORT:-7447}"]
     healthcheck:
       <<: *health-robot
@@ -138,6 +147,7 @@ services:
     image: leafbot/recorder:${LEAFBOT_TAG:-latest}
     build: { context: ., target: recorder }
     profiles: [laptop, sim]
+    environment: *laptop-env
     command:
       - "recorder"
       - "--connect"

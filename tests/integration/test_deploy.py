@@ -175,6 +175,17 @@ def test_compose_services_profiles_health_and_restart(compose_bin: str) -> None:
     assert "/dev/leafbot-cutter" in services["cutter"]["command"]
     out = services["recorder"]["command"][services["recorder"]["command"].index("--out") + 1]
     assert any(out.startswith(v.split(":")[1]) for v in services["recorder"]["volumes"])
+    # the laptop's services run on the laptop's client config (a 3 s lease, reconnection
+    # for ever), which the image holds under /etc/leafbot/config (Dockerfile: COPY config)
+    for name in ("perception", "orchestrator", "recorder"):
+        env = services[name]["environment"]
+        assert env["LEAFBOT_ROBOT"] == "r1" and env["LEAFBOT_ZENOH__MODE"] == "client", name
+        path = Path(env["LEAFBOT_ZENOH__CONFIG_FILE"])
+        assert path.parent == Path("/etc/leafbot/config/zenoh"), name
+        laptop = zenoh.Config.from_file(str(ZENOH_DIR / path.name))
+        assert json.loads(laptop.get_json("transport/link/tx/lease")) == 3000, name
+        assert json.loads(laptop.get_json("connect/timeout_ms")) == -1, name
+    assert "COPY config /etc/leafbot/config" in DOCKERFILE.read_text()
 
 
 # --- Dockerfile --------------------------------------------------------------------------------
