@@ -23,7 +23,7 @@ def test_every_viable_leaf_is_captured_or_has_a_reason() -> None:
         judge_view(strict, canopy, frame)["viable"]
         for _, canopy, frame in scene_frames(strict, range(41, 43))
     )
-    assert viable <= total["viable"]
+    assert viable < total["viable"], (viable, total["viable"])
 
 
 def test_the_moves_robot_seconds_follow_the_speeds_and_the_way_back() -> None:

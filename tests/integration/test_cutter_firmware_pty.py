@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import statistics
 import subprocess
 import sys
 import textwrap
@@ -307,28 +306,17 @@ def test_unplug_and_replug_reconnects_disarmed(fw: FirmwareHost, link: CutterLin
     armed(link)  # and it can be armed again, by an explicit ARM
 
 
-def test_measure_round_trip_and_cut_time(link: CutterLink) -> None:
-    rtt_ms: list[float] = []
+def test_every_command_is_answered_and_a_cut_moves_the_gates_over_time(link: CutterLink) -> None:
+    # (the times, round trip and cut, are leafbot bench cutter's: tests assert behaviour)
     for _ in range(200):
-        t0 = time.perf_counter()
-        reply = link.send(p.MsgType.GET_STATUS)
-        rtt_ms.append((time.perf_counter() - t0) * 1000)
-        assert isinstance(reply, p.Ack)
-    rtt_ms.sort()
-    median = statistics.median(rtt_ms)
-    p99 = rtt_ms[int(0.99 * len(rtt_ms)) - 1]
+        assert isinstance(link.send(p.MsgType.GET_STATUS), p.Ack)
     armed(link)
-    cut_ms: list[float] = []
     for i in range(3):
         wait_gates_open(link)
-        t0 = time.perf_counter()
         assert isinstance(link.cut(), p.Ack)
+        # the servo travels (1000 us of pulse at 3000 us/s): a status on the way shows the
+        # gates between open and closed, then one shows them closed and the cut counted
+        on_the_way = link.wait_status(lambda s: OPEN_US < s.gate_us < CLOSED_US, 1.0)
+        assert on_the_way.target_us == CLOSED_US and on_the_way.state is p.State.CUTTING
         link.wait_status(lambda s, n=i + 1: s.cut_count >= n and s.gate_us == CLOSED_US, 1.0)
-        cut_ms.append((time.perf_counter() - t0) * 1000)
         link.open_gates()
-    print(
-        f"\ncutter pty: command round trip median {median:.3f} ms, p99 {p99:.3f} ms (n=200); "
-        f"CUT -> gates closed STATUS {', '.join(f'{c:.1f}' for c in cut_ms)} ms"
-    )
-    assert median < 20.0
-    assert all(300.0 < c < 450.0 for c in cut_ms)  # 1000 us of travel at 3000 us/s = 333 ms

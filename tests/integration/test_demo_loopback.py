@@ -44,7 +44,7 @@ def test_demo_runs_a_trial_and_records_every_key(
             "--trials",
             "2",
             "--seed",
-            "3",
+            str(MOTION_SCENE),  # (a viable leaf in its first view: an attempt, a cut)
             "--time-scale",
             "5",
             "--out",
@@ -66,8 +66,9 @@ def test_demo_runs_a_trial_and_records_every_key(
 
     summary = json.loads((out / "summary.json").read_text())
     assert len(summary["trials"]) == 2
-    assert summary["config"] == {"seed": 3, "time_scale": 5.0, "perception_method": "default",
-                                 "arm_speed": "maximum", "camera_noise_seed": "frame"}  # fmt: skip
+    assert summary["config"] == {"seed": MOTION_SCENE, "time_scale": 5.0,
+                                 "perception_method": "default", "arm_speed": "maximum",
+                                 "camera_noise_seed": "frame"}  # fmt: skip
     counts = summary["counts"]
     assert counts["potential"] > 0
     assert counts["viable"] <= counts["candidate"] <= counts["potential"]
@@ -76,18 +77,17 @@ def test_demo_runs_a_trial_and_records_every_key(
     # the actuation by phase: each attempt's phases add up to its actuation, and their means
     # to the actuation's mean
     attempts = [a for t in summary["trials"] for a in t["attempts"] if a["viable"]]
+    assert attempts, "no viable leaf attempted in the motion scene"
     for a in attempts:
         assert set(a["phases_s"]) <= {"offset", "approach", "cut", "retreat"}
         assert sum(a["phases_s"].values()) == pytest.approx(a["actuation_s"], abs=1e-6)
-    if attempts:
-        phases = summary["actuation_phases_s"]
-        assert "offset" in phases and "actuation by phase" in proc.stdout
-        total = sum(d["mean"] for d in phases.values())
-        assert total == pytest.approx(summary["times_s"]["actuation"]["mean"], abs=1e-6)
+    phases = summary["actuation_phases_s"]
+    assert "offset" in phases and "actuation by phase" in proc.stdout
+    total = sum(d["mean"] for d in phases.values())
+    assert total == pytest.approx(summary["times_s"]["actuation"]["mean"], abs=1e-6)
     attempted = summary["believed"]["attempts"]
     assert counts["captured"] <= attempted and f"attempted {attempted} viable leaves" in proc.stdout
-    rate = summary["rates"]["captured_of_attempted"]
-    assert rate is None if attempted == 0 else rate == counts["captured"] / attempted
+    assert summary["rates"]["captured_of_attempted"] == counts["captured"] / attempted
     with_capture = sum(1 for t in summary["trials"] if t["counts"]["captured"] > 0)
     assert summary["trials_with_a_capture"] == with_capture
     assert f"a leaf captured in {with_capture} of {len(summary['trials'])} trials" in proc.stdout
@@ -118,10 +118,8 @@ def test_demo_runs_a_trial_and_records_every_key(
             decoded = msgpack.unpackb(message.data)
             assert decoded["type"] == schema.name
             assert message.publish_time == decoded["header"]["stamp_ns"]
+    assert any(t["outcomes"] for t in summary["trials"]), "no cut judged"
     expected = {keys.key("r1", k) for k in keys.PUBLISHED}
-    if not any(t["outcomes"] for t in summary["trials"]):
-        expected.discard(keys.key("r1", keys.WORLD_OUTCOME))  # no cut was attempted
-        expected.discard(keys.key("r1", keys.WORLD_RETREAT))
     assert expected <= set(per_topic), f"missing {expected - set(per_topic)}"
     assert per_topic[keys.key("r1", keys.ARM_STATE)] > 20
 

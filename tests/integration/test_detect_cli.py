@@ -62,7 +62,14 @@ def test_npz_to_json_and_png(leafbot_cmd, inputs, tmp_path) -> None:
 def test_stdout_and_paper_method(leafbot_cmd, inputs) -> None:
     proc = run(leafbot_cmd, str(inputs / "frame.npz"), "--method", "paper")
     assert proc.returncode == 0, proc.stderr
-    assert "candidates" in json.loads(proc.stdout)
+    data = json.loads(proc.stdout)
+    # the paper's pipeline: clusters as oriented boxes, no stem point, its own stages timed
+    assert len(data["candidates"]) >= 5
+    for c in data["candidates"]:
+        assert len(c["position"]) == 3 and 0.1 < c["position"][2] < 0.5
+        assert np.linalg.norm(c["orientation"]) == pytest.approx(1.0, abs=1e-6)
+        assert c["stem"] is None and c["points"] > 0 and 0.0 <= c["score"] <= 1.0
+    assert {"total", "cluster", "boxes"} <= set(data["timing_ms"])
 
 
 def test_bad_inputs_are_reported_not_crashed(leafbot_cmd, inputs, tmp_path) -> None:

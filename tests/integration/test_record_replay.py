@@ -58,6 +58,17 @@ def _publish(bus: Bus, frames: int) -> Counter[str]:
     return sent
 
 
+def _reap(proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
+    """Stop `proc` (SIGTERM, then SIGKILL after `timeout_s`): a failing test leaves none."""
+    if proc.poll() is None:
+        proc.terminate()
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(10)
+
+
 def test_recorder_counts_both_sides_and_sigkill_leaves_a_recoverable_file(
     router: str, tmp_path: Path, leafbot_cmd: list[str], child_env: dict
 ) -> None:
@@ -80,18 +91,23 @@ def test_recorder_counts_both_sides_and_sigkill_leaves_a_recoverable_file(
     finished, killed = tmp_path / "finished.mcap", tmp_path / "killed.mcap"
     with _bus(router, "test") as bus:
         proc = recorder(finished)
-        _wait_alive(bus, "recorder", proc)
-        sent = _publish(bus, 30)
-        time.sleep(0.5)
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(30) == 0
+        try:
+            _wait_alive(bus, "recorder", proc)
+            sent = _publish(bus, 30)
+            time.sleep(0.5)
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(30) == 0
+        finally:
+            _reap(proc)
 
         proc = recorder(killed)
-        _wait_alive(bus, "recorder", proc, timeout_s=60)
-        _publish(bus, 30)
-        time.sleep(1.5)  # the writer flushes complete chunks every 0.5 s
-        proc.kill()  # SIGKILL
-        proc.wait(10)
+        try:
+            _wait_alive(bus, "recorder", proc, timeout_s=60)
+            _publish(bus, 30)
+            time.sleep(1.5)  # the writer flushes complete chunks every 0.5 s
+        finally:
+            proc.kill()  # SIGKILL
+            proc.wait(10)
 
     with finished.open("rb") as f:
         reader = make_reader(f)
@@ -188,7 +204,7 @@ def test_replayed_camera_gives_fresh_candidates_and_two_runs_diff_clean(
                     assert len(m.candidates) == 3 and not m.error
     finally:
         perception.send_signal(signal.SIGTERM)
-        perception.wait(20)
+        _reap(perception, 20)
 
     (d,) = diff(*runs, keys=["**/perception/candidates"])
     assert d.paired == 4 and d.only_a == d.only_b == 0

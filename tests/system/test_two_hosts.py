@@ -211,8 +211,11 @@ class TwoHosts:
         return obs
 
     def conduct(self, trial: int, seed: int, timeout_s: float = 240.0, reset: bool = False) -> dict:
+        """Run trial `trial` on scene `seed` from the laptop's side; its summary, once it
+        ended without a fault."""
         zcfg = self.zcfg
-        done = subprocess.run(
+        # (a helper: kill_all stops it if the test fails while it runs in a thread)
+        p = subprocess.Popen(
             [
                 *self.exec_prefix(self.laptop),
                 sys.executable,
@@ -225,12 +228,21 @@ class TwoHosts:
                 str(timeout_s),
                 "reset" if reset else "",
             ],
-            capture_output=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
             text=True,
-            timeout=timeout_s + 120,
         )
-        assert done.returncode == 0, done.stderr[-3000:] + self.logs()
-        return json.loads(done.stdout.strip().splitlines()[-1])
+        self.helpers.append(p)
+        try:
+            out, err = p.communicate(timeout=timeout_s + 120)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            out, err = p.communicate()
+        assert p.returncode == 0, err[-3000:] + self.logs()
+        summary = json.loads(out.strip().splitlines()[-1])
+        assert summary["trial"] == trial, summary
+        assert not summary["ended_because"].startswith("fault"), f"{summary}\n{self.logs(40)}"
+        return summary
 
     def cut_link(self, seconds: float) -> tuple[float, float]:
         """The link between the hosts down for `seconds`; (down, up) in time.time()."""
@@ -327,6 +339,8 @@ def hosts(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[TwoHosts]:
         yield h
     finally:
         h.kill_all()
+        # (the pair, where moving an end into its namespace failed, is still in this one)
+        _sh("ip", "link", "del", h.robot_dev, check=False)
         for ns in (h.robot, h.laptop):
             _sh("ip", "netns", "del", ns, check=False)
 
@@ -416,15 +430,19 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
     laptop_side = hosts.observer(hosts.laptop)
     assert robot_side.wait(60.0, kind="armed"), "no cutter status on the robot's side"
     result: list[dict | Exception] = []
+    started = time.time()
     trial = threading.Thread(target=lambda: result.append(_try_conduct(hosts)), daemon=True)
     trial.start()
-    # wait for the orchestrator to be under way, then cut the link. (Falling back on
+    # wait for the approach, then cut the link: the cutter is armed for the approach and
+    # the cut only, and the robot's own observer sees it armed (cutter status at 20 Hz; the
+    # laptop's view of the orchestrator's 5 Hz state came up to 0.2 s late, and at time
+    # scale 10 the approach, the cut and the retreat take 0.4 s). (Falling back on
     # PERCEIVE, as this did, cut an idle system once: scene 7's trial found no viable leaf
     # in one run of five and ended at once. Scene 32 then did too, once the partly hidden
     # leaves were left out (orchestrator.max_hidden_outline 0.002): its first view had 1-2
     # viable leaves in 5 noise draws of bench capture's view, scene 46's 2-4.)
-    moving = laptop_side.wait(120.0, kind="orch", value="APPROACH")
-    assert moving, f"the trial never reached an approach: {result}\n{hosts.logs(20)}"
+    armed = robot_side.wait(120.0, after=started, kind="armed", value=True)
+    assert armed, f"the trial never armed the cutter: {result}\n{hosts.logs(20)}"
     faults_before = _logged_transitions(hosts, "FAULT")
     resumes_before = _logged_resumes(hosts)
     down, up = hosts.cut_link(5.0)
@@ -442,9 +460,15 @@ def test_link_down_5_s_faults_safely_and_the_system_recovers(
                         and e["t"] < down][-1:] == [True]  # fmt: skip
         moving_at_cut = [e["value"] for e in robot_side.events if e["kind"] == "moving"
                          and e["t"] < down][-1:] == [True]  # fmt: skip
-    # At time scale 10 a motion ends by itself within tenths of a second, so this only holds
-    # the arm to stopping at all; the heartbeat itself is tested at time scale 1 in
-    # tests/integration/test_arm_service.py.
+    # The cut came during the approach, the cut or the retreat right after: the cutter
+    # armed, or the arm moving, or both. At time scale 10 a motion ends by itself within
+    # tenths of a second, so this only holds the arm to stopping at all; the heartbeat
+    # itself is tested at time scale 1 in tests/integration/test_arm_service.py.
+    assert armed_at_cut or moving_at_cut, (
+        f"the cut came with the cutter disarmed and the arm still (armed at {armed['t']:.3f},"
+        f" cut at {down:.3f}): nothing to check\n{hosts.logs(20)}"
+    )
+    report(record_property, "link_down_cut_after_armed_s", round(down - armed["t"], 3))
     if moving_at_cut:
         still = robot_side.wait(1.0, after=down, kind="moving", value=False)
         assert still and still["t"] - down < 2.0, (
