@@ -125,8 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--time-scale",
         type=float,
-        default=5.0,
-        help="simulated hardware runs K times faster than real time (default 5)",
+        default=None,
+        help="simulated hardware runs K times faster than real time (default 5, or the "
+        "configuration's sim.time_scale where it sets one)",
     )
     p.add_argument("--out", help="run folder (default runs/<timestamp>/)")
     p.add_argument("--method", choices=("paper", "default"), help="perception method")

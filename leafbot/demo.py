@@ -27,6 +27,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from leafbot import config as config_mod
 from leafbot.cli import load_config
 from leafbot.config import Config
 from leafbot.router import open_router
@@ -54,6 +55,7 @@ START_ORDER = ("recorder", "world", "arm", "cutter", "camera", "perception", "or
 STOP_ORDER = ("orchestrator", "perception", "camera", "cutter", "arm", "world", "recorder")
 PR_SET_PDEATHSIG = 1
 RECENT_FRAMES = 10  # depth frames kept for the trial picture (perception lags a few)
+DEMO_TIME_SCALE = 5.0  # --time-scale when neither it nor the configuration sets one
 
 
 class DemoError(Exception):
@@ -514,11 +516,16 @@ def demo_config(args: argparse.Namespace, run_dir: Path, endpoint: str) -> tuple
         f"world.seed={args.seed}",
         f'recorder.out="{run_dir / "session.mcap"}"',
     ]
-    if not any(o.startswith("camera.rate_hz") for o in args.overrides):
-        # the demo's camera at 10 Hz keeps the recording near 3 MB/s; --set camera.rate_hz=30
+    # The demo's own defaults, where the user's configuration (--config, LEAFBOT_*, --set)
+    # leaves the shipped value: the camera at 10 Hz keeps the recording near 3 MB/s (--set
+    # camera.rate_hz=30), and the hardware runs 5 times faster than real time.
+    user, shipped = load_config(args), config_mod.load(environ={})
+    if user.camera.rate_hz == shipped.camera.rate_hz:
         children.append("camera.rate_hz=10")
     if args.time_scale is not None:
         children.append(f"sim.time_scale={args.time_scale}")
+    elif user.sim.time_scale == shipped.sim.time_scale:
+        children.append(f"sim.time_scale={DEMO_TIME_SCALE}")
     if args.method:
         children.append(f'perception.method="{args.method}"')
     cfg = load_config(args, children)

@@ -7,9 +7,10 @@ as it comes (`orchestrator/events`) and, when the trial ends, its summary
 (`orchestrator/trial`, the robot's own counts) as JSON on stdout; Ctrl-C while it follows
 sends an e-stop. The other kinds send their command and print the orchestrator's answer.
 
-Exit codes: 0 accepted (and, when following, the trial ended without a fault or an
-e-stop); 1 refused, or the trial ended in a fault or an e-stop, or it did not end within
---timeout-s; 2 no session could be opened or no orchestrator answered.
+Exit codes: 0 accepted (and, when following, the trial ended without a fault); 1 refused,
+an error reply, or the followed trial ended in a fault, an e-stop or a reset, or did not
+end within --timeout-s; 2 no session could be opened (within 5 s) or no orchestrator
+answered; 130 Ctrl-C (after a start: with the e-stop sent).
 """
 
 from __future__ import annotations
@@ -30,7 +31,9 @@ if TYPE_CHECKING:
 Say = Callable[[str], None]
 
 KINDS = ("start", "pause", "resume", "estop", "reset")
-ACCEPTED, REFUSED, NO_ORCHESTRATOR = 0, 1, 2
+ACCEPTED, REFUSED, NO_ORCHESTRATOR, INTERRUPTED = 0, 1, 2, 130
+#: How long opening the session may try to reach the router.
+OPEN_TIMEOUT_MS = 5000
 
 
 def register(subparsers: argparse._SubParsersAction, mcap_subparsers: object) -> None:
@@ -63,6 +66,8 @@ def ended_badly(ended_because: str) -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
     from leafbot.cli import load_config
     from leafbot.config import ConfigError
     from leafbot.runtime import zenoh_settings
@@ -74,52 +79,65 @@ def run(args: argparse.Namespace) -> int:
         TrialSummary,
     )
     from leafbot.services.bus import Bus, BusError
+    from leafbot.services.bus.errors import RequestTimeout
 
     def say(msg: str) -> None:
         print(f"leafbot trial: {msg}", file=sys.stderr, flush=True)
 
     try:
-        cfg = load_config(args, ['zenoh.mode="client"'] if not args.mode else [])
-        bus = Bus.open(zenoh_settings(cfg), cfg.robot, "trial")
+        cfg = load_config(args)
+        # (the laptop's client config reconnects for ever: a command gives up instead)
+        settings = dataclasses.replace(
+            zenoh_settings(cfg), extra={"connect/timeout_ms": OPEN_TIMEOUT_MS}
+        )
+        bus = Bus.open(settings, cfg.robot, "trial")
     except (ConfigError, BusError, ValueError) as exc:
         say(str(exc))
         return NO_ORCHESTRATOR
     events: queue.SimpleQueue[TrialEvent] = queue.SimpleQueue()
     summaries: queue.SimpleQueue[TrialSummary] = queue.SimpleQueue()
     follow = args.kind == "start" and not args.no_follow
+    ended = threading.Event()  # the followed trial's end is known: Ctrl-C stops nothing
+
+    def send(kind: str) -> OrchestratorReply:
+        cmd = OrchestratorCommand(
+            header=bus.header("base"),
+            command_id=uuid.uuid4().hex[:8],
+            kind=kind,  # type: ignore[arg-type]
+            trial=args.trial if kind == "start" else 0,
+        )
+        return bus.request(keys.ORCHESTRATOR_CMD, cmd, OrchestratorReply, timeout_s=5.0)
+
     try:
         if follow:  # (before the start goes out: not one transition missed)
             bus.subscribe(keys.ORCHESTRATOR_EVENTS, TrialEvent, events.put)
             bus.subscribe(keys.ORCHESTRATOR_TRIAL, TrialSummary, summaries.put)
-
-        def send(kind: str) -> OrchestratorReply:
-            cmd = OrchestratorCommand(
-                header=bus.header("base"),
-                command_id=uuid.uuid4().hex[:8],
-                kind=kind,  # type: ignore[arg-type]
-                trial=args.trial if kind == "start" else 0,
-            )
-            return bus.request(keys.ORCHESTRATOR_CMD, cmd, OrchestratorReply, timeout_s=5.0)
-
         try:
-            reply = send(args.kind)
-        except BusError as exc:
-            say(f"no orchestrator answered on {bus.key(keys.ORCHESTRATOR_CMD)}: {exc}")
-            return NO_ORCHESTRATOR
-        if not reply.accepted:
-            say(f"{args.kind} refused: {reply.reason}")
-            return REFUSED
-        what = f"trial {args.trial} started" if args.kind == "start" else f"{args.kind} accepted"
-        say(f"{what} (robot {cfg.robot})")
-        if not follow:
-            return ACCEPTED
-        try:
-            return _follow(args.trial, args.timeout_s, events, summaries, say)
+            try:
+                reply = send(args.kind)
+            except RequestTimeout as exc:
+                say(f"no orchestrator answered on {bus.key(keys.ORCHESTRATOR_CMD)}: {exc}")
+                return NO_ORCHESTRATOR
+            except BusError as exc:
+                say(f"the orchestrator answered with an error: {exc}")
+                return REFUSED
+            if not reply.accepted:
+                say(f"{args.kind} refused: {reply.reason}")
+                return REFUSED
+            if args.kind == "start":
+                say(f"trial {args.trial} started (robot {cfg.robot})")
+            else:
+                say(f"{args.kind} accepted (robot {cfg.robot})")
+            if not follow:
+                return ACCEPTED
+            return _follow(args.trial, args.timeout_s, events, summaries, say, ended)
         except KeyboardInterrupt:
-            estop = threading.Thread(target=lambda: _try(send, "estop", say), daemon=True)
-            estop.start()  # (the e-stop goes out at once; a second Ctrl-C does not hold it)
-            estop.join(6.0)
-            return 130
+            if args.kind == "start" and not ended.is_set():
+                # a start that went out (or may have): the trial it began is stopped
+                estop = threading.Thread(target=lambda: _try(send, "estop", say), daemon=True)
+                estop.start()  # (the e-stop goes out at once; a second Ctrl-C does not hold it)
+                estop.join(6.0)
+            return INTERRUPTED
     finally:
         bus.close()
 
@@ -138,13 +156,19 @@ def _follow(
     events: queue.SimpleQueue[TrialEvent],
     summaries: queue.SimpleQueue[TrialSummary],
     say: Say,
+    ended: threading.Event,
 ) -> int:
-    """Print the trial's transitions until its summary comes; its exit code."""
+    """Print the trial's transitions until its summary comes (or an e-stop or a reset ends
+    it, which sends none); its exit code. `ended` is set once the end is known."""
     import msgspec
 
     deadline = time.monotonic() + timeout_s
     while True:
-        _print_events(trial, events)
+        stopped = _stopped(_print_events(trial, events))
+        if stopped:
+            ended.set()
+            say(f"trial {trial} ended: {stopped}")
+            return REFUSED
         try:
             s = summaries.get(timeout=0.2)
         except queue.Empty:
@@ -154,6 +178,7 @@ def _follow(
             continue
         if s.trial != trial:
             continue
+        ended.set()
         time.sleep(0.3)  # the last transitions travel apart from the summary
         _print_events(trial, events)
         print(json.dumps(msgspec.to_builtins(s), indent=2), flush=True)
@@ -163,11 +188,27 @@ def _follow(
         return ACCEPTED
 
 
-def _print_events(trial: int, events: queue.SimpleQueue[TrialEvent]) -> None:
+def _stopped(last: tuple[str, str] | None) -> str:
+    """What stopped a trial whose last transition was `last` (from, to) without a summary:
+    an e-stop, or a reset (to IDLE from anywhere but DONE); "" if nothing did."""
+    if last is None:
+        return ""
+    if last[1] == "E-STOP":
+        return "e-stop (reset before the next start)"
+    if last[1] == "IDLE" and last[0] != "DONE":
+        return "reset"
+    return ""
+
+
+def _print_events(trial: int, events: queue.SimpleQueue[TrialEvent]) -> tuple[str, str] | None:
+    """Print the trial's transitions that came; the last one's (from, to) states, None if
+    none came."""
+    last = None
     while True:
         try:
             e = events.get_nowait()
         except queue.Empty:
-            return
+            return last
         if e.trial == trial and e.to_state != e.from_state:
             print(f"  trial {trial}: {e.to_state:<9} {e.reason}", file=sys.stderr, flush=True)
+            last = (e.from_state, e.to_state)

@@ -216,9 +216,13 @@ class Orchestrator:
             missing = self.missing()
             if missing:
                 return reply(False, f"not alive: {', '.join(missing)}")
-            self._requested_trial = cmd.trial
-            self._interrupt.clear()
-            self._start.set()
+            with self._lock:
+                # (a start the loop has not taken yet: the state is still IDLE or DONE)
+                if self._start.is_set():
+                    return reply(False, "a start is pending")
+                self._requested_trial = cmd.trial
+                self._interrupt.clear()
+                self._start.set()
             return reply(True)
         if cmd.kind == "estop":
             self.emergency_stop("e-stop command")  # latches: no resume until a reset

@@ -158,13 +158,14 @@ def blade_mask_bits(
 
 
 def check_config(config: Config) -> None:
-    """Raise `ConfigError` if the configured method or its parameters cannot be used (called
-    before the service opens its session: a bad parameter stops it at start-up)."""
+    """Raise `ConfigError` if either method's parameters cannot be used, the other one's too
+    (called before the service opens its session: a bad parameter stops it at start-up)."""
     cfg = config.perception
-    try:
-        make_detector(cfg.method, cfg.params() or None)
-    except PerceptionError as exc:
-        raise ConfigError(f"perception.{cfg.method}: {exc}") from exc
+    for method, params in (("default", cfg.default), ("paper", cfg.paper)):
+        try:
+            make_detector(method, dict(params) or None)
+        except PerceptionError as exc:
+            raise ConfigError(f"perception.{method}: {exc}") from exc
 
 
 def run(ctx: ServiceContext) -> None:

@@ -401,17 +401,40 @@ def test_leafbot_trial_starts_follows_and_stops_trials_from_a_terminal(tmp_path:
         assert summary["ended_because"] == "leaf cut", summary["ended_because"]
         assert "trial 7: HOME" in done.stderr and "trial 7: DONE" in done.stderr
         assert [e.trial for e in run.events if e.to_state == "DONE"] == [7]
-        # start without following, then an e-stop and a reset, each its own command
-        started = _trial_cli(run.endpoint, "start", "--trial", "8", "--no-follow")
-        assert started.returncode == 0 and "trial 8 started" in started.stderr
-        assert started.stdout == ""
-        _wait(lambda: (s := run.conductor.state.get()) and s.trial == 8, 30, "trial 8 under way")
-        assert _trial_cli(run.endpoint, "estop").returncode == 0
+        # a followed trial e-stopped from another terminal: the follower says what ended it
+        follower = subprocess.Popen(
+            [sys.executable, "-m", "leafbot", "trial", "start", "--trial", "8",
+             "--connect", run.endpoint],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        try:
+            _wait(lambda: (s := run.conductor.state.get()) and s.trial == 8 and s.state
+                  not in ("IDLE", "DONE"), 30, "trial 8 under way")  # fmt: skip
+            assert _trial_cli(run.endpoint, "estop").returncode == 0
+            out, err = follower.communicate(timeout=60)
+        finally:
+            if follower.poll() is None:
+                follower.kill()
+                follower.wait(10)
+        # (its summary, "fault: estop", where the e-stop came between steps; none, where it
+        # came during a motion: the follower sees the E-STOP)
+        assert follower.returncode == 1 and "trial 8: E-STOP" in err, err
+        if "trial 8 ended: fault: estop" in err:
+            assert json.loads(out)["ended_because"] == "fault: estop"
+        else:
+            assert "trial 8 ended: e-stop" in err and out == "", err
         _wait(lambda: (s := run.conductor.state.get()) and s.state == "E-STOP", 5, "E-STOP")
         refused = _trial_cli(run.endpoint, "resume")
         assert refused.returncode == 1 and "e-stopped: reset first" in refused.stderr
         assert _trial_cli(run.endpoint, "reset").returncode == 0
         _wait(lambda: (s := run.conductor.state.get()) and s.state == "IDLE", 10, "IDLE")
+        # a start without following returns once accepted
+        started = _trial_cli(run.endpoint, "start", "--trial", "9", "--no-follow")
+        assert started.returncode == 0 and "trial 9 started" in started.stderr
+        assert started.stdout == ""
+        _wait(lambda: (s := run.conductor.state.get()) and s.trial == 9, 30, "trial 9 under way")
+        assert _trial_cli(run.endpoint, "estop").returncode == 0
+        assert _trial_cli(run.endpoint, "reset").returncode == 0
     finally:
         run.close()
 

@@ -80,6 +80,8 @@ def test_perception_params_follow_the_method() -> None:
             ["perception.method=paper", "perception.paper.eps_mm=5"],
             "perception.paper: unknown PaperParams keys ['eps_mm']",
         ),
+        # the method not chosen is checked too (a switch to it would fail later)
+        (["perception.paper.eps_mm=5"], "perception.paper: unknown PaperParams keys ['eps_mm']"),
     ],
 )
 def test_unknown_detector_parameters_stop_perception_before_it_opens_a_session(

@@ -37,3 +37,16 @@ def test_without_a_config_file_or_robot_the_services_get_the_defaults(tmp_path: 
     assert "--config" not in cmd
     service = load_config(build_parser().parse_args(cmd[cmd.index("cutter") :]))
     assert service.robot == cfg.robot
+
+
+def test_the_demos_own_defaults_give_way_to_the_users_configuration(tmp_path: Path) -> None:
+    def loaded(*argv: str) -> tuple[float, float]:
+        cfg, _ = demo_config(build_parser().parse_args(["demo", *argv]), tmp_path, "x")
+        return cfg.camera.rate_hz, cfg.sim.time_scale
+
+    assert loaded() == (10.0, 5.0)  # the demo's: 10 Hz, 5 times real time
+    toml = tmp_path / "fast.toml"
+    toml.write_text("[camera]\nrate_hz = 25.0\n\n[sim]\ntime_scale = 20.0\n")
+    assert loaded("--config", str(toml)) == (25.0, 20.0)
+    assert loaded("--config", str(toml), "--time-scale", "2") == (25.0, 2.0)
+    assert loaded("--set", "camera.rate_hz=15") == (15.0, 5.0)

@@ -908,3 +908,32 @@ def test_a_perception_timeout_says_what_came_while_it_waited() -> None:
     fresh = answer(99, time.time_ns() + 1_000_000)
     threading.Timer(0.05, orch.candidates.set, (fresh,)).start()
     assert orch.perceive_fresh() is fresh
+
+
+def test_a_second_start_before_the_loop_takes_the_first_is_refused() -> None:
+    """Two starts in a row, before the worker leaves IDLE: the first trial is the one that
+    runs (a follower of it, `leafbot trial start`, would wait in vain for its number)."""
+    from types import SimpleNamespace
+
+    from leafbot.schemas import Header, OrchestratorCommand
+
+    orch = _offline_orchestrator(all_alive=True)
+    orch.state_pub = SimpleNamespace(
+        header=lambda f="": Header(stamp_ns=0, seq=0, frame_id=f, source="orchestrator")
+    )
+
+    def start(trial: int):
+        return orch.handle_command(
+            OrchestratorCommand(
+                header=Header(stamp_ns=0, seq=trial, frame_id="", source="test"),
+                command_id=f"s{trial}",
+                kind="start",
+                trial=trial,
+            )
+        )
+
+    first, second = start(7), start(8)
+    assert first.accepted and (second.accepted, second.reason) == (False, "a start is pending")
+    assert orch._requested_trial == 7
+    orch._start.clear()  # the worker took it
+    assert start(9).accepted and orch._requested_trial == 9
