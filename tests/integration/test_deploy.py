@@ -548,6 +548,17 @@ def test_healthcheck_sees_a_service_token_and_not_a_missing_one(
             env=env,
         )
         assert no_router.returncode == 2, no_router.stderr
+        # ... also on the laptop's client config, which reconnects for ever (compose sets
+        # it for the laptop's services): the check gives up within its time
+        laptop = dict(env, LEAFBOT_ZENOH__CONFIG_FILE=str(ZENOH_DIR / "laptop-client.json5"))
+        no_robot = subprocess.run(
+            [*base, "arm", "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout-s", "0.5"],
+            capture_output=True,
+            text=True,
+            timeout=30,
+            env=laptop,
+        )
+        assert no_robot.returncode == 2 and "cannot open a zenoh session" in no_robot.stderr
     finally:
         token.undeclare()
         arm.close()
