@@ -64,11 +64,12 @@ def test_arm_needs_the_switch_and_a_live_heartbeat(fw: FirmwareHost, link: Cutte
     assert isinstance(reply, p.Nack) and reply.error is p.ErrorCode.SWITCH_SAFE
     fw.set_switch("armed")
     link.heartbeat_enabled = False
-    time.sleep(0.4)
+    # (the firmware's own count of the heartbeat's age, not a sleep: 300 ms is its limit)
+    link.wait_status(lambda s: s.heartbeat_age_ms > 300, 2.0)
     reply = link.arm()
     assert isinstance(reply, p.Nack) and reply.error is p.ErrorCode.NO_HEARTBEAT
     link.heartbeat_enabled = True
-    time.sleep(0.15)
+    link.wait_status(lambda s: s.heartbeat_age_ms < 300, 2.0)
     assert armed(link).disarm_reason is p.DisarmReason.NONE
     assert fw.status().state == "ARMED"
 

@@ -23,6 +23,10 @@ pytestmark = [
 ]
 
 
+#: The firmware's open pulse (firmware/cutter: CutterConfig.open_us; its READY says it).
+FIRMWARE_OPEN_US = 1000
+
+
 def _wait(pred, timeout_s: float, what: str):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -96,6 +100,10 @@ def test_service_over_the_firmware_pty(tmp_path: Path) -> None:
 
         sent = [0]
 
+        def gates_open_at_rest() -> bool:
+            # (the firmware's open pulse; a cut before the gates get there is refused)
+            return bool(statuses) and statuses[-1].gate_pulse_us == FIRMWARE_OPEN_US
+
         def cmd(kind: str, command_id: str = "") -> CutterReply:
             sent[0] += 1  # a new id per command: a repeated id is a repeat of its command
             return bus.request(
@@ -115,7 +123,7 @@ def test_service_over_the_firmware_pty(tmp_path: Path) -> None:
         first_cut = cmd("cut")
         if not first_cut.accepted:
             assert first_cut.reason == "gates_not_open"
-            time.sleep(0.5)
+            _wait(gates_open_at_rest, 5, "the gates open")
             assert cmd("cut").accepted
         done = _wait(
             lambda: statuses[-1].cut_count == 1 and statuses[-1].gates_closed and statuses[-1],
@@ -126,8 +134,7 @@ def test_service_over_the_firmware_pty(tmp_path: Path) -> None:
         # a command sent again with its id (a reply lost on the way) is answered as the
         # first was and not done twice: one more cut, not two
         assert cmd("open").accepted
-        _wait(lambda: not statuses[-1].gates_closed and statuses[-1], 5, "the gates open")
-        time.sleep(0.4)
+        _wait(gates_open_at_rest, 5, "the gates open")
         once = cmd("cut", "cut-again")
         twice = cmd("cut", "cut-again")
         assert once.accepted and (twice.accepted, twice.reason) == (once.accepted, once.reason)
@@ -136,8 +143,7 @@ def test_service_over_the_firmware_pty(tmp_path: Path) -> None:
         assert statuses[-1].cut_count == 2
         # ... also when it comes late, after another command
         assert cmd("open").accepted
-        _wait(lambda: not statuses[-1].gates_closed and statuses[-1], 5, "the gates open")
-        time.sleep(0.4)
+        _wait(gates_open_at_rest, 5, "the gates open")
         late = cmd("cut", "cut-again")
         assert (late.accepted, late.reason) == (once.accepted, once.reason)
         time.sleep(0.5)
