@@ -44,13 +44,14 @@ def test_garbage_on_a_key_is_counted_and_the_subscriber_keeps_serving(router: st
         got: list[str] = []
         sub_bus.subscribe(keys.ORCHESTRATOR_STATE, OrchestratorState, lambda m: got.append(m.state))
         pub = pub_bus.publisher(keys.ORCHESTRATOR_STATE)
-        time.sleep(0.5)
+        # (the route through the router first: a valid state until one arrives)
+        assert _until(lambda: pub.put(_state(pub_bus, "IDLE")) or bool(got))
         pub.put(_state(pub_bus, "HOME"))
         pub.put_bytes(b"\xc1 not msgpack")
         pub.put_bytes(b"")
         pub.put(_state(pub_bus, "PERCEIVE"))
-        assert _until(lambda: len(got) == 2)
-        assert got == ["HOME", "PERCEIVE"]
+        assert _until(lambda: "PERCEIVE" in got)
+        assert [s for s in got if s != "IDLE"] == ["HOME", "PERCEIVE"]
         key = sub_bus.key(keys.ORCHESTRATOR_STATE)
         assert sub_bus.stats.decode_errors[key] == 2
         assert "OrchestratorState" in sub_bus.stats.last_error
@@ -67,7 +68,16 @@ def test_a_request_gets_its_reply_an_error_or_a_timeout(router: str) -> None:
             return CutterReply(header=server.header(), command_id=cmd.command_id, accepted=True)
 
         server.serve(keys.CUTTER_CMD, CutterCommand, handle)
-        time.sleep(0.5)
+
+        def answered() -> bool:  # (the queryable's route through the router first)
+            probe = CutterCommand(header=client.header(), command_id="c0", kind="arm")
+            try:
+                client.request(keys.CUTTER_CMD, probe, CutterReply, timeout_s=0.5)
+            except RequestTimeout:
+                return False
+            return True
+
+        assert _until(answered, 10.0)
         ok = client.request(
             keys.CUTTER_CMD,
             CutterCommand(header=client.header(), command_id="c1", kind="arm"),
