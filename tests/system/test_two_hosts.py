@@ -640,16 +640,21 @@ def test_garbage_on_every_key_is_counted_and_every_service_keeps_serving(
     assert result["error_replies"] == {
         "arm/cmd": True, "cutter/cmd": True, "orchestrator/cmd": True, "world/cmd": True,
     }  # fmt: skip
-    time.sleep(1.0)
-    dropped = {}
-    for name in (*ROBOT_SERVICES, *LAPTOP_SERVICES):
-        assert hosts.procs[name].poll() is None, f"{name} died of garbage\n{hosts.logs()}"
-        text = (hosts.tmp / f"{name}.log").read_text(errors="replace")
-        dropped[name] = text.count("dropped a bad message")
+    # every service that subscribes to something logs the garbage it dropped (the recorder
+    # records raw bytes and drops nothing): their logs, until each has or 10 s have passed
+    subscribers = ("world", "arm", "cutter", "camera", "perception", "orchestrator")
+    dropped: dict[str, int] = {}
+    deadline = time.monotonic() + 10.0
+    while True:
+        for name in (*ROBOT_SERVICES, *LAPTOP_SERVICES):
+            assert hosts.procs[name].poll() is None, f"{name} died of garbage\n{hosts.logs()}"
+            text = (hosts.tmp / f"{name}.log").read_text(errors="replace")
+            dropped[name] = text.count("dropped a bad message")
+        if all(dropped[n] > 0 for n in subscribers) or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
     report(record_property, "garbage_logged_drops_per_service", dropped)
-    # every service that subscribes to something logged the garbage it dropped (the recorder
-    # records raw bytes and drops nothing)
-    for name in ("world", "arm", "cutter", "camera", "perception", "orchestrator"):
+    for name in subscribers:
         assert dropped[name] > 0, f"{name} logged no dropped messages\n{hosts.logs()}"
     summary = hosts.conduct(trial=1, seed=9)
     assert summary["trial"] == 1
