@@ -337,13 +337,21 @@ def test_the_robot_router_sends_large_puts_at_the_lowest_data_priority() -> None
             sub.declare_subscriber(
                 "leafbot/r1/x", lambda s: got.append((len(s.payload.to_bytes()), s.priority))
             )
-            time.sleep(0.5)
+            # (the route through the router first: a 1-byte put until one arrives)
+            deadline = time.monotonic() + 10.0
+            while not got and time.monotonic() < deadline:
+                pub.put("leafbot/r1/x", bytes(1))
+                time.sleep(0.05)
             for size in (100, 800_000):
                 pub.put("leafbot/r1/x", bytes(size))
             deadline = time.monotonic() + 5.0
-            while len(got) < 2 and time.monotonic() < deadline:
+            while len([g for g in got if g[0] > 1]) < 2 and time.monotonic() < deadline:
                 time.sleep(0.05)
-    assert sorted(got) == [(100, zenoh.Priority.DATA), (800_000, zenoh.Priority.DATA_LOW)]
+    assert got, "nothing came through the router"
+    assert sorted(g for g in got if g[0] > 1) == [
+        (100, zenoh.Priority.DATA),
+        (800_000, zenoh.Priority.DATA_LOW),
+    ]
 
 
 # --- the secured router on loopback ---------------------------------------------------------
