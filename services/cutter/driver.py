@@ -181,19 +181,29 @@ class CutterLink:
 
     # --- lifecycle ----------------------------------------------------------------------
 
-    def open(self) -> CutterLink:
-        """Open the port and start a session; raises :class:`HandshakeError` on failure."""
+    def open(self, wait_for_device: bool = False) -> CutterLink:
+        """Open the port and start a session; raises :class:`HandshakeError` on failure.
+
+        `wait_for_device`: a port that is not there yet (unplugged, not enumerated) or a
+        board that does not answer is no error: the link starts down (`connected` False,
+        the reason in `stats.last_error`) and the reader keeps reopening the port every
+        `reconnect_period_s`, as after an unplug."""
         if self._threads:
             raise CutterLinkError("link is already open")
         self._stop.clear()
-        self._open_port()
+        try:
+            self._open_port()
+        except (serial.SerialException, OSError, CutterLinkError) as exc:
+            if not (wait_for_device and self._reconnect):
+                raise
+            self.stats.last_error = f"open failed: {exc}"
         self._threads = [
             threading.Thread(target=self._reader_loop, name="cutter-reader", daemon=True),
             threading.Thread(target=self._heartbeat_loop, name="cutter-heartbeat", daemon=True),
         ]
         for t in self._threads:
             t.start()
-        if self._handshake:
+        if self._handshake and not wait_for_device:
             deadline = self._ready_timeout_s + (self._retries + 1) * self._command_timeout_s + 0.5
             if not self.wait_connected(deadline):
                 self.close()

@@ -20,8 +20,11 @@ class SerialBackend:
         self._closed_us = 0
 
     @classmethod
-    def open(cls, port: str, heartbeat_timeout_s: float = 0.3) -> SerialBackend:
-        """Open a port by path or USB id (2341:003d / 2341:003e); waits for the READY banner."""
+    def open(
+        cls, port: str, heartbeat_timeout_s: float = 0.3, wait_for_device: bool = False
+    ) -> SerialBackend:
+        """Open a port by path or USB id (2341:003d / 2341:003e); waits for the READY banner
+        (`wait_for_device`: not for the board itself, see `CutterLink.open`)."""
         if not port:
             raise CutterLinkError(
                 "the serial cutter backend needs cutter.port (a path such as /dev/ttyACM0, "
@@ -30,7 +33,7 @@ class SerialBackend:
         kwargs = {"usb_id": port} if _USB_ID.match(port) else {"port": port}
         # heartbeats at a third of the firmware's timeout, so two can be lost in a row
         link = CutterLink(**kwargs, heartbeat_period_s=min(0.1, heartbeat_timeout_s / 3))
-        link.open()
+        link.open(wait_for_device=wait_for_device)
         return cls(link)
 
     def command(self, kind: str) -> tuple[bool, str]:

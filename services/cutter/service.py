@@ -12,6 +12,7 @@ import threading
 import time
 from typing import Protocol
 
+from leafbot.config import Config, ConfigError
 from leafbot.runtime import RateLoop, ServiceContext
 from leafbot.schemas import CutterCommand, CutterReply, CutterStatus, OrchestratorState, keys
 from leafbot.services.bus import RecentAnswers
@@ -96,7 +97,25 @@ def make_backend(ctx: ServiceContext) -> CutterBackend:
         return EmulatorBackend(core, ctx.clock.robot_s)
     from .driver_backend import SerialBackend  # needs pyserial (the `cutter` extra)
 
-    return SerialBackend.open(c.port, heartbeat_timeout_s=c.heartbeat_timeout_s)
+    # A board not there yet (unplugged, not enumerated, not answering) is no reason to stop:
+    # the service serves DISCONNECTED and refuses commands until the link comes up.
+    backend = SerialBackend.open(c.port, c.heartbeat_timeout_s, wait_for_device=True)
+    if not backend.link.connected:
+        log.warning(
+            "no cutter on %s yet (%s): reporting DISCONNECTED and trying again every 0.1 s",
+            c.port, backend.link.stats.last_error or "no answer",
+        )  # fmt: skip
+    return backend
+
+
+def check_config(config: Config) -> None:
+    """Raise `ConfigError` for a serial backend without a port (before the session opens)."""
+    c = config.cutter
+    if c.backend == "serial" and not c.port:
+        raise ConfigError(
+            "cutter.port: the serial backend needs a port (a path such as /dev/ttyACM0, or a "
+            "USB id such as 2341:003d): --port or --set cutter.port=..."
+        )
 
 
 def run(ctx: ServiceContext) -> None:
@@ -139,6 +158,11 @@ def run(ctx: ServiceContext) -> None:
             due = now >= float(last["next_due"])
             if not (force or changed or due):
                 return
+            if (status is None) != (last["status"] is None) and last["next_due"]:
+                if status is None:
+                    log.warning("cutter link down: reporting DISCONNECTED")
+                else:
+                    log.info("cutter link up (firmware %s)", backend.firmware_version or "?")
             last["status"] = status
             if due:  # keep the schedule (no drift), but never fall behind by more than a period
                 last["next_due"] = max(float(last["next_due"]) + period_s, now)

@@ -176,3 +176,53 @@ def test_service_over_the_firmware_pty(tmp_path: Path) -> None:
                 p.kill()
         bus.close()
         router.close()
+
+
+def test_a_cutter_not_there_at_start_is_served_disconnected_until_it_comes(
+    tmp_path: Path,
+) -> None:
+    """The board unplugged when the service starts: it stays up, reports DISCONNECTED,
+    refuses commands with a reason, and takes the board when it appears (here the firmware
+    host build behind a pty, started afterwards on the same path)."""
+    link = tmp_path / "cutter"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(endpoint)
+    bus = Bus.open(ZenohSettings(mode="client", connect=(endpoint,)), "r1", "orchestrator")
+    statuses: list[CutterStatus] = []
+    bus.subscribe(keys.CUTTER_STATUS, CutterStatus, statuses.append)
+    log = tmp_path / "cutter.log"
+    svc = subprocess.Popen(
+        [sys.executable, "-m", "leafbot", "cutter", "--port", str(link),
+         "--set", f'zenoh.connect=["{endpoint}"]'],
+        stdout=log.open("wb"), stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    procs = [svc]
+    try:
+        down = _wait(lambda: statuses and statuses[-1], 30, "a status without the board")
+        assert down.state == "DISCONNECTED" and not down.link_ok and not down.armed
+        reply = bus.request(
+            keys.CUTTER_CMD,
+            CutterCommand(header=bus.header(), command_id="a1", kind="arm"),
+            CutterReply,
+            timeout_s=3.0,
+        )
+        assert not reply.accepted and reply.reason.startswith("link:"), reply.reason
+        assert svc.poll() is None
+        assert f"no cutter on {link} yet" in log.read_text()
+        emu = subprocess.Popen(
+            [sys.executable, "-m", "leafbot", "cutter", "emulate", "--link", str(link)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        procs.append(emu)
+        up = _wait(lambda: statuses[-1].link_ok and statuses[-1], 30, "the board taken")
+        assert up.state == "SAFE" and up.firmware_version
+        _wait(lambda: "cutter link up" in log.read_text(), 5, "the link's return logged")
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        bus.close()
+        router.close()

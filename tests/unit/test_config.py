@@ -96,3 +96,13 @@ def test_unknown_detector_parameters_stop_perception_before_it_opens_a_session(
     assert message in err and "zenoh session" not in err
     assert main(["config", *args]) == 2  # `leafbot config` checks them too
     assert message in capfd.readouterr().err
+
+
+def test_a_serial_cutter_without_a_port_stops_before_it_opens_a_session(
+    capfd: pytest.CaptureFixture[str],
+) -> None:
+    from leafbot.cli import main
+
+    assert main(["cutter", "--set", "cutter.backend=serial", "--connect", "tcp/127.0.0.1:1"]) == 2
+    err = capfd.readouterr().err
+    assert "cutter.port: the serial backend needs a port" in err and "zenoh session" not in err
