@@ -316,3 +316,27 @@ def test_sweep_scores_against_truth_and_writes_a_heat_map(tmp_path: Path) -> Non
     assert Image.open(png).size[0] > 100
     with pytest.raises(UsageError, match="unknown"):
         sweep(path, {"no_such_param": [1]})
+
+
+def test_a_damaged_summary_section_never_stops_info_or_reading(tmp_path: Path) -> None:
+    """Every byte of the summary section corrupted in turn: `info` falls back to reading
+    the data section (a record length running past the end raised struct.error there)."""
+    from leafbot.services.recorder.inspect import info
+    from leafbot.services.recorder.reading import Recording
+
+    path = tmp_path / "good.mcap"
+    t0 = 1_700_000_000_000_000_000
+    with SessionWriter(path) as w:
+        for i in range(5):
+            w.write("leafbot/r1/arm/state", encode(synthetic.arm_state(i + 1, t0 + i)), t0 + i)
+    data = path.read_bytes()
+    summary_start = int.from_bytes(data[-28:-20], "little")  # the footer's first field
+    assert 0 < summary_start < len(data) - 28
+    bad = tmp_path / "bad.mcap"
+    for offset in range(summary_start, len(data) - 8):
+        damaged = bytearray(data)
+        damaged[offset] ^= 0x9D
+        bad.write_bytes(damaged)
+        got = info(bad)  # (raises nothing)
+        assert got["messages"] == 5, (offset, got)
+        assert sum(1 for _ in Recording(bad).messages()) == 5
