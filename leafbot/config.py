@@ -191,7 +191,8 @@ class RecorderSection(_Section, frozen=True):
 
 
 class Config(_Section, frozen=True):
-    robot: str = "r1"
+    # the robot's id, one level of every key (leafbot/<robot>/...): letters, digits, _ . -
+    robot: Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")] = "r1"
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     zenoh: ZenohSection = ZenohSection()
     sim: SimSection = SimSection()
@@ -213,8 +214,10 @@ def _read_toml(path: Path) -> dict[str, Any]:
             return tomllib.load(f)
     except FileNotFoundError as exc:
         raise ConfigError(f"configuration file {path} does not exist") from exc
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"configuration file {path} is not valid TOML: {exc}") from exc
+    except OSError as exc:  # a directory, no permission
+        raise ConfigError(f"configuration file {path} cannot be read: {exc}") from exc
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

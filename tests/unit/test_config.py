@@ -35,6 +35,8 @@ def test_precedence_file_env_set(tmp_path: Path) -> None:
         ("world.seed=-1", r"world\.seed"),
         ("sim.time_scale=0", r"sim\.time_scale"),
         ("noequals", "expected key=value"),
+        ('robot="a/b"', r"\$\.robot"),  # a robot id is one key level: no '/', '*', '#'
+        ('robot="r*"', r"\$\.robot"),
     ],
 )
 def test_bad_values_name_the_key(override: str, message: str) -> None:
@@ -49,6 +51,12 @@ def test_bad_file(tmp_path: Path) -> None:
         config.load(bad, environ={})
     with pytest.raises(config.ConfigError, match="does not exist"):
         config.load(tmp_path / "missing.toml", environ={})
+    with pytest.raises(config.ConfigError, match=r"cannot be read: .*Is a directory"):
+        config.load(tmp_path, environ={})
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\xd0\xff\x00 not text")
+    with pytest.raises(config.ConfigError, match="not valid TOML"):
+        config.load(binary, environ={})
 
 
 def test_perception_params_follow_the_method() -> None:
