@@ -136,6 +136,7 @@ class CutterLink:
         reconnect_period_s: float = 0.1,
         read_timeout_s: float = 0.02,
         write_timeout_s: float = 0.5,
+        status_stale_s: float = 1.0,
     ) -> None:
         if baudrate == FORBIDDEN_BAUDRATE:
             raise UnsafeBaudrateError(
@@ -158,6 +159,11 @@ class CutterLink:
         self._reconnect_period_s = reconnect_period_s
         self._read_timeout_s = read_timeout_s
         self._write_timeout_s = write_timeout_s
+        # A session that had STATUS messages and has had none for this long (the board
+        # sends 20 Hz: garbage on the line, a hung board) is dropped and started again,
+        # instead of its last STATUS standing for the board (0: never)
+        self._status_stale_s = status_stale_s
+        self._status_t: float | None = None  # when this session's latest STATUS came
 
         self._lock = threading.RLock()
         self._write_lock = threading.Lock()
@@ -373,6 +379,7 @@ class CutterLink:
             self._splitter = FrameSplitter()
             self._ready = None
             self._status = None
+            self._status_t = None
             self._session_up = not self._handshake
             self._need_hello = self._handshake
             wait = self._ready_timeout_s if self._wait_ready else 0.0
@@ -387,6 +394,7 @@ class CutterLink:
             self._session_up = False
             self._need_hello = False
             self._status = None
+            self._status_t = None
             pending, self._pending = self._pending, {}
             if was_up and why != "closed":
                 self.stats.disconnects += 1
@@ -500,6 +508,7 @@ class CutterLink:
                 if self._session_up or not self._handshake:
                     self._status = msg
                     self._status_count += 1
+                    self._status_t = time.monotonic()
                     self._changed.notify_all()
         elif isinstance(msg, Ready):
             with self._changed:
@@ -512,9 +521,23 @@ class CutterLink:
                 self._changed.notify_all()
         # Command frames are our own bytes echoed back (loop://): nothing to do.
 
+    def _status_went_stale(self) -> bool:
+        """Drop a session whose STATUS messages stopped (see `status_stale_s`)."""
+        t = self._status_t
+        if not self._status_stale_s or t is None or not self._session_up:
+            return False
+        quiet_s = time.monotonic() - t
+        if quiet_s <= self._status_stale_s:
+            return False
+        self._drop(
+            f"no valid STATUS for {quiet_s:.1f} s ({self.stats.frames_bad} bad frames so far)"
+        )
+        return True
+
     def _heartbeat_loop(self) -> None:
         next_beat = time.monotonic()
         while not self._stop.is_set():
+            self._status_went_stale()
             if self._need_hello and self._ser is not None:
                 if self._ready is not None or time.monotonic() >= self._hello_after:
                     self._hello()

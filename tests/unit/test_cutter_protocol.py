@@ -277,3 +277,18 @@ def test_link_reader_survives_random_bytes(garbage: bytes) -> None:
     with CutterLink("loop://", handshake=False, heartbeat_period_s=1.0) as link:
         link.write_raw(garbage + p.DELIMITER + p.encode_message(_status(seq=1)))
         assert link.wait_status(lambda s: s.seq == 1, 1.0).cut_count == 3
+
+
+def test_a_session_whose_status_stops_is_dropped_not_taken_for_the_board() -> None:
+    """Garbage on the line after good STATUS messages (a board gone wrong): the last STATUS
+    does not stand for it; the session is dropped (and started again), with the reason."""
+    with CutterLink("loop://", handshake=False, status_stale_s=0.3) as link:
+        link.write_raw(p.encode_message(_status(seq=1)))
+        assert link.wait_status(lambda s: s.seq == 1, 1.0).cut_count == 3
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline and link.stats.disconnects == 0:
+            link.write_raw(b"\x13\x37 garbage \x00")
+            time.sleep(0.05)
+        assert link.stats.disconnects == 1
+        assert link.stats.last_error.startswith("no valid STATUS for 0.")
+        assert "bad frames so far" in link.stats.last_error and link.status is None
