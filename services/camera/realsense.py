@@ -14,7 +14,9 @@ device (a real `rs.depth_frame`, no hardware).
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -63,18 +65,34 @@ def convert_depth(frame: Any) -> tuple[np.ndarray, Intrinsics]:
 
 class RealSenseCamera:
     """Depth frames from a frame source (the device's pipeline, or any callable returning
-    an `rs.frame` or None), post-processed by the configured filters."""
+    an `rs.frame` or None), post-processed by the configured filters.
+
+    A source that falls silent (the camera unplugged, a USB reset) is said once in the log
+    after `silence_s`, and `restart` (the pipeline's stop and start) is tried every
+    `restart_every_s` until frames come again, which is said too."""
 
     def __init__(
         self,
         next_frame: Callable[[], Any],
         filters: list[Any] | None = None,
         on_close: Callable[[], None] | None = None,
+        restart: Callable[[], None] | None = None,
+        silence_s: float = 1.0,
+        restart_every_s: float = 2.0,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self._next_frame = next_frame
         self._filters = list(filters or [])
         self._on_close = on_close
+        self._restart = restart
+        self._silence_s = silence_s
+        self._restart_every_s = restart_every_s
+        self._clock = clock
+        self._last_frame_t: float | None = None
+        self._silent = False
+        self._next_restart = 0.0
         self.frames = 0
+        self.restarts = 0
 
     @classmethod
     def open(cls, cfg: Any) -> RealSenseCamera:
@@ -100,7 +118,13 @@ class RealSenseCamera:
             config.enable_device(cfg.serial)
         config.enable_stream(rs.stream.depth, cfg.width, 480, rs.format.z16, fps)
         pipeline = rs.pipeline()
-        profile = pipeline.start(config)
+        try:
+            profile = pipeline.start(config)
+        except RuntimeError as exc:  # busy, or the mode is not offered
+            raise CameraNotFoundError(
+                f"the RealSense {found[0] if not cfg.serial else cfg.serial} would not start "
+                f"depth {cfg.width}x480 z16 @ {fps} fps: {exc}"
+            ) from exc
         sensor = profile.get_device().first_depth_sensor()
         if cfg.preset != "default" and sensor.supports(rs.option.visual_preset):
             sensor.set_option(
@@ -122,17 +146,53 @@ class RealSenseCamera:
             ok, frames = pipeline.try_wait_for_frames(200)
             return frames.get_depth_frame() if ok else None
 
-        return cls(next_frame, filters, on_close=pipeline.stop)
+        def restart() -> None:
+            with contextlib.suppress(RuntimeError):
+                pipeline.stop()
+            pipeline.start(config)
+
+        return cls(next_frame, filters, on_close=pipeline.stop, restart=restart)
 
     def read(self) -> tuple[np.ndarray, Intrinsics] | None:
         """The next depth frame in mm and its intrinsics, or None if none came."""
-        frame = self._next_frame()
+        try:
+            frame = self._next_frame()
+        except RuntimeError as exc:  # librealsense's error for a device gone mid-wait
+            log.debug("RealSense wait: %s", exc)
+            frame = None
+        now = self._clock()
         if frame is None:
+            self._quiet(now)
             return None
+        if self._silent:
+            since = self._last_frame_t if self._last_frame_t is not None else now
+            log.info("RealSense frames again after %.1f s", now - since)
+            self._silent = False
+        self._last_frame_t = now
         for f in self._filters:
             frame = f.process(frame)
         self.frames += 1
         return convert_depth(frame)
+
+    def _quiet(self, now: float) -> None:
+        if self._last_frame_t is None:
+            self._last_frame_t = now  # (silent since the start: counted from the first read)
+        quiet_s = now - self._last_frame_t
+        if quiet_s < self._silence_s:
+            return
+        if not self._silent:
+            self._silent = True
+            log.warning(
+                "no depth frame from the RealSense for %.1f s (unplugged?)%s",
+                quiet_s, "; restarting its pipeline" if self._restart else "",
+            )  # fmt: skip
+        if self._restart is not None and now >= self._next_restart:
+            self._next_restart = now + self._restart_every_s
+            self.restarts += 1
+            try:
+                self._restart()
+            except Exception as exc:  # librealsense: the device is not back yet
+                log.warning("RealSense restart %d failed: %s", self.restarts, exc)
 
     def close(self) -> None:
         if self._on_close is not None:
