@@ -8,10 +8,12 @@ index. Corrupt chunks in the middle are passed over and named; the input is neve
 
 from __future__ import annotations
 
+import struct
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mcap.exceptions import McapError
 from mcap.records import Channel, Metadata, Schema
 from mcap.records import Message as McapMessage
 from mcap.writer import CompressionType, Writer
@@ -52,16 +54,13 @@ def recover(path: str | Path, out: str | Path | None = None) -> RecoverResult:
         schema_ids: dict[int, int] = {}
         channel_ids: dict[int, int] = {}
         try:
+            # The summary's schemas and channels first, where it is intact: a channel record
+            # lost in a damaged chunk is there too, and its messages in later chunks live.
+            for r in _summary_records(path):
+                _register(w, r, schema_ids, channel_ids, result)
             for _, r in rec.records(skip_corrupt=True):
-                if isinstance(r, Schema):
-                    if r.id not in schema_ids:
-                        schema_ids[r.id] = w.register_schema(r.name, r.encoding, r.data)
-                elif isinstance(r, Channel):
-                    if r.id not in channel_ids:
-                        channel_ids[r.id] = w.register_channel(
-                            r.topic, r.message_encoding, schema_ids.get(r.schema_id, 0), r.metadata
-                        )
-                        result.channels += 1
+                if isinstance(r, Schema | Channel):
+                    _register(w, r, schema_ids, channel_ids, result)
                 elif isinstance(r, McapMessage):
                     cid = channel_ids.get(r.channel_id)
                     if cid is None:
@@ -86,6 +85,43 @@ def recover(path: str | Path, out: str | Path | None = None) -> RecoverResult:
         result.damage = rec.damage
         result.skipped = list(rec.skipped)
     return result
+
+
+def _register(
+    w: Writer,
+    r: Schema | Channel,
+    schema_ids: dict[int, int],
+    channel_ids: dict[int, int],
+    result: RecoverResult,
+) -> None:
+    """Register a schema or a channel in the output once (by its id in the input)."""
+    if isinstance(r, Schema):
+        if r.id not in schema_ids:
+            schema_ids[r.id] = w.register_schema(r.name, r.encoding, r.data)
+    elif r.id not in channel_ids:
+        channel_ids[r.id] = w.register_channel(
+            r.topic, r.message_encoding, schema_ids.get(r.schema_id, 0), r.metadata
+        )
+        result.channels += 1
+
+
+def _summary_records(path: Path) -> list[Schema | Channel]:
+    """The schemas, then the channels, of the file's summary section where it is there and
+    matches the footer's CRC; none otherwise."""
+    from mcap.reader import SeekingReader
+
+    from .inspect import _summary_crc_ok
+
+    try:
+        if not _summary_crc_ok(path):
+            return []
+        with path.open("rb") as f:
+            summary = SeekingReader(f).get_summary()
+    except (McapError, ValueError, EOFError, OSError, KeyError, struct.error):
+        return []  # a file killed mid-write has no summary: the walk is all there is
+    if summary is None:
+        return []
+    return [*summary.schemas.values(), *summary.channels.values()]
 
 
 def recover_command(path: str, out: str | None = None) -> int:

@@ -255,3 +255,27 @@ def test_record_head_is_what_the_reader_checks(tmp_path: Path) -> None:
     with Recording(path) as rec:
         assert list(rec.messages()) == []
         assert rec.damage is not None and rec.damage.offset == 8
+
+
+def test_recover_keeps_the_messages_of_a_channel_whose_record_was_in_a_corrupt_chunk(
+    tmp_path: Path,
+) -> None:
+    """The summary of a finished file names every channel: a chunk lost to corruption takes
+    its own messages, not those of its channels in the chunks after it."""
+    path = write_session(tmp_path / "s.mcap", frames=10, chunk=32 * 1024)
+    with Recording(path) as rec:
+        # the first chunk: where each channel's record was written (the file's metadata
+        # record comes before it)
+        first = min(o for o, r in rec.records() if type(r).__name__ == "Channel")
+        every = list(rec.messages())
+        later = {m.key for m in every if m.offset != first}  # in the chunks after it
+    data = bytearray(path.read_bytes())
+    data[first + 60 : first + 80] = b"\x00" * 20
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    result = recover(bad, tmp_path / "fixed.mcap")
+    assert [e.offset for e in result.skipped] == [first]
+    assert result.orphans == 0  # before: every later message of those channels dropped
+    with Recording(tmp_path / "fixed.mcap") as fixed:
+        topics = {m.key for m in fixed.messages()}
+    assert topics == later and result.messages == sum(1 for m in every if m.offset != first)
