@@ -15,15 +15,18 @@ from __future__ import annotations
 
 import logging
 import queue
+import tempfile
 import threading
 import time
 from pathlib import Path
 
 import zenoh
 
+from leafbot.config import Config, ConfigError
 from leafbot.runtime import ServiceContext
 from leafbot.schemas import TrialEvent, decode, keys
 
+from .errors import UsageError
 from .reading import KeyFilter
 from .writer import SessionWriter
 
@@ -108,7 +111,13 @@ class Recorder:
 
     def close(self) -> None:
         self.queue.put(None)
-        self._thread.join(timeout=30)
+        # (the writer must be done before the file is finished: a slow disk is waited for,
+        # and said, rather than its queue lost)
+        while True:
+            self._thread.join(timeout=5.0)
+            if not self._thread.is_alive():
+                break
+            log.warning("finishing the recording: %d messages still to write", self.queue.qsize())
         try:
             for entry in self.attempt_starts.values():  # attempts the recording cut short
                 entry["end_ns"] = str(time.time_ns())
@@ -122,11 +131,40 @@ class Recorder:
             log.error("finishing the recording failed: %s: %s", type(exc).__name__, exc)
 
 
+def output_path(out: str | Path) -> Path:
+    """Where the recording goes: `out`, or `out`/session.mcap for a folder; a file that is
+    there already gets a timestamp in its new name (nothing is overwritten)."""
+    path = Path(out)
+    if path.is_dir():
+        path = path / "session.mcap"
+    if path.exists():
+        path = path.with_name(f"{path.stem}-{time.strftime('%Y%m%d-%H%M%S')}{path.suffix}")
+    return path
+
+
+def check_config(config: Config) -> None:
+    """Raise `ConfigError` for key expressions that are not Zenoh's or an output folder that
+    cannot be written (before the session opens, and before an empty file is left)."""
+    cfg = config.recorder
+    try:
+        KeyFilter(cfg.keys, cfg.exclude)
+    except UsageError as exc:
+        raise ConfigError(f"recorder.keys / recorder.exclude: {exc}") from exc
+    folder = output_path(cfg.out).parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"recorder.out: cannot make the folder {folder}: {exc}") from exc
+    try:  # (a real file: permission bits say nothing to root, nor of /proc)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"recorder.out: cannot write in {folder}: {exc}") from exc
+
+
 def run(ctx: ServiceContext) -> None:
     cfg = ctx.config.recorder
-    out = Path(cfg.out)
-    if out.exists():
-        out = out.with_name(f"{out.stem}-{time.strftime('%Y%m%d-%H%M%S')}{out.suffix}")
+    out = output_path(cfg.out)
     writer = SessionWriter(
         out,
         robot=ctx.config.robot,

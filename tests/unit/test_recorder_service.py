@@ -8,6 +8,8 @@ import logging
 import time
 from pathlib import Path
 
+import pytest
+
 from leafbot.services.recorder.service import Recorder
 
 
@@ -51,3 +53,32 @@ def test_a_full_disk_ends_the_recording_with_a_clear_error(caplog) -> None:
     said = [r for r in caplog.records if "failed" in r.getMessage()]
     assert said and "/media/usb/session.mcap" in said[0].getMessage()
     assert "No space left on device" in said[0].getMessage()
+
+
+def test_the_output_path_takes_a_folder_and_never_overwrites(tmp_path: Path) -> None:
+    from leafbot.services.recorder.service import output_path
+
+    assert output_path(tmp_path) == tmp_path / "session.mcap"  # a folder: a file in it
+    (tmp_path / "session.mcap").write_bytes(b"")
+    again = output_path(tmp_path)
+    assert again.parent == tmp_path and again.name.startswith("session-")
+    assert again.suffix == ".mcap"
+    assert output_path(tmp_path / "new" / "x.mcap") == tmp_path / "new" / "x.mcap"
+
+
+@pytest.mark.parametrize(
+    ("sets", "message"),
+    [
+        (['recorder.keys=["leafbot/#"]'], "not a Zenoh key expression"),
+        (['recorder.exclude=["/bad/"]'], "not a Zenoh key expression"),
+        (['recorder.out="/proc/leafbot/x.mcap"'], "recorder.out: cannot make the folder"),
+    ],
+)
+def test_bad_keys_or_an_unwritable_output_stop_the_recorder_before_it_starts(
+    sets: list[str], message: str
+) -> None:
+    from leafbot import config
+    from leafbot.services.recorder.service import check_config
+
+    with pytest.raises(config.ConfigError, match=message):
+        check_config(config.load(overrides=sets, environ={}))
