@@ -11,6 +11,7 @@ time order.
 from __future__ import annotations
 
 import io
+import math
 import struct
 import zlib
 from collections.abc import Iterable, Iterator
@@ -375,6 +376,8 @@ def parse_time(text: str, start_ns: int | None) -> int:
         value = float(text)
     except ValueError as exc:
         raise UsageError(f"time {text!r} is not a number of seconds") from exc
+    if not math.isfinite(value):
+        raise UsageError(f"time {text!r} is not a finite number of seconds")
     if value > 1e15:
         return int(value)
     if value < 0:
