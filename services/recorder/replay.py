@@ -31,6 +31,8 @@ class Remapper:
     """Rewrites key prefixes: ``FROM=TO`` maps ``FROM`` and ``FROM/...`` to ``TO/...``."""
 
     def __init__(self, rules: Iterable[str] = ()) -> None:
+        import zenoh
+
         self.rules: list[tuple[str, str]] = []
         for rule in rules:
             src, sep, dst = rule.partition("=")
@@ -40,6 +42,11 @@ class Remapper:
                     f"--remap {rule!r}: expected FROM=TO with key prefixes and no wildcards, "
                     "e.g. leafbot/r1=leafbot/r2"
                 )
+            for part in (src, dst):
+                try:
+                    zenoh.KeyExpr(part)
+                except zenoh.ZError as exc:
+                    raise UsageError(f"--remap {rule!r}: {part!r} is not a key: {exc}") from exc
             self.rules.append((src, dst))
         self._cache: dict[str, str] = {}
 
@@ -341,17 +348,18 @@ def _declare_ahead(
     for topic in topics:
         if accept(topic):
             publish(remap(topic), None)
+    live = {key: p for key, p in publishers.items() if p is not None}  # (keys Zenoh took)
     deadline = time.monotonic() + settle_s
     while time.monotonic() < deadline:
-        if all(p.matching_status.matching for p in publishers.values()):
+        if all(p.matching_status.matching for p in live.values()):
             return
         time.sleep(0.02)
-    alone = sorted(key for key, p in publishers.items() if not p.matching_status.matching)
+    alone = sorted(key for key, p in live.items() if not p.matching_status.matching)
     log.warning(
         "no subscriber matched %d of %d replayed keys after %.1f s (%s): their first "
         "messages may reach no one",
         len(alone),
-        len(publishers),
+        len(live),
         settle_s,
         ", ".join(alone[:4]) + (", ..." if len(alone) > 4 else ""),
     )
@@ -385,16 +393,19 @@ def replay_command(args) -> int:
     except BusError as exc:
         print(f"leafbot replay: {exc}", file=sys.stderr)
         return 2
-    publishers: dict[str, zenoh.Publisher] = {}
+    publishers: dict[str, zenoh.Publisher | None] = {}
 
     def publish(key: str, payload: bytes | None) -> None:
-        pub = publishers.get(key)
-        if pub is None:
-            pub = bus.session.declare_publisher(
-                key, encoding=ENCODING, congestion_control=zenoh.CongestionControl.BLOCK
-            )
-            publishers[key] = pub
-        if payload is not None:
+        if key not in publishers:
+            try:
+                publishers[key] = bus.session.declare_publisher(
+                    key, encoding=ENCODING, congestion_control=zenoh.CongestionControl.BLOCK
+                )
+            except zenoh.ZError as exc:  # a recorded topic that is no Zenoh key: not sent
+                print(f"leafbot replay: skipping {key!r}, not a Zenoh key: {exc}", file=sys.stderr)
+                publishers[key] = None
+        pub = publishers[key]
+        if pub is not None and payload is not None:
             pub.put(payload)
 
     if interactive:
@@ -423,7 +434,8 @@ def replay_command(args) -> int:
             # connection, and the router loses what it had not read yet.)
             time.sleep(max(0.0, args.linger))
             for p in publishers.values():
-                p.undeclare()
+                if p is not None:
+                    p.undeclare()
     except RecorderError as exc:
         print(f"\nleafbot replay: {exc}", file=sys.stderr)
         return 1

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from leafbot.schemas import LeafCandidates, decode, encode, keys
+from leafbot.schemas import ArmState, LeafCandidates, decode, encode, keys
 from leafbot.services.bus import Bus, ZenohSettings
 from leafbot.services.recorder import synthetic
 from leafbot.services.recorder.diff import diff
@@ -217,3 +217,31 @@ def test_replayed_camera_gives_fresh_candidates_and_two_runs_diff_clean(
         env=child_env,
     )
     assert proc.returncode == 0 and "no differences" in proc.stdout, proc.stdout + proc.stderr
+
+
+def test_replay_skips_a_recorded_topic_that_is_no_zenoh_key_and_sends_the_rest(
+    router: str, tmp_path: Path, leafbot_cmd: list[str], child_env: dict
+) -> None:
+    src = tmp_path / "odd.mcap"
+    t0 = time.time_ns()
+    with SessionWriter(src) as w:
+        for i in range(3):
+            t = t0 + i * 10_000_000
+            w.write("/arm/state", encode(synthetic.arm_state(i + 1, t)), t)  # (ROS-style)
+            w.write("leafbot/r1/arm/state", encode(synthetic.arm_state(i + 1, t)), t)
+    got: list[int] = []
+    with _bus(router, "test") as bus:
+        bus.subscribe(keys.ARM_STATE, ArmState, lambda m: got.append(m.header.seq))
+        done = subprocess.run(
+            [*leafbot_cmd, "replay", str(src), "--connect", router, "--quiet", "--max-speed"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            env=child_env,
+        )
+        deadline = time.monotonic() + 5.0
+        while len(got) < 3 and time.monotonic() < deadline:
+            time.sleep(0.05)
+    assert done.returncode == 0, done.stderr
+    assert done.stderr.count("skipping '/arm/state', not a Zenoh key") == 1
+    assert got == [1, 2, 3]

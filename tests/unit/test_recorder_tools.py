@@ -153,6 +153,8 @@ def test_remap_rules() -> None:
     for bad in ("nope", "a/*=b", "=b"):
         with pytest.raises(UsageError):
             Remapper([bad])
+    with pytest.raises(UsageError, match="'leafbot/r#' is not a key"):
+        Remapper(["leafbot/r1=leafbot/r#"])  # (was a ZError traceback at the first message)
 
 
 def _event(t: int, attempt: int, to_state: str, reason: str = "") -> TrialEvent:
