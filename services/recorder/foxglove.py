@@ -281,14 +281,20 @@ def export(src: str | Path, dst: str | Path, max_points: int = 60000) -> dict[st
                 if ex is None:
                     robot = keys.suffix_of(r.key)[0]
                     ex = _Exporter(pb, writer, robot, max_points)
-                if isinstance(msg, ArmState):
-                    ex.arm_state(msg, r.log_time_ns)
-                elif isinstance(msg, DepthFrame):
-                    ex.depth(msg, r.log_time_ns)
-                elif isinstance(msg, LeafCandidates):
-                    ex.candidates(msg, r.log_time_ns)
-                elif isinstance(msg, OrchestratorState):
-                    ex.target_id = msg.target_id
+                try:
+                    if isinstance(msg, ArmState):
+                        ex.arm_state(msg, r.log_time_ns)
+                    elif isinstance(msg, DepthFrame):
+                        ex.depth(msg, r.log_time_ns)
+                    elif isinstance(msg, LeafCandidates):
+                        ex.candidates(msg, r.log_time_ns)
+                    elif isinstance(msg, OrchestratorState):
+                        ex.target_id = msg.target_id
+                except ValueError as exc:  # its arrays do not hold what it says (NDArray)
+                    print(
+                        f"leafbot mcap export-foxglove: skipped {r.key} at {r.log_time_ns}: {exc}",
+                        file=sys.stderr,
+                    )
         finally:
             writer.finish()
         if rec.damage is not None:

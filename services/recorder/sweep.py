@@ -58,6 +58,8 @@ def parse_grid(specs: Sequence[str]) -> dict[str, list]:
             if len(parts) != 3:
                 raise UsageError(f"--grid {spec!r}: a range is START:STOP:STEP")
             a, b, step = (_number(p) for p in parts)
+            if not all(math.isfinite(v) for v in (a, b, step)):
+                raise UsageError(f"--grid {spec!r}: START, STOP and STEP must be finite")
             if not step or step <= 0 or b < a:
                 raise UsageError(f"--grid {spec!r}: needs STEP > 0 and STOP >= START")
             n = math.floor((b - a) / step + 1e-9) + 1
@@ -223,9 +225,13 @@ def sweep(
                 continue
             if max_frames is not None and used >= max_frames:
                 break
-            used += 1
             truth = _truth_for(msg, truths, latest)
-            depth = frame_depth_m(msg)
+            try:
+                depth = frame_depth_m(msg)
+            except ValueError as exc:  # its array does not hold what it says
+                print(f"leafbot sweep: skipped frame {msg.header.seq}: {exc}", file=sys.stderr)
+                continue
+            used += 1
             intr = msg.intrinsics.as_tuple()
             for det, s in zip(detectors, scores, strict=True):
                 t0 = time.perf_counter()
@@ -360,6 +366,11 @@ def sweep_command(
 ) -> int:
     try:
         grid = parse_grid(grid_specs)
+        out = Path(heatmap) if heatmap else Path(path).with_suffix(".sweep.png")
+        if out.suffix.lower() != ".png":
+            raise UsageError(f"--heatmap {out}: the heat map is a .png")
+        if not out.parent.is_dir():
+            raise UsageError(f"--heatmap {out}: no folder {out.parent}")
         scores = sweep(
             path,
             grid,
@@ -369,17 +380,21 @@ def sweep_command(
             match_m=match_m,
             progress=progress_bar(),
         )
-        out = Path(heatmap) if heatmap else Path(path).with_suffix(".sweep.png")
-        png = write_heatmap(scores, grid, out)
     except RecorderError as exc:
         print(f"\nleafbot sweep: {exc}", file=sys.stderr)
         return 1
+    # the table first: the sweep's work is not lost if the picture cannot be written
     if as_json:
         print(json.dumps([s.row() for s in scores], indent=2))
     else:
         print(format_table(scores))
         if not any(s.has_truth for s in scores):
             print("(no world/truth in the recording: detections are counted, not scored)")
+    try:
+        png = write_heatmap(scores, grid, out)
+    except (OSError, ValueError) as exc:
+        print(f"leafbot sweep: the heat map {out} was not written: {exc}", file=sys.stderr)
+        return 1
     print(f"wrote {png}", file=sys.stderr if as_json else sys.stdout)
     return 0
 

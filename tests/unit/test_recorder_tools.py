@@ -293,7 +293,7 @@ def test_parse_grid() -> None:
     g = parse_grid(["eps_m=0.004,0.006", "min_points=5:15:5", "crop_first=true,false"])
     assert g == {"eps_m": [0.004, 0.006], "min_points": [5, 10, 15], "crop_first": [True, False]}
     assert parse_grid(["voxel_m=0.002:0.004:0.001"])["voxel_m"] == [0.002, 0.003, 0.004]
-    for bad in (["eps_m"], ["eps_m=1:0:1"], ["eps_m=a,b"], []):
+    for bad in (["eps_m"], ["eps_m=1:0:1"], ["eps_m=a,b"], [], ["eps_m=0.1:inf:0.1"]):
         with pytest.raises(UsageError):
             parse_grid(bad)
 
@@ -342,3 +342,48 @@ def test_a_damaged_summary_section_never_stops_info_or_reading(tmp_path: Path) -
         got = info(bad)  # (raises nothing)
         assert got["messages"] == 5, (offset, got)
         assert sum(1 for _ in Recording(bad).messages()) == 5
+
+
+def test_foxglove_export_skips_a_frame_whose_array_is_broken(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import msgspec
+
+    from leafbot.schemas.types import NDArray
+
+    good = synthetic.leaf_frame(1, T0)
+    broken = msgspec.structs.replace(
+        synthetic.leaf_frame(2, T0 + MS), depth=NDArray(dtype="uint16", shape=[480, 848], data=b"")
+    )
+    src = tmp_path / "s.mcap"
+    with SessionWriter(src) as w:
+        w.write("leafbot/r1/camera/depth", encode(broken), T0)
+        w.write("leafbot/r1/camera/depth", encode(good), T0 + MS)
+    counts = export(src, tmp_path / "fox.mcap", max_points=5000)
+    assert counts["/r1/camera/points"] == 1  # the good one, after the broken one
+    assert "skipped leafbot/r1/camera/depth" in capsys.readouterr().err
+
+
+def test_sweep_skips_a_broken_frame_and_refuses_a_heat_map_it_could_not_write(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import msgspec
+
+    from leafbot.schemas.types import NDArray
+    from leafbot.services.recorder.sweep import sweep_command
+
+    path = tmp_path / "s.mcap"
+    broken = msgspec.structs.replace(
+        synthetic.leaf_frame(1, T0), depth=NDArray(dtype="uint16", shape=[480, 848], data=b"")
+    )
+    with SessionWriter(path) as w:
+        w.write("leafbot/r1/camera/depth", encode(broken), T0)
+        w.write("leafbot/r1/camera/depth", encode(synthetic.leaf_frame(2, T0 + MS)), T0 + MS)
+    scores = sweep(path, parse_grid(["eps_m=0.006"]))
+    assert scores[0].frames == 1 and "skipped frame 1" in capsys.readouterr().err
+    # a heat map it cannot write is said before the sweep runs, not after
+    grid = ["eps_m=0.006"]
+    assert sweep_command(str(path), grid, heatmap=str(tmp_path / "h.xyz")) == 1
+    assert sweep_command(str(path), grid, heatmap=str(tmp_path / "no" / "h.png")) == 1
+    err = capsys.readouterr().err
+    assert "the heat map is a .png" in err and "no folder" in err
