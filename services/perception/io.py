@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +22,8 @@ import numpy as np
 from .errors import PerceptionError
 from .occlusion import hidden_outline
 from .types import DetectionResult, Intrinsics
+
+log = logging.getLogger("leafbot.perception")
 
 SUFFIXES = (".npz", ".ply", ".pcd", ".mcap")
 
@@ -98,26 +101,35 @@ def read_mcap(path: Path) -> Iterator[Frame]:
     try:
         from mcap.reader import make_reader
 
-        from leafbot.schemas import DepthFrame, decode
+        from leafbot.schemas import DecodeError, DepthFrame, decode
     except ImportError as exc:
         raise InputFileError(path, f"reading recordings needs mcap ({exc})") from exc
+    count = 0  # depth frames met, read or not (their names keep their place)
     try:
         with open(path, "rb") as stream:
             reader = make_reader(stream)
-            count = 0
             for _, channel, message in reader.iter_messages():
                 topic = channel.topic
                 if not (topic.startswith("leafbot/") and topic.endswith("/camera/depth")):
                     continue
-                frame = decode(message.data, DepthFrame, topic)
-                depth = frame.depth.to_numpy().astype(np.float32) * np.float32(frame.depth_scale_m)
-                k = Intrinsics(*frame.intrinsics.as_tuple())
-                yield Frame(f"{path.stem}_{count:05d}", depth_m=depth, intrinsics=k)
+                name = f"{path.stem}_{count:05d}"
                 count += 1
+                try:
+                    frame = decode(message.data, DepthFrame, topic)
+                    depth = frame.depth.to_numpy().astype(np.float32)
+                    depth *= np.float32(frame.depth_scale_m)
+                    k = Intrinsics(*frame.intrinsics.as_tuple())
+                except (DecodeError, ValueError, TypeError) as exc:  # this frame, not the file
+                    log.warning("%s: skipped depth frame %s: %s", path, name, exc)
+                    continue
+                yield Frame(name, depth_m=depth, intrinsics=k)
     except PerceptionError:
         raise
     except Exception as exc:  # the mcap reader raises many kinds on corrupt files
-        raise InputFileError(path, f"not a readable MCAP recording ({exc})") from exc
+        if count == 0:
+            raise InputFileError(path, f"not a readable MCAP recording ({exc})") from exc
+        # damage after some frames: those stand, what follows is lost
+        log.warning("%s: unreadable after %d depth frame(s) (%s): stopped there", path, count, exc)
 
 
 def result_to_dict(

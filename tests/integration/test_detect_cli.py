@@ -96,19 +96,23 @@ def test_mcap_frames(leafbot_cmd, scene, tmp_path) -> None:
         writer.start()
         schema = writer.register_schema("DepthFrame", "jsonschema", b"{}")
         channel = writer.register_channel("leafbot/r1/camera/depth", "msgpack", schema)
-        for seq in range(2):
+        for seq in range(3):
             frame = DepthFrame(
                 header=Header(stamp_ns=seq, seq=seq, frame_id="camera", source="test"),
                 depth=NDArray.from_numpy(depth_mm),
                 intrinsics=Intrinsics(425.0, 425.0, 423.0, 240.0, 848, 480),
                 camera_pose=Pose.from_arrays(np.zeros(3), np.array([0, 0, 0, 1.0])),
             )
-            writer.add_message(channel, log_time=seq, data=encode(frame), publish_time=seq)
+            data = encode(frame)
+            if seq == 1:  # one frame that does not decode: it is skipped, the rest is read
+                data = data[: len(data) // 2]
+            writer.add_message(channel, log_time=seq, data=data, publish_time=seq)
         writer.finish()
     out = tmp_path / "out"
     proc = run(leafbot_cmd, str(path), "--out", str(out))
     assert proc.returncode == 0, proc.stderr
-    assert sorted(p.name for p in out.glob("*.json")) == ["rec_00000.json", "rec_00001.json"]
+    assert sorted(p.name for p in out.glob("*.json")) == ["rec_00000.json", "rec_00002.json"]
+    assert "skipped depth frame rec_00001" in proc.stderr
 
 
 def test_bench_perception_writes_a_picture_of_each_scored_frame(leafbot_cmd, tmp_path) -> None:
