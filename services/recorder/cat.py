@@ -66,13 +66,16 @@ def iter_json(
         first = _first_log_time(rec) if (start or end) else None
         t0 = parse_time(start, first) if start else None
         t1 = parse_time(end, first) if end else None
-        for r in rec.messages(keys, exclude, t0, t1):
+        # (with `errors`: past a corrupt chunk too, each one noted there)
+        for r in rec.messages(keys, exclude, t0, t1, skip_corrupt=errors is not None):
             try:
                 yield record_to_json(r, path, arrays)
             except MessageError as exc:
                 if errors is None:
                     raise
                 errors.append(exc)
+        if errors is not None:
+            errors.extend(rec.skipped)
         if rec.damage is not None and errors is not None:
             errors.append(rec.damage)
 

@@ -307,11 +307,13 @@ class Recording:
         exclude: Iterable[str] | None = None,
         start_ns: int | None = None,
         end_ns: int | None = None,
+        skip_corrupt: bool = False,
     ) -> Iterator[Recorded]:
-        """Recorded messages in file (log time) order, filtered by key and log time."""
+        """Recorded messages in file (log time) order, filtered by key and log time
+        (`skip_corrupt`: past corrupt chunks, noted in `skipped`, as `records`)."""
         accept = KeyFilter(keys, exclude)
         self.metadata = []
-        for offset, r in self.records(start_ns, end_ns):
+        for offset, r in self.records(start_ns, end_ns, skip_corrupt=skip_corrupt):
             if not isinstance(r, McapMessage):
                 continue
             ch = self.channels.get(r.channel_id)

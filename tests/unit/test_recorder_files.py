@@ -279,3 +279,23 @@ def test_recover_keeps_the_messages_of_a_channel_whose_record_was_in_a_corrupt_c
     with Recording(tmp_path / "fixed.mcap") as fixed:
         topics = {m.key for m in fixed.messages()}
     assert topics == later and result.messages == sum(1 for m in every if m.offset != first)
+
+
+def test_cat_goes_on_past_a_corrupt_chunk_and_says_so(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = write_session(tmp_path / "s.mcap", frames=10, chunk=32 * 1024)
+    with Recording(path) as rec:
+        offsets = sorted({o for o, _ in rec.records() if o > 8})
+        every = list(rec.messages())
+    bad = offsets[len(offsets) // 2]
+    data = bytearray(path.read_bytes())
+    data[bad + 60 : bad + 80] = b"\x00" * 20
+    damaged = tmp_path / "bad.mcap"
+    damaged.write_bytes(bytes(data))
+    assert cat_command(str(damaged), None, as_json=True) == 1
+    out, err = capsys.readouterr()
+    lines = out.splitlines()
+    after = [m for m in every if m.offset > bad]
+    assert after and len(lines) == sum(1 for m in every if m.offset != bad)
+    assert f"at byte {bad}: a chunk that does not decompress" in err  # passed over, named
