@@ -222,7 +222,9 @@ def replay(
             anchor_wall, anchor_t = seg_wall0, None
             last_progress = 0.0
             last_t = t0
-            for m in prefetched(rec.messages(opts.keys, opts.exclude, t0, t1)):
+            # (past a corrupt chunk: its messages are missing from the replay, and said)
+            chosen = rec.messages(opts.keys, opts.exclude, t0, t1, skip_corrupt=True)
+            for m in prefetched(chosen):
                 if anchor_t is None:
                     anchor_t = t0
                 if control.quit.is_set():
@@ -255,8 +257,10 @@ def replay(
             stats.span_s += (last_t - t0) / 1e9
             wall_used += clock() - seg_wall0
             stats.loops += 1
-            if rec.damage is not None and stats.loops == 1:
-                stats.warnings.append(f"warning: {rec.damage}")
+            if stats.loops == 1:
+                stats.warnings.extend(f"warning: skipped {e}" for e in rec.skipped)
+                if rec.damage is not None:
+                    stats.warnings.append(f"warning: {rec.damage}")
             if not opts.loop or control.quit.is_set() or stats.messages == 0:
                 break
         stats.wall_s = wall_used

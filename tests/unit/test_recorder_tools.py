@@ -387,3 +387,25 @@ def test_sweep_skips_a_broken_frame_and_refuses_a_heat_map_it_could_not_write(
     assert sweep_command(str(path), grid, heatmap=str(tmp_path / "no" / "h.png")) == 1
     err = capsys.readouterr().err
     assert "the heat map is a .png" in err and "no folder" in err
+
+
+def test_replay_goes_on_past_a_corrupt_chunk_and_warns(tmp_path: Path) -> None:
+    from leafbot.services.recorder.reading import Recording
+
+    path = tmp_path / "s.mcap"
+    with SessionWriter(path, chunk_size_bytes=32 * 1024) as w:
+        for i in range(12):
+            t = T0 + i * 100 * MS
+            w.write("leafbot/r1/camera/depth", encode(synthetic.leaf_frame(i + 1, t)), t)
+    with Recording(path) as rec:
+        every = list(rec.messages())
+    chunks = sorted({m.offset for m in every})
+    assert len(chunks) >= 3
+    bad = chunks[len(chunks) // 2]
+    data = bytearray(path.read_bytes())
+    data[bad + 60 : bad + 80] = b"\x00" * 20
+    path.write_bytes(bytes(data))
+    sent: list[str] = []
+    stats = replay(path, lambda k, b: sent.append(k), ReplayOptions(rate=float("inf")))
+    assert len(sent) == stats.messages == sum(1 for m in every if m.offset != bad)
+    assert any(w.startswith("warning: skipped") and str(bad) in w for w in stats.warnings)
