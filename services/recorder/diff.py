@@ -23,7 +23,7 @@ import numpy as np
 from leafbot.schemas import Header, LeafCandidates
 from leafbot.schemas.messages import LeafCandidate, Message
 
-from .errors import RecorderError
+from .errors import MessageError, RecorderError
 from .reading import Recording, decode_recorded
 
 _BLANK = Header(stamp_ns=0, seq=0, frame_id="", source="")
@@ -99,26 +99,48 @@ def _describe(values: list[float]) -> dict[str, float]:
     }
 
 
-def _load(path: str | Path, keys: Iterable[str] | None) -> dict[str, list[tuple[object, Message]]]:
-    """Per key: (pairing id, message) in file order."""
+def _load(
+    path: str | Path, keys: Iterable[str] | None, notes: list[str] | None = None
+) -> dict[str, list[tuple[object, Message]]]:
+    """Per key: (pairing id, message) in file order. With `notes`, a message that does not
+    decode and a corrupt chunk are passed over and said there (else they raise), and so is
+    damage at the end (a truncated file)."""
     out: dict[str, list[tuple[object, Message]]] = {}
+    bad: dict[str, int] = {}
     with Recording(path) as rec:
-        for r in rec.messages(keys):
-            msg = decode_recorded(r, path)
+        for r in rec.messages(keys, skip_corrupt=notes is not None):
+            try:
+                msg = decode_recorded(r, path)
+            except MessageError:
+                if notes is None:
+                    raise
+                bad[r.key] = bad.get(r.key, 0) + 1
+                continue
             lst = out.setdefault(r.key, [])
             pid = msg.frame_stamp_ns if isinstance(msg, LeafCandidates) else len(lst)
             if isinstance(msg, LeafCandidates):
                 lst.append((pid, msg))
             else:  # keep only a digest of what may be a large message
                 lst.append((pid, content_digest(msg)))  # type: ignore[arg-type]
+        if notes is not None:
+            notes.extend(f"{path}: {n} message(s) on {k} do not decode" for k, n in bad.items())
+            notes.extend(f"{path}: skipped {e}" for e in rec.skipped)
+            if rec.damage is not None:
+                notes.append(f"{path}: {rec.damage}")
     return out
 
 
 def diff(
-    a: str | Path, b: str | Path, keys: Iterable[str] | None = None, match_m: float = 0.02
+    a: str | Path,
+    b: str | Path,
+    keys: Iterable[str] | None = None,
+    match_m: float = 0.02,
+    notes: list[str] | None = None,
 ) -> list[KeyDiff]:
+    """Per key, how the two recordings compare. `notes`: collect what could not be read
+    in either (undecodable messages, corrupt chunks, a truncated end) instead of raising."""
     keys = list(keys or [])
-    ma, mb = _load(a, keys), _load(b, keys)
+    ma, mb = _load(a, keys, notes), _load(b, keys, notes)
     result = []
     for key in sorted(set(ma) | set(mb)):
         la, lb = ma.get(key, []), mb.get(key, [])
@@ -170,14 +192,17 @@ def diff(
 def diff_command(
     a: str, b: str, keys: list[str] | None, as_json: bool = False, match_m: float = 0.02
 ) -> int:
+    notes: list[str] = []
     try:
-        diffs = diff(a, b, keys, match_m)
+        diffs = diff(a, b, keys, match_m, notes)
     except RecorderError as exc:
         print(f"leafbot mcap diff: {exc}", file=sys.stderr)
         return 2
+    for note in notes:  # (a part of either that could not be read: the runs differ)
+        print(f"leafbot mcap diff: warning: {note}", file=sys.stderr)
     if as_json:
         print(json.dumps([asdict(d) | {"same": d.same} for d in diffs], indent=2))
-        return 0 if all(d.same for d in diffs) else 1
+        return 0 if all(d.same for d in diffs) and not notes else 1
     print(f"A: {a}\nB: {b}")
     print(
         f"{'key':<36}{'A':>7}{'B':>7}{'paired':>8}{'same':>7}{'differ':>8}"
@@ -201,6 +226,6 @@ def diff_command(
                     f"max {p['max']:.2f}; orientation deg: mean {q['mean']:.2f}, "
                     f"max {q['max']:.2f}"
                 )
-    same = all(d.same for d in diffs)
+    same = all(d.same for d in diffs) and not notes
     print("no differences" if same else "the recordings differ")
     return 0 if same else 1

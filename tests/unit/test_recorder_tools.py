@@ -409,3 +409,21 @@ def test_replay_goes_on_past_a_corrupt_chunk_and_warns(tmp_path: Path) -> None:
     stats = replay(path, lambda k, b: sent.append(k), ReplayOptions(rate=float("inf")))
     assert len(sent) == stats.messages == sum(1 for m in every if m.offset != bad)
     assert any(w.startswith("warning: skipped") and str(bad) in w for w in stats.warnings)
+
+
+def test_diff_of_a_damaged_recording_says_what_it_could_not_read(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from leafbot.services.recorder.diff import diff_command
+
+    a = arm_file(tmp_path / "a.mcap")
+    b = tmp_path / "b.mcap"
+    with SessionWriter(b) as w:  # the same arm states, one of them undecodable
+        for i in range(10):
+            t = T0 + i * 100 * MS
+            data = encode(synthetic.arm_state(i + 1, t))
+            w.write("leafbot/r1/arm/state", data[:5] if i == 4 else data, t)
+    assert diff_command(str(a), str(b), ["**/arm/*"]) == 1  # (it ended with exit 2 before)
+    out, err = capsys.readouterr()
+    assert "1 message(s) on leafbot/r1/arm/state do not decode" in err
+    assert "the recordings differ" in out
