@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 
 from .core import CoreStatus, CutterState
-from .driver import CutterLink, CutterLinkError
+from .driver import CommandTimeoutError, CutterLink, CutterLinkError
 from .protocol import Ack, FaultCode, Nack, Ready
 
 _USB_ID = re.compile(r"^[0-9a-fA-F]{4}:[0-9a-fA-F]{4}$")
@@ -48,6 +48,10 @@ class SerialBackend:
             return False, f"unknown command {kind!r}"
         try:
             reply = calls[kind]()
+        except CommandTimeoutError as exc:
+            if kind == "cut":  # the board may have got it and cut: its STATUS will tell
+                return False, f"link: no answer to the cut, outcome unknown ({exc})"
+            return False, f"link: {exc}"
         except CutterLinkError as exc:
             return False, f"link: {exc}"
         if isinstance(reply, Nack):

@@ -292,3 +292,22 @@ def test_a_session_whose_status_stops_is_dropped_not_taken_for_the_board() -> No
         assert link.stats.disconnects == 1
         assert link.stats.last_error.startswith("no valid STATUS for 0.")
         assert "bad frames so far" in link.stats.last_error and link.status is None
+
+
+def test_a_cut_without_an_answer_is_not_called_refused() -> None:
+    """The board may have got the CUT and cut: the reason says the outcome is unknown."""
+    from types import SimpleNamespace
+
+    from leafbot.services.cutter.driver import CommandTimeoutError
+    from leafbot.services.cutter.driver_backend import SerialBackend
+
+    def no_answer() -> None:
+        raise CommandTimeoutError(p.MsgType.CUT, 7, 0.75)
+
+    link = SimpleNamespace(arm=no_answer, disarm=no_answer, open_gates=no_answer, cut=no_answer,
+                           clear_fault=no_answer)  # fmt: skip
+    backend = SerialBackend(link)  # type: ignore[arg-type]
+    ok, why = backend.command("cut")
+    assert not ok and why.startswith("link: no answer to the cut, outcome unknown")
+    ok, why = backend.command("arm")
+    assert not ok and why == "link: CUT (seq 7) got no reply in 0.750 s"
