@@ -109,10 +109,15 @@ class Recording:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        if self.path.is_dir():
+            raise RecordingError(self.path, "a folder, not a recording")
         if not self.path.is_file():
             raise RecordingError(self.path, "no such file")
         self.size_bytes = self.path.stat().st_size
-        self._file: BinaryIO = self.path.open("rb")
+        try:
+            self._file: BinaryIO = self.path.open("rb")
+        except OSError as exc:  # no permission
+            raise RecordingError(self.path, f"cannot be read ({exc.strerror})") from exc
         head = self._file.read(len(MAGIC))
         if head != MAGIC:
             self._file.close()

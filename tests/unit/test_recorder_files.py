@@ -188,6 +188,8 @@ def test_non_mcap_files_give_a_clear_error(tmp_path: Path, content: bytes, needl
     assert leafbot_main(["mcap", "cat", str(path)]) == 1
     with pytest.raises(RecordingError, match="no such file"):
         info(tmp_path / "missing.mcap")
+    with pytest.raises(RecordingError, match="a folder, not a recording"):
+        info(tmp_path)
 
 
 def test_cat_decodes_msgpack_as_json_lines(
