@@ -170,6 +170,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
     except OSError as exc:  # a file or folder a tool cannot use: say which, no traceback
+        if args.command in SERVICES or args.command in ("record", "router", "demo"):
+            raise  # (in a service or the demo: a bug or a device, its traceback is wanted)
         print(f"leafbot: {exc}", file=sys.stderr)
         return 1
 

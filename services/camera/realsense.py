@@ -125,11 +125,16 @@ class RealSenseCamera:
                 f"the RealSense {found[0] if not cfg.serial else cfg.serial} would not start "
                 f"depth {cfg.width}x480 z16 @ {fps} fps: {exc}"
             ) from exc
-        sensor = profile.get_device().first_depth_sensor()
-        if cfg.preset != "default" and sensor.supports(rs.option.visual_preset):
-            sensor.set_option(
-                rs.option.visual_preset, int(getattr(rs.rs400_visual_preset, cfg.preset))
-            )
+
+        def apply_preset(started: Any) -> Any:
+            sensor = started.get_device().first_depth_sensor()
+            if cfg.preset != "default" and sensor.supports(rs.option.visual_preset):
+                sensor.set_option(
+                    rs.option.visual_preset, int(getattr(rs.rs400_visual_preset, cfg.preset))
+                )
+            return sensor
+
+        sensor = apply_preset(profile)
         filters: list[Any] = []
         if cfg.spatial_filter:
             filters.append(rs.spatial_filter())
@@ -149,7 +154,7 @@ class RealSenseCamera:
         def restart() -> None:
             with contextlib.suppress(RuntimeError):
                 pipeline.stop()
-            pipeline.start(config)
+            apply_preset(pipeline.start(config))  # (a replugged device has its defaults)
 
         return cls(next_frame, filters, on_close=pipeline.stop, restart=restart)
 
@@ -187,12 +192,13 @@ class RealSenseCamera:
                 quiet_s, "; restarting its pipeline" if self._restart else "",
             )  # fmt: skip
         if self._restart is not None and now >= self._next_restart:
-            self._next_restart = now + self._restart_every_s
             self.restarts += 1
             try:
                 self._restart()
             except Exception as exc:  # librealsense: the device is not back yet
                 log.warning("RealSense restart %d failed: %s", self.restarts, exc)
+            # (from when the restart returned: a slow start still gets its time for frames)
+            self._next_restart = self._clock() + self._restart_every_s
 
     def close(self) -> None:
         if self._on_close is not None:

@@ -79,6 +79,11 @@ class CommandTimeoutError(CutterLinkError):
         self.seq = seq
 
 
+class LinkLostAfterSendError(LinkDownError):
+    """The link went down after the command went out, before its reply came: the board may
+    have done it."""
+
+
 class StatusTimeoutError(CutterLinkError):
     """No STATUS satisfying the condition arrived in time."""
 
@@ -430,12 +435,19 @@ class CutterLink:
         with self._lock:
             self._pending[seq] = pending
         data = encode_command(msg_type, seq)
+        sent = False
         try:
             for _ in range(tries):
-                self._write(data)
+                try:
+                    self._write(data)
+                except LinkDownError as exc:
+                    if sent:  # (a retry's write: the first one went out)
+                        raise LinkLostAfterSendError(f"{msg_type.name}: {exc}") from exc
+                    raise
+                sent = True
                 if pending.event.wait(timeout):
                     if pending.reply is None:
-                        raise LinkDownError(f"{msg_type.name}: link lost while waiting")
+                        raise LinkLostAfterSendError(f"{msg_type.name}: link lost while waiting")
                     return pending.reply
         finally:
             with self._lock:
@@ -515,6 +527,7 @@ class CutterLink:
                 # READY mid-session: the board rebooted and lost the session. Start again.
                 self._ready = msg
                 self._status = None
+                self._status_t = None
                 self._session_up = not self._handshake
                 self._need_hello = self._handshake
                 self._hello_after = 0.0
@@ -522,16 +535,18 @@ class CutterLink:
         # Command frames are our own bytes echoed back (loop://): nothing to do.
 
     def _status_went_stale(self) -> bool:
-        """Drop a session whose STATUS messages stopped (see `status_stale_s`)."""
-        t = self._status_t
-        if not self._status_stale_s or t is None or not self._session_up:
-            return False
-        quiet_s = time.monotonic() - t
-        if quiet_s <= self._status_stale_s:
-            return False
-        self._drop(
-            f"no valid STATUS for {quiet_s:.1f} s ({self.stats.frames_bad} bad frames so far)"
-        )
+        """Drop a session whose STATUS messages stopped (see `status_stale_s`): the test and
+        the drop under the lock, so a session that has just started is not the one dropped."""
+        with self._changed:
+            t = self._status_t
+            if not self._status_stale_s or t is None or not self._session_up:
+                return False
+            quiet_s = time.monotonic() - t
+            if quiet_s <= self._status_stale_s:
+                return False
+            self._drop(
+                f"no valid STATUS for {quiet_s:.1f} s ({self.stats.frames_bad} bad frames so far)"
+            )
         return True
 
     def _heartbeat_loop(self) -> None:

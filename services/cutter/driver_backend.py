@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 
 from .core import CoreStatus, CutterState
-from .driver import CommandTimeoutError, CutterLink, CutterLinkError
+from .driver import CommandTimeoutError, CutterLink, CutterLinkError, LinkLostAfterSendError
 from .protocol import Ack, FaultCode, Nack, Ready
 
 _USB_ID = re.compile(r"^[0-9a-fA-F]{4}:[0-9a-fA-F]{4}$")
@@ -48,7 +48,7 @@ class SerialBackend:
             return False, f"unknown command {kind!r}"
         try:
             reply = calls[kind]()
-        except CommandTimeoutError as exc:
+        except (CommandTimeoutError, LinkLostAfterSendError) as exc:
             if kind == "cut":  # the board may have got it and cut: its STATUS will tell
                 return False, f"link: no answer to the cut, outcome unknown ({exc})"
             return False, f"link: {exc}"

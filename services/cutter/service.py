@@ -100,7 +100,8 @@ def make_backend(ctx: ServiceContext) -> CutterBackend:
     # A board not there yet (unplugged, not enumerated, not answering) is no reason to stop:
     # the service serves DISCONNECTED and refuses commands until the link comes up.
     backend = SerialBackend.open(c.port, c.heartbeat_timeout_s, wait_for_device=True)
-    if not backend.link.connected:
+    # (a board that is there answers its HELLO within a few seconds: READY, then the ACK)
+    if not backend.link.wait_connected(3.0):
         log.warning(
             "no cutter on %s yet (%s): reporting DISCONNECTED and trying again every 0.1 s",
             c.port, backend.link.stats.last_error or "no answer",

@@ -318,11 +318,29 @@ class Recording:
         (`skip_corrupt`: past corrupt chunks, noted in `skipped`, as `records`)."""
         accept = KeyFilter(keys, exclude)
         self.metadata = []
+        if skip_corrupt:
+            # The channels of an intact summary first: a channel record lost in a corrupt
+            # chunk is there too, and its messages in the chunks after it stand.
+            from .recover import _summary_records
+
+            for rec in _summary_records(self.path):
+                (self._add_schema if isinstance(rec, Schema) else self._add_channel)(rec)
+        orphans: dict[int, int] = {}  # channel id -> the offset of its first orphan
         for offset, r in self.records(start_ns, end_ns, skip_corrupt=skip_corrupt):
             if not isinstance(r, McapMessage):
                 continue
             ch = self.channels.get(r.channel_id)
             if ch is None:
+                if skip_corrupt:  # its channel record was in a chunk passed over
+                    if r.channel_id not in orphans:
+                        orphans[r.channel_id] = offset
+                        self.skipped.append(RecordingError(
+                            self.path,
+                            f"messages on channel id {r.channel_id}, whose channel record "
+                            "was lost (passed over)",
+                            offset=offset,
+                        ))  # fmt: skip
+                    continue
                 raise RecordingError(
                     self.path,
                     f"a message on channel id {r.channel_id}, which no channel record defines",

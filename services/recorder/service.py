@@ -112,12 +112,26 @@ class Recorder:
     def close(self) -> None:
         self.queue.put(None)
         # (the writer must be done before the file is finished: a slow disk is waited for,
-        # and said, rather than its queue lost)
+        # and said, while it makes progress; a writer stuck for STUCK_S is left, and the
+        # file with it, so that nothing writes to it from two threads)
+        last_left, since = self.queue.qsize(), time.monotonic()
         while True:
-            self._thread.join(timeout=5.0)
+            self._thread.join(timeout=min(5.0, STUCK_S))
             if not self._thread.is_alive():
                 break
-            log.warning("finishing the recording: %d messages still to write", self.queue.qsize())
+            left = self.queue.qsize()
+            if left < last_left:
+                last_left, since = left, time.monotonic()
+            elif time.monotonic() - since > STUCK_S:
+                log.error(
+                    "the writer made no progress for %.0f s with %d messages to write: the "
+                    "file is left unfinished (leafbot mcap recover makes it whole)",
+                    STUCK_S, left,
+                )  # fmt: skip
+                if self.failed is None:
+                    self.failed = RuntimeError("writer stuck at shutdown")
+                return
+            log.warning("finishing the recording: %d messages still to write", left)
         try:
             for entry in self.attempt_starts.values():  # attempts the recording cut short
                 entry["end_ns"] = str(time.time_ns())
@@ -129,6 +143,10 @@ class Recorder:
             if self.failed is None:
                 self.failed = exc
             log.error("finishing the recording failed: %s: %s", type(exc).__name__, exc)
+
+
+#: How long the shutdown waits for a writer that makes no progress at all.
+STUCK_S = 30.0
 
 
 def output_path(out: str | Path) -> Path:

@@ -55,3 +55,23 @@ def test_an_error_from_the_wait_is_a_missing_frame_not_a_crash() -> None:
         raise RuntimeError("Frame didn't arrive within 200")
 
     assert RealSenseCamera(gone, silence_s=1.0, clock=lambda: 0.0).read() is None
+
+
+def test_a_slow_restart_still_gets_its_time_for_frames() -> None:
+    """A pipeline start that takes 2.5 s (a replug's enumeration): the next restart is
+    2 s after it returned, not at once on the next read."""
+    src = Source()
+    src.restarts = 1  # (every restart succeeds)
+
+    def slow_restart() -> None:
+        src.t += 2.5
+
+    cam = RealSenseCamera(src.next_frame, restart=slow_restart, silence_s=1.0,
+                          restart_every_s=2.0, clock=lambda: src.t)  # fmt: skip
+    src.on = False
+    while src.t < 10.0:
+        src.t += 0.1
+        cam.read()
+    # at 1.0 (back at 3.5) and 2 s later (back at 8.1); before 10.1 no more, where a
+    # timer from the restart's start restarted on every read after 3.5
+    assert cam.restarts == 2

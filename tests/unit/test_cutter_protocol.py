@@ -311,3 +311,12 @@ def test_a_cut_without_an_answer_is_not_called_refused() -> None:
     assert not ok and why.startswith("link: no answer to the cut, outcome unknown")
     ok, why = backend.command("arm")
     assert not ok and why == "link: CUT (seq 7) got no reply in 0.750 s"
+    # ... nor a cut whose link went down after it went out (a stale session dropped)
+    from leafbot.services.cutter.driver import LinkLostAfterSendError
+
+    def lost() -> None:
+        raise LinkLostAfterSendError("CUT: link lost while waiting")
+
+    link.cut = lost
+    ok, why = backend.command("cut")
+    assert not ok and "outcome unknown (CUT: link lost while waiting)" in why

@@ -301,3 +301,30 @@ def test_cat_goes_on_past_a_corrupt_chunk_and_says_so(
     after = [m for m in every if m.offset > bad]
     assert after and len(lines) == sum(1 for m in every if m.offset != bad)
     assert f"at byte {bad}: a chunk that does not decompress" in err  # passed over, named
+
+
+def test_cat_past_the_corrupt_chunk_that_held_the_channel_records(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The mcap writer puts a channel's record in the chunk of its first message: that
+    chunk lost, the summary (intact) still names the channel, and the later messages come."""
+    path = write_session(tmp_path / "s.mcap", frames=10, chunk=32 * 1024)
+    with Recording(path) as rec:
+        first = min(o for o, r in rec.records() if type(r).__name__ == "Channel")
+        every = list(rec.messages())
+    data = bytearray(path.read_bytes())
+    data[first + 60 : first + 80] = b"\x00" * 20
+    damaged = tmp_path / "bad.mcap"
+    damaged.write_bytes(bytes(data))
+    assert cat_command(str(damaged), None, as_json=True) == 1
+    out, err = capsys.readouterr()
+    assert len(out.splitlines()) == sum(1 for m in every if m.offset != first)
+    assert f"at byte {first}: a chunk that does not decompress" in err
+
+    # without a summary (the file cut short after the data): the orphans are said
+    summary_start = int.from_bytes(data[-28:-20], "little")
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(bytes(data[:summary_start]))
+    assert cat_command(str(cut), None, as_json=True) == 1
+    err = capsys.readouterr().err
+    assert "whose channel record was lost (passed over)" in err

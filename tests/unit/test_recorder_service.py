@@ -55,6 +55,43 @@ def test_a_full_disk_ends_the_recording_with_a_clear_error(caplog) -> None:
     assert "No space left on device" in said[0].getMessage()
 
 
+class StuckDisk(FullDisk):
+    """A writer whose first write never returns (a hung drive) until released."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        import threading
+
+        self.release = threading.Event()
+
+    def write(self, key: str, payload: bytes, t_ns: int) -> None:
+        self.release.wait(10.0)
+        self.messages += 1
+
+
+def test_a_writer_stuck_at_shutdown_is_left_not_waited_for_forever(
+    caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from leafbot.services.recorder import service
+
+    monkeypatch.setattr(service, "STUCK_S", 0.3)
+    writer = StuckDisk()
+    rec = Recorder(writer, [])  # type: ignore[arg-type]
+    try:
+        with caplog.at_level(logging.ERROR, logger="leafbot.recorder"):
+            for _ in range(3):
+                rec.on_payload("leafbot/r1/arm/state", b"x")
+            t0 = time.monotonic()
+            rec.close()
+            waited = time.monotonic() - t0
+        assert waited < 5.0  # (a bound of the test, not a timing claim: it was for ever)
+        assert not writer.closed  # the file is not finished under the stuck writer
+        assert isinstance(rec.failed, RuntimeError)
+        assert any("made no progress" in r.getMessage() for r in caplog.records)
+    finally:
+        writer.release.set()
+
+
 def test_the_output_path_takes_a_folder_and_never_overwrites(tmp_path: Path) -> None:
     from leafbot.services.recorder.service import output_path
 
