@@ -13,7 +13,6 @@ Exit codes: 0 alive, 1 not seen within the timeout, 2 no session could be opened
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -76,11 +75,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg = config_mod.load(args.config, overrides)
         key = keys.alive_key(cfg.robot, args.service)
         # (a laptop's client config reconnects for ever: the check gives up in its time)
-        connect_ms = max(1, round(1000 * args.timeout_s))
-        settings = dataclasses.replace(
-            zenoh_settings(cfg), extra={"connect/timeout_ms": connect_ms}
-        )
-        session = open_session(settings)
+        session = open_session(zenoh_settings(cfg, connect_timeout_s=args.timeout_s))
     except (config_mod.ConfigError, BusError, ValueError) as exc:
         say(f"healthcheck {args.service}: {exc}")
         return NO_SESSION

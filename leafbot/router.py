@@ -40,10 +40,10 @@ def _file_lists_endpoints(settings: ZenohSettings) -> bool:
         return False
     default = zenoh_config(ZenohSettings(mode="router")).get_json("listen/endpoints")
     found = zenoh_config(settings).get_json("listen/endpoints")
-    return found != default and bool(listen_endpoints_of(found))
+    return found != default and bool(_endpoints_of(found))
 
 
-def listen_endpoints_of(value_json: str) -> list[str]:
+def _endpoints_of(value_json: str) -> list[str]:
     """A config's `listen/endpoints` (a list, or a map of lists by mode) as a list."""
     value = json.loads(value_json)
     return list(value.get("router", [])) if isinstance(value, dict) else list(value)
@@ -58,7 +58,7 @@ def open_router(
 
 def listen_endpoints(settings: ZenohSettings) -> list[str]:
     """The endpoints a router with these settings listens on."""
-    return listen_endpoints_of(zenoh_config(settings).get_json("listen/endpoints"))
+    return _endpoints_of(zenoh_config(settings).get_json("listen/endpoints"))
 
 
 def run_router(listen: Sequence[str] | None, config_file: str | None = None) -> int:

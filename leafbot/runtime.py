@@ -28,14 +28,20 @@ def setup_logging(level: str = "info", service: str = "leafbot") -> None:
     )
 
 
-def zenoh_settings(config: Config) -> ZenohSettings:
+def zenoh_settings(config: Config, connect_timeout_s: float | None = None) -> ZenohSettings:
+    """The configuration's Zenoh settings; `connect_timeout_s`: a session that gives up
+    reaching its router after this long (a tool's; a service's config may retry for ever)."""
     z = config.zenoh
+    extra: dict[str, object] = {}
+    if connect_timeout_s is not None:
+        extra["connect/timeout_ms"] = max(1, round(1000 * connect_timeout_s))
     return ZenohSettings(
         config_file=z.config_file,
         mode=z.mode,
         connect=tuple(z.connect),
         listen=tuple(z.listen),
         multicast_scouting=z.multicast_scouting,
+        extra=extra,
     )
 
 

@@ -32,8 +32,8 @@ Say = Callable[[str], None]
 
 KINDS = ("start", "pause", "resume", "estop", "reset")
 ACCEPTED, REFUSED, NO_ORCHESTRATOR, INTERRUPTED = 0, 1, 2, 130
-#: How long opening the session may try to reach the router.
-OPEN_TIMEOUT_MS = 5000
+#: How long opening the session may try to reach the router (s).
+OPEN_TIMEOUT_S = 5.0
 
 
 def register(subparsers: argparse._SubParsersAction, mcap_subparsers: object) -> None:
@@ -66,8 +66,6 @@ def ended_badly(ended_because: str) -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
-    import dataclasses
-
     from leafbot.cli import load_config
     from leafbot.config import ConfigError
     from leafbot.runtime import zenoh_settings
@@ -87,10 +85,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = load_config(args)
         # (the laptop's client config reconnects for ever: a command gives up instead)
-        settings = dataclasses.replace(
-            zenoh_settings(cfg), extra={"connect/timeout_ms": OPEN_TIMEOUT_MS}
-        )
-        bus = Bus.open(settings, cfg.robot, "trial")
+        bus = Bus.open(zenoh_settings(cfg, OPEN_TIMEOUT_S), cfg.robot, "trial")
     except (ConfigError, BusError, ValueError) as exc:
         say(str(exc))
         return NO_ORCHESTRATOR

@@ -3,16 +3,11 @@
 from __future__ import annotations
 
 import json
-import struct
 import sys
-import zlib
 from pathlib import Path
 
-from mcap.exceptions import McapError
-from mcap.reader import SeekingReader
-
 from .errors import RecorderError, RecordingError
-from .reading import Recording
+from .reading import Recording, read_summary
 
 __all__ = ["RecordingError", "attempts", "info", "info_command"]
 
@@ -28,39 +23,12 @@ def _channel_entry(ch, messages: int) -> dict:
     }
 
 
-def _summary_crc_ok(path: Path) -> bool:
-    """Whether the summary section matches the footer's CRC32 (MCAP: of the bytes from the
-    summary's start through the footer's summary_offset_start; 0: none was written)."""
-    with path.open("rb") as f:
-        f.seek(0, 2)
-        size = f.tell()
-        if size < 8 + 29 + 8:  # magic, footer, magic
-            return False
-        f.seek(size - 8 - 20)
-        tail = f.read(20)  # summary_start u64, summary_offset_start u64, summary_crc u32
-        start, crc = int.from_bytes(tail[:8], "little"), int.from_bytes(tail[16:], "little")
-        if start == 0 or crc == 0:
-            return True  # no summary, or no CRC to check it by
-        if not 8 <= start <= size - 8 - 12:
-            return False
-        f.seek(start)
-        return zlib.crc32(f.read(size - 12 - start)) == crc
-
-
 def _from_summary(rec: Recording) -> dict | None:
     """Channels and times from the file's summary section (no message is read), if any."""
-    try:
-        if not _summary_crc_ok(rec.path):
-            return None  # a summary whose bytes changed: its counts cannot be trusted
-        with rec.path.open("rb") as f:
-            reader = SeekingReader(f)
-            summary = reader.get_summary()
-            if summary is None or summary.statistics is None:
-                return None
-            meta = list(reader.iter_metadata())
-    except (McapError, ValueError, EOFError, OSError, KeyError, struct.error):
-        # (a record length that runs past the end: the mcap reader's struct.error)
-        return None  # a damaged summary: fall back to reading the data section
+    got = read_summary(rec.path, with_metadata=True)
+    if got is None or got[0].statistics is None:
+        return None  # none, or damaged: fall back to reading the data section
+    summary, meta = got
     st = summary.statistics
     channels = []
     for cid, ch in summary.channels.items():

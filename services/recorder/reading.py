@@ -23,9 +23,11 @@ import zenoh
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
+from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Metadata, Schema
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import breakup_chunk
+from mcap.summary import Summary
 
 from leafbot.schemas import DecodeError, codec
 from leafbot.schemas.messages import Message
@@ -33,6 +35,45 @@ from leafbot.schemas.messages import Message
 from .errors import MessageError, RecordingError, TruncatedRecording, UsageError
 
 MAGIC = b"\x89MCAP0\r\n"
+
+
+def summary_crc_ok(path: Path) -> bool:
+    """Whether the summary section matches the footer's CRC32 (MCAP: of the bytes from the
+    summary's start through the footer's summary_offset_start; 0: none was written)."""
+    with path.open("rb") as f:
+        f.seek(0, 2)
+        size = f.tell()
+        if size < 8 + 29 + 8:  # magic, footer, magic
+            return False
+        f.seek(size - 8 - 20)
+        tail = f.read(20)  # summary_start u64, summary_offset_start u64, summary_crc u32
+        start, crc = int.from_bytes(tail[:8], "little"), int.from_bytes(tail[16:], "little")
+        if start == 0 or crc == 0:
+            return True  # no summary, or no CRC to check it by
+        if not 8 <= start <= size - 8 - 12:
+            return False
+        f.seek(start)
+        return zlib.crc32(f.read(size - 12 - start)) == crc
+
+
+def read_summary(path: Path, with_metadata: bool = False) -> tuple[Summary, list[Metadata]] | None:
+    """The file's summary section (and, `with_metadata`, its metadata records) where it is
+    there, intact and matches the footer's CRC; None otherwise (a file killed mid-write, a
+    damaged or changed summary: only a walk of the data section can be trusted)."""
+    try:
+        if not summary_crc_ok(path):
+            return None
+        with path.open("rb") as f:
+            reader = SeekingReader(f)
+            summary = reader.get_summary()
+            if summary is None:
+                return None
+            return summary, list(reader.iter_metadata()) if with_metadata else []
+    except (McapError, ValueError, EOFError, OSError, KeyError, struct.error):
+        # (a record length that runs past the end: the mcap reader's struct.error)
+        return None
+
+
 _RECORD_HEAD = struct.Struct("<BQ")
 
 
@@ -321,10 +362,12 @@ class Recording:
         if skip_corrupt:
             # The channels of an intact summary first: a channel record lost in a corrupt
             # chunk is there too, and its messages in the chunks after it stand.
-            from .recover import _summary_records
-
-            for rec in _summary_records(self.path):
-                (self._add_schema if isinstance(rec, Schema) else self._add_channel)(rec)
+            got = read_summary(self.path)
+            if got is not None:
+                for s in got[0].schemas.values():
+                    self._add_schema(s)
+                for c in got[0].channels.values():
+                    self._add_channel(c)
         orphans: dict[int, int] = {}  # channel id -> the offset of its first orphan
         for offset, r in self.records(start_ns, end_ns, skip_corrupt=skip_corrupt):
             if not isinstance(r, McapMessage):

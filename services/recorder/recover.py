@@ -8,18 +8,16 @@ index. Corrupt chunks in the middle are passed over and named; the input is neve
 
 from __future__ import annotations
 
-import struct
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mcap.exceptions import McapError
 from mcap.records import Channel, Metadata, Schema
 from mcap.records import Message as McapMessage
 from mcap.writer import CompressionType, Writer
 
 from .errors import OutputExists, RecorderError, RecordingError
-from .reading import Recording
+from .reading import Recording, read_summary
 from .writer import PROFILE
 
 
@@ -56,7 +54,8 @@ def recover(path: str | Path, out: str | Path | None = None) -> RecoverResult:
         try:
             # The summary's schemas and channels first, where it is intact: a channel record
             # lost in a damaged chunk is there too, and its messages in later chunks live.
-            for r in _summary_records(path):
+            got = read_summary(path)
+            for r in [*got[0].schemas.values(), *got[0].channels.values()] if got else []:
                 _register(w, r, schema_ids, channel_ids, result)
             for _, r in rec.records(skip_corrupt=True):
                 if isinstance(r, Schema | Channel):
@@ -103,25 +102,6 @@ def _register(
             r.topic, r.message_encoding, schema_ids.get(r.schema_id, 0), r.metadata
         )
         result.channels += 1
-
-
-def _summary_records(path: Path) -> list[Schema | Channel]:
-    """The schemas, then the channels, of the file's summary section where it is there and
-    matches the footer's CRC; none otherwise."""
-    from mcap.reader import SeekingReader
-
-    from .inspect import _summary_crc_ok
-
-    try:
-        if not _summary_crc_ok(path):
-            return []
-        with path.open("rb") as f:
-            summary = SeekingReader(f).get_summary()
-    except (McapError, ValueError, EOFError, OSError, KeyError, struct.error):
-        return []  # a file killed mid-write has no summary: the walk is all there is
-    if summary is None:
-        return []
-    return [*summary.schemas.values(), *summary.channels.values()]
 
 
 def recover_command(path: str, out: str | None = None) -> int:

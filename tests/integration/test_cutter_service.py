@@ -27,6 +27,16 @@ pytestmark = [
 FIRMWARE_OPEN_US = 1000
 
 
+def _stop(procs: list[subprocess.Popen]) -> None:
+    """Terminate the test's processes, newest first; kill one that outstays 10 s."""
+    for p in reversed(procs):
+        p.terminate()
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
 def _wait(pred, timeout_s: float, what: str):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -168,12 +178,7 @@ def test_service_over_the_firmware_pty(tmp_path: Path) -> None:
         assert time.monotonic() - t_gone < 0.8  # the liveliness path, not the silence timeout
     finally:
         stop_feed.set()
-        for p in reversed(procs):
-            p.terminate()
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        _stop(procs)
         bus.close()
         router.close()
 
@@ -218,11 +223,6 @@ def test_a_cutter_not_there_at_start_is_served_disconnected_until_it_comes(
         assert up.state == "SAFE" and up.firmware_version
         _wait(lambda: "cutter link up" in log.read_text(), 5, "the link's return logged")
     finally:
-        for p in reversed(procs):
-            p.terminate()
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        _stop(procs)
         bus.close()
         router.close()

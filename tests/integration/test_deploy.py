@@ -532,40 +532,25 @@ def test_healthcheck_sees_a_service_token_and_not_a_missing_one(
         .read_text()
         .replace("/etc/leafbot/secrets", str(secure_router.secrets))
     )
-    base = [sys.executable, "-m", "leafbot.healthcheck"]
     opts = ["--zenoh-config", str(conf), "--connect", secure_router.tcp]
     env = {k: v for k, v in os.environ.items() if not k.startswith("LEAFBOT_")}
+    nowhere = ["--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout-s", "0.5"]
+
+    def check(*args: str, environ: dict[str, str] = env) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "leafbot.healthcheck", *args],
+                              capture_output=True, text=True, timeout=30, env=environ)  # fmt: skip
+
     try:
-        alive = subprocess.run(
-            [*base, "arm", *opts], capture_output=True, text=True, timeout=30, env=env
-        )
+        alive = check("arm", *opts)
         assert alive.returncode == 0, alive.stderr
-        missing = subprocess.run(
-            [*base, "cutter", *opts, "--timeout-s", "0.5"],
-            capture_output=True,
-            text=True,
-            timeout=30,
-            env=env,
-        )
+        missing = check("cutter", *opts, "--timeout-s", "0.5")
         assert missing.returncode == 1, missing.stderr
-        no_router = subprocess.run(
-            [*base, "arm", "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout-s", "0.5"],
-            capture_output=True,
-            text=True,
-            timeout=30,
-            env=env,
-        )
+        no_router = check("arm", *nowhere)
         assert no_router.returncode == 2, no_router.stderr
         # ... also on the laptop's client config, which reconnects for ever (compose sets
         # it for the laptop's services): the check gives up within its time
         laptop = dict(env, LEAFBOT_ZENOH__CONFIG_FILE=str(ZENOH_DIR / "laptop-client.json5"))
-        no_robot = subprocess.run(
-            [*base, "arm", "--connect", f"tcp/127.0.0.1:{free_port()}", "--timeout-s", "0.5"],
-            capture_output=True,
-            text=True,
-            timeout=30,
-            env=laptop,
-        )
+        no_robot = check("arm", *nowhere, environ=laptop)
         assert no_robot.returncode == 2 and "cannot open a zenoh session" in no_robot.stderr
     finally:
         token.undeclare()

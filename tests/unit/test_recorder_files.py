@@ -44,6 +44,15 @@ def write_session(path: Path, frames: int = 6, chunk: int = 64 * 1024, **kw) -> 
     return path
 
 
+def corrupt_chunk(path: Path, offset: int, out: Path) -> bytes:
+    """A copy of `path` at `out` with 20 bytes zeroed inside the chunk at `offset` (in its
+    compressed bytes, past the 9-byte record head and its fields); the damaged bytes."""
+    data = bytearray(path.read_bytes())
+    data[offset + 60 : offset + 80] = b"\x00" * 20
+    out.write_bytes(bytes(data))
+    return bytes(data)
+
+
 def test_writer_records_one_channel_per_key_with_msgpack_and_json_schema(tmp_path: Path) -> None:
     path = write_session(tmp_path / "s.mcap", config={"robot": "r1"})
     with path.open("rb") as f:
@@ -161,12 +170,9 @@ def test_a_corrupt_chunk_names_its_offset_and_recover_skips_it(tmp_path: Path) -
     path = write_session(tmp_path / "s.mcap", frames=10, chunk=32 * 1024)
     with Recording(path) as rec:
         offsets = sorted({o for o, _ in rec.records() if o > 8})
-    data = bytearray(path.read_bytes())
     bad = offsets[len(offsets) // 2]
-    # inside the chunk's compressed bytes (past its 9-byte record head and fields)
-    data[bad + 60 : bad + 80] = b"\x00" * 20
     path2 = tmp_path / "bad.mcap"
-    path2.write_bytes(bytes(data))
+    corrupt_chunk(path, bad, path2)
     with Recording(path2) as rec, pytest.raises(RecordingError) as err:
         list(rec.messages())
     assert err.value.offset == bad and str(path2) in str(err.value)
@@ -271,10 +277,8 @@ def test_recover_keeps_the_messages_of_a_channel_whose_record_was_in_a_corrupt_c
         first = min(o for o, r in rec.records() if type(r).__name__ == "Channel")
         every = list(rec.messages())
         later = {m.key for m in every if m.offset != first}  # in the chunks after it
-    data = bytearray(path.read_bytes())
-    data[first + 60 : first + 80] = b"\x00" * 20
     bad = tmp_path / "bad.mcap"
-    bad.write_bytes(bytes(data))
+    corrupt_chunk(path, first, bad)
     result = recover(bad, tmp_path / "fixed.mcap")
     assert [e.offset for e in result.skipped] == [first]
     assert result.orphans == 0  # before: every later message of those channels dropped
@@ -291,10 +295,8 @@ def test_cat_goes_on_past_a_corrupt_chunk_and_says_so(
         offsets = sorted({o for o, _ in rec.records() if o > 8})
         every = list(rec.messages())
     bad = offsets[len(offsets) // 2]
-    data = bytearray(path.read_bytes())
-    data[bad + 60 : bad + 80] = b"\x00" * 20
     damaged = tmp_path / "bad.mcap"
-    damaged.write_bytes(bytes(data))
+    corrupt_chunk(path, bad, damaged)
     assert cat_command(str(damaged), None, as_json=True) == 1
     out, err = capsys.readouterr()
     lines = out.splitlines()
@@ -312,10 +314,8 @@ def test_cat_past_the_corrupt_chunk_that_held_the_channel_records(
     with Recording(path) as rec:
         first = min(o for o, r in rec.records() if type(r).__name__ == "Channel")
         every = list(rec.messages())
-    data = bytearray(path.read_bytes())
-    data[first + 60 : first + 80] = b"\x00" * 20
     damaged = tmp_path / "bad.mcap"
-    damaged.write_bytes(bytes(data))
+    data = corrupt_chunk(path, first, damaged)
     assert cat_command(str(damaged), None, as_json=True) == 1
     out, err = capsys.readouterr()
     assert len(out.splitlines()) == sum(1 for m in every if m.offset != first)
