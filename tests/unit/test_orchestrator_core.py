@@ -905,9 +905,16 @@ def test_a_perception_timeout_says_what_came_while_it_waited() -> None:
     assert newest is not None and f"frame {newest.frame_seq}, " in why
     age_s = float(why.split(f"frame {newest.frame_seq}, ")[1].split(" s before")[0])
     assert 1.9 < age_s < 10.0  # 2 s and the two timeouts before this wait
-    fresh = answer(99, time.time_ns() + 1_000_000)
-    threading.Timer(0.05, orch.candidates.set, (fresh,)).start()
-    assert orch.perceive_fresh() is fresh
+    # (stamped when it is delivered, 50 ms into the wait: a stamp taken before the call, 1 ms
+    # ahead, fell before the request on a loaded machine, and the answer counted as stale)
+    delivered: list[LeafCandidates] = []
+
+    def deliver() -> None:
+        delivered.append(answer(99, time.time_ns()))
+        orch.candidates.set(delivered[0])
+
+    threading.Timer(0.05, deliver).start()
+    assert orch.perceive_fresh() is delivered[0]
 
 
 def test_a_second_start_before_the_loop_takes_the_first_is_refused() -> None:
