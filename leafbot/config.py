@@ -178,6 +178,7 @@ class OrchestratorSection(_Section, frozen=True):
     link_quiet_s: NonNegative = 1.0
     request_retries: Annotated[int, msgspec.Meta(ge=0)] = 1
     max_resumes: Annotated[int, msgspec.Meta(ge=0)] = 10
+    resume_wait_s: NonNegative = 300.0
 
 
 class RecorderSection(_Section, frozen=True):

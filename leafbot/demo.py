@@ -243,6 +243,7 @@ def score_trial(
                 "actuation_s": a.actuation_s,
                 "overall_s": a.overall_s,
                 "phases_s": dict(a.phases_s),
+                "interrupted": a.interrupted,
             }
             for a in summary.attempts
         ],
@@ -271,12 +272,12 @@ def _phase_order(phase: str) -> tuple[int, str]:
 
 def build_summary(trials: list[dict], config: Config) -> dict:
     counts = stats.sum_counts([t["counts"] for t in trials])
-    attempts = [a for t in trials for a in t["attempts"] if a["viable"]]
-    times = {
-        "perception": stats.describe(a["perception_s"] for a in attempts),
-        "actuation": stats.describe(a["actuation_s"] for a in attempts),
-        "overall": stats.describe(a["overall_s"] for a in attempts),
-    }
+    # (an attempt a fault, a pause or an e-stop cut short is left out: its times are only
+    # what it had spent by then)
+    attempts = [
+        a for t in trials for a in t["attempts"] if a["viable"] and not a.get("interrupted")
+    ]
+    times = stats.attempt_times(attempts)
     # an attempt that never reached a phase spent 0 s in it: the phases' means add up to
     # the actuation's mean
     phases = sorted({p for a in attempts for p in a.get("phases_s", {})}, key=_phase_order)
@@ -335,9 +336,12 @@ class Conductor:
         # every transition, in order (the state topic is sampled and can skip a short state)
         self.events: queue.SimpleQueue[TrialEvent] = queue.SimpleQueue()
         self._lock = threading.Lock()
-        # for the trial's picture: recent frames by sequence number, the first frame of the
-        # trial that perception answered, and the targets the robot went for
+        # for the trial's picture: recent frames and candidates by frame sequence number,
+        # the view the trial's leaves were chosen from (its first perception), and the
+        # targets the robot went for
         self._recent: dict[int, DepthFrame] = {}
+        self._recent_candidates: dict[int, LeafCandidates] = {}
+        self._chosen_from: int | None = None  # that view's frame, once its event came
         self._trial_active = False
         self._scene: str | None = None
         self.first_view: tuple[DepthFrame, LeafCandidates] | None = None
@@ -348,7 +352,7 @@ class Conductor:
         bus.subscribe(keys.ORCHESTRATOR_TRIAL, TrialSummary, self.summaries.set)
         bus.subscribe(keys.CAMERA_DEPTH, DepthFrame, self._on_frame)
         bus.subscribe(keys.ORCHESTRATOR_STATE, OrchestratorState, self._on_state)
-        bus.subscribe(keys.ORCHESTRATOR_EVENTS, TrialEvent, self.events.put)
+        bus.subscribe(keys.ORCHESTRATOR_EVENTS, TrialEvent, self._on_event)
         bus.subscribe(keys.PERCEPTION_CANDIDATES, LeafCandidates, self._on_candidates)
 
     def _on_frame(self, f: DepthFrame) -> None:
@@ -360,11 +364,28 @@ class Conductor:
 
     def _on_candidates(self, c: LeafCandidates) -> None:
         with self._lock:
+            self._recent_candidates[c.frame_seq] = c
+            while len(self._recent_candidates) > RECENT_FRAMES:
+                del self._recent_candidates[min(self._recent_candidates)]
             frame = self._recent.get(c.frame_seq)
             if not self._trial_active or self.first_view is not None or frame is None:
                 return
+            # (until the trial's PERCEIVE -> SELECT names its view: the first answered)
             if self._scene is None or frame.scene == self._scene:
                 self.first_view = (frame, c)
+
+    def _on_event(self, e: TrialEvent) -> None:
+        self.events.put(e)
+        if e.event != "perceived":
+            return
+        seq = e.data.get("frame_seq")
+        with self._lock:
+            if not self._trial_active or self._chosen_from is not None or not isinstance(seq, int):
+                return
+            frame, cands = self._recent.get(seq), self._recent_candidates.get(seq)
+            if frame is not None and cands is not None:
+                self._chosen_from = seq
+                self.first_view = (frame, cands)  # the view the robot chose its leaves from
 
     def _on_state(self, st: OrchestratorState) -> None:
         self.state.set(st)
@@ -442,6 +463,7 @@ class Conductor:
         self.take_retreats()
         with self._lock:
             self._trial_active, self.first_view, self.targets = True, None, []
+            self._chosen_from = None
             self._scene = scene
         try:
             return self._run_trial(trial, cluster, timeout_s)

@@ -212,6 +212,10 @@ class AttemptRecord(msgspec.Struct, frozen=True, kw_only=True):
     # the actuation by phase (robot s): offset (to the offset pose), approach (on to the
     # leaf), cut (the gates closing), retreat (back along the approach, then home)
     phases_s: dict[str, float] = {}
+    # cut short by a fault, a pause or an e-stop (`reason` says which): its times are only
+    # what was spent before, so it is left out of the time statistics and the attempt
+    # count; after a resume the leaf may be tried again as an attempt of its own
+    interrupted: bool = False
 
 
 class TrialSummary(Message, frozen=True, kw_only=True):
@@ -224,6 +228,10 @@ class TrialSummary(Message, frozen=True, kw_only=True):
     ended_because: str = ""
     # why the first view's checked leaves are not viable: reason kind -> count
     not_viable: dict[str, int] = {}
+    # the paper's table V for this trial, as the robot measured it: "perception",
+    # "actuation", "overall" -> {"min", "max", "mean", "median", "std", "n"} (s; None
+    # where no attempt was made) over its attempts that were not interrupted
+    times_s: dict[str, dict[str, float | None]] = {}
 
 
 class OrchestratorCommand(Message, frozen=True, kw_only=True):

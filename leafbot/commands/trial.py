@@ -154,7 +154,8 @@ def _follow(
     ended: threading.Event,
 ) -> int:
     """Print the trial's transitions until its summary comes (or an e-stop or a reset ends
-    it, which sends none); its exit code. `ended` is set once the end is known."""
+    it; an e-stop's summary, which the orchestrator sends as it stops, is printed if it
+    comes within a second); its exit code. `ended` is set once the end is known."""
     import msgspec
 
     deadline = time.monotonic() + timeout_s
@@ -162,6 +163,10 @@ def _follow(
         stopped = _stopped(_print_events(trial, events))
         if stopped:
             ended.set()
+            if stopped.startswith("e-stop"):
+                s = _summary_of(trial, summaries, wait_s=1.0)
+                if s is not None:
+                    print(json.dumps(msgspec.to_builtins(s), indent=2), flush=True)
             say(f"trial {trial} ended: {stopped}")
             return REFUSED
         try:
@@ -181,6 +186,21 @@ def _follow(
             say(f"trial {trial} ended: {s.ended_because}")
             return REFUSED
         return ACCEPTED
+
+
+def _summary_of(
+    trial: int, summaries: queue.SimpleQueue[TrialSummary], wait_s: float
+) -> TrialSummary | None:
+    """The trial's summary if it comes within `wait_s` (others' are passed over)."""
+    deadline = time.monotonic() + wait_s
+    while (left := deadline - time.monotonic()) > 0:
+        try:
+            s = summaries.get(timeout=left)
+        except queue.Empty:
+            return None
+        if s.trial == trial:
+            return s
+    return None
 
 
 def _stopped(last: tuple[str, str] | None) -> str:

@@ -8,6 +8,7 @@ leaf's width (the opening's 110 mm side).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -225,10 +226,21 @@ FULL_LENGTH_M = 0.09
 
 def rank_key(target: Target, home_position_m: np.ndarray) -> tuple[float, ...]:
     """Best first: higher confidence times how complete the leaf looks (its detected length
-    up to `FULL_LENGTH_M`), then nearer the cutter's home position."""
+    up to `FULL_LENGTH_M`; a leaf's size beyond what the chamber takes is no viable leaf at
+    all: `size_ok`), in steps of 0.1; then, where the arm has checked it, more clearance
+    (fewer points of the cloud in the chamber's path) and quicker to reach (the chosen
+    approach's robot seconds); then nearer the cutter's home position. A leaf not checked
+    yet ranks as one with a clear path of unknown time (it is checked when it comes up)."""
     dist = float(np.linalg.norm(target.position - home_position_m))
     complete = min(1.0, float(target.candidate.size_m[0]) / FULL_LENGTH_M)
-    return (-round(float(target.candidate.score) * complete, 1), dist)
+    in_path = target.detail.get("cloud_points_in_path", 0) if target.checked else 0
+    reach_s = target.detail.get("approach_s", math.inf) if target.checked else math.inf
+    return (
+        -round(float(target.candidate.score) * complete, 1),
+        float(in_path),  # type: ignore[arg-type]
+        float(reach_s),  # type: ignore[arg-type]
+        dist,
+    )
 
 
 class CandidateQueue:
@@ -259,8 +271,8 @@ class CandidateQueue:
 
     def refresh(self, candidates: list[LeafCandidate]) -> None:
         fresh: list[Target] = []
-        for c in candidates:
-            prior = self._match(c, self.targets) or self._match(c, self.seen)
+        matched = self._match_all(candidates)
+        for c, prior in zip(candidates, matched, strict=True):
             if prior is not None:
                 prior.candidate = c
                 plan = plan_retrieval(c, self.petiole_margin_m, self.offset_beyond_tip_m)
@@ -289,13 +301,30 @@ class CandidateQueue:
             self.counted = list(fresh)
         self.targets = fresh
 
-    def _match(self, c: LeafCandidate, pool: list[Target]) -> Target | None:
-        best, best_d = None, self.match_tolerance_m
-        for t in pool:
-            d = float(np.linalg.norm(t.position - c.pose_base.position_array()))
-            if d <= best_d:
-                best, best_d = t, d
-        return best
+    def _match_all(self, candidates: list[LeafCandidate]) -> list[Target | None]:
+        """Each detection's leaf seen before (or None: a new one), one to one: the
+        nearest pairs within `match_tolerance_m` first, the latest view's leaves before
+        older ones. Two leaves of one view are two leaves however close they lie: neither
+        takes the other's place, and a leaf seen before is one detection's at most."""
+        out: list[Target | None] = [None] * len(candidates)
+        if not candidates:
+            return out
+        pos = np.array([c.pose_base.position_array() for c in candidates])
+        taken: set[int] = set()
+        latest = {id(t) for t in self.targets}
+        for pool in (self.targets, [t for t in self.seen if id(t) not in latest]):
+            if not pool:
+                continue
+            known = np.array([t.position for t in pool])
+            d = np.linalg.norm(pos[:, None, :] - known[None, :, :], axis=2)
+            order = np.unravel_index(np.argsort(d, axis=None, kind="stable"), d.shape)
+            for i, j in zip(*order, strict=True):
+                if d[i, j] > self.match_tolerance_m:
+                    break
+                if out[i] is None and id(pool[j]) not in taken:
+                    out[i] = pool[j]
+                    taken.add(id(pool[j]))
+        return out
 
     def next(self, home_position_m: np.ndarray) -> Target | None:
         """The best untried target; viable ones first (unchecked ones count as maybe viable)."""
@@ -307,9 +336,14 @@ class CandidateQueue:
         untried.sort(key=lambda t: rank_key(t, home_position_m))
         target = untried[0]
         target.tried = True
-        if self.counted is not None and target not in self.counted:
-            self.counted.append(target)  # attempted: it counts, so captured <= viable holds
         return target
+
+    def attempting(self, target: Target) -> None:
+        """The robot goes for `target` (the arm's check found it viable): a leaf of a later
+        view counts from now on, so that captured <= viable holds. A leaf only selected,
+        which the check then found not viable, does not."""
+        if self.counted is not None and target not in self.counted:
+            self.counted.append(target)
 
     def promote_hidden(self) -> int:
         """Label viable every untried leaf of the latest view that the arm's check found

@@ -41,6 +41,7 @@ from leafbot.services.bus import Latest, RequestError, RequestTimeout
 
 from .machine import RetrievalMachine
 from .retrieval import CandidateQueue, Target, plan_retrieval, reachable_verdict, size_ok
+from .stats import attempt_times
 
 log = logging.getLogger("leafbot.orchestrator")
 
@@ -82,6 +83,7 @@ class TrialRun:
     frame_seq: int = -1  # the frame of the latest view the queue was refreshed from
     ended_because: str = ""
     auto_resumes: int = 0  # faults this trial resumed from by itself
+    summary_sent: bool = False  # a trial's summary goes out once (`_publish_summary`)
 
 
 class Orchestrator:
@@ -115,6 +117,7 @@ class Orchestrator:
         # a fault after an unanswered request: resumable only if a service is seen gone
         # before this deadline (monotonic s)
         self._loss_deadline: float | None = None
+        self._resumable_since: float | None = None  # when the resumable fault began
         # required services seen gone since the last step began (cleared only there, before
         # the step's requests go out, so no loss is forgotten in a race with a failing
         # request): a step blocked in a request (a viability check waits up to
@@ -172,7 +175,9 @@ class Orchestrator:
                 from_state=source.name,
                 to_state=target.name,
                 reason=self.reason,
-                data={"target_id": target_id},
+                # frame_seq: the latest view the queue was refreshed from (-1: none yet);
+                # on PERCEIVE -> SELECT, the view this trial's leaves were chosen from
+                data={"target_id": target_id, "frame_seq": self.run.frame_seq if self.run else -1},
             )
         )
         log.info("%-9s -> %-9s %s", source.name, target.name, self.reason)
@@ -239,6 +244,9 @@ class Orchestrator:
                 return reply(False, "e-stopped: reset first")
             if state not in ("paused", "fault"):
                 return reply(False, f"nothing to resume in {self.machine.state_name}")
+            if state == "fault" and not self._resumable_fault:
+                # its summary is out: going on would make a second trial of the same number
+                return reply(False, "the fault ended the trial: reset, then start a new one")
             self._interrupt.clear()
             self._start.set()
             return reply(True)
@@ -253,26 +261,40 @@ class Orchestrator:
         return reply(False, f"unknown command {cmd.kind}")
 
     def emergency_stop(self, why: str) -> None:
-        """Stop the arm and disarm the cutter now, from whichever thread."""
+        """Stop the arm and disarm the cutter now, from whichever thread. A trial under
+        way or paused ends here, and its summary goes out (a fault's trial has sent its
+        own, or sends it when its resumable fault ends: `_end_resumable_fault`)."""
         with self._lock:
             self._estopped = True
         self._interrupt_kind = "estop"
         self._interrupt.set()
         self._safe_stop()
         with self._lock:
-            if self.machine.state_id != "estop":
+            state = self.machine.state_id
+            if state != "estop":
                 self.send("emergency_stop", why)
+            open_trial = state in RetrievalMachineActive or state == "paused"
+        if open_trial and self.run is not None:
+            self.run.ended_because = f"e-stop: {why}"
+            self._publish_summary()
 
     def _safe_stop(self) -> None:
-        # no retries: the stop and the disarm go out at once, each waits 0.5 s at most
-        for fn in (
-            self._stop_arm,
-            lambda: self.cutter("disarm", timeout_s=0.5, retries=0, interruptible=False),
-        ):
+        """Stop the arm and disarm the cutter: both requests go out at once, side by side
+        (an arm that does not answer must not hold the disarm back), with no retries, each
+        waiting 0.5 s at most. Idempotent: a second one does no harm."""
+
+        def attempt(fn: Callable[[], object]) -> None:
             try:
                 fn()
             except Exception as exc:
                 log.warning("safe stop: %s", exc)
+
+        arm = threading.Thread(
+            target=attempt, args=(self._stop_arm,), name="safe-stop-arm", daemon=True
+        )
+        arm.start()
+        attempt(lambda: self.cutter("disarm", timeout_s=0.5, retries=0, interruptible=False))
+        arm.join(1.0)
 
     def _stop_arm(self) -> None:
         self.ctx.bus.request(
@@ -374,7 +396,7 @@ class Orchestrator:
         if pending and self.run is not None:
             if why:
                 self.run.ended_because = f"{self.run.ended_because}; then {why}"
-            self.trial_pub.put(self.summary())
+            self._publish_summary()
 
     # --- helpers over the bus ---------------------------------------------------------
     def check_interrupt(self) -> None:
@@ -604,9 +626,10 @@ class Orchestrator:
     def do_select(self) -> None:
         run = self.run
         assert run is not None
-        if sum(1 for a in run.attempts if a.viable) >= self.cfg.max_attempts:
+        if sum(1 for a in run.attempts if a.viable and not a.interrupted) >= self.cfg.max_attempts:
             run.target = None
-            self.send("selected", f"attempt limit {self.cfg.max_attempts} reached")
+            run.ended_because = f"attempt limit {self.cfg.max_attempts} reached"
+            self.send("selected", run.ended_because)
             return
         have_leaf = any(a.believed_cut for a in run.attempts)
         if have_leaf:  # partly hidden leaves were only worth trying for want of a leaf
@@ -663,6 +686,7 @@ class Orchestrator:
 
     def do_offset(self) -> None:
         t = self._target()
+        self.run.queue.attempting(t)  # type: ignore[union-attr]
         if t.offset_joints_rad is not None:  # the very move the check validated
             ok, why, dur = self.move("move_joints", joints_rad=list(t.offset_joints_rad))
         else:
@@ -750,16 +774,22 @@ class Orchestrator:
         assert run is not None and run.target is not None
         cut_reported = run.gates_closed_on_target  # (disarming opened them again since)
         before = run.target.candidate  # the refresh below re-points the target
-        if self.cfg.verify:
-            msg = self.perceive_fresh()
-            run.queue.refresh(msg.candidates)
-            run.frame_seq = msg.frame_seq
-            gone = not run.queue.still_there(before)
-        else:  # orchestrator.verify = false: the cutter's report alone
-            gone = cut_reported
+        # a fresh view after every attempt, verified or not: the canopy changed, and the
+        # next selection is made from it, not from the stale queue
+        chosen_from_s = run.attempt_perception_s
+        msg = self.perceive_fresh()
+        run.queue.refresh(msg.candidates)
+        run.frame_seq = msg.frame_seq
+        # this view is the one the next leaf is chosen from: its time is the next
+        # attempt's, so that every attempt carries one perception, the first one too
+        next_view_s = run.attempt_perception_s - chosen_from_s
+        run.attempt_perception_s = chosen_from_s
+        # (orchestrator.verify = false: the cutter's report alone)
+        gone = not run.queue.still_there(before) if self.cfg.verify else cut_reported
         run.target_cut = gone and cut_reported
         self.cutter("open")  # drop the leaf into the collection bin
         self._record_attempt(viable=True, reason="", believed_cut=run.target_cut)
+        run.attempt_perception_s = next_view_s
         self.send(
             "verified",
             "leaf gone: cut" if run.target_cut else "leaf still there" if not gone else "no cut",
@@ -771,7 +801,7 @@ class Orchestrator:
         if self.enough_cut:
             n = self.cfg.leaves_per_trial
             run.ended_because = "leaf cut" if n == 1 else f"{n} leaves cut"
-        self.trial_pub.put(self.summary())
+        self._publish_summary()
         self.send("finish", run.ended_because)
 
     # --- bookkeeping ------------------------------------------------------------------
@@ -786,7 +816,9 @@ class Orchestrator:
         run.attempt_actuation_s += dur_s
         run.attempt_phases_s[phase] = run.attempt_phases_s.get(phase, 0.0) + dur_s
 
-    def _record_attempt(self, viable: bool, reason: str, believed_cut: bool = False) -> None:
+    def _record_attempt(
+        self, viable: bool, reason: str, believed_cut: bool = False, interrupted: bool = False
+    ) -> None:
         run = self.run
         assert run is not None and run.target is not None
         act = run.attempt_actuation_s if viable else 0.0
@@ -803,16 +835,29 @@ class Orchestrator:
                 phases_s=dict(run.attempt_phases_s) if viable else {},
                 start_ns=run.attempt_start_ns,
                 end_ns=time.time_ns(),
+                interrupted=interrupted,
             )
         )
         run.attempt_perception_s = 0.0
+
+    def _publish_summary(self) -> None:
+        """The trial's summary on `orchestrator/trial`, once: the trial ends where it goes
+        out (a fault and an e-stop that race each other both end it)."""
+        run = self.run
+        if run is None:
+            return
+        with self._lock:
+            if run.summary_sent:
+                return
+            run.summary_sent = True
+        self.trial_pub.put(self.summary())
 
     def summary(self) -> TrialSummary:
         run = self.run
         assert run is not None
         counts = run.queue.counts()
         counts["believed_cut"] = sum(1 for a in run.attempts if a.believed_cut)
-        counts["attempts"] = sum(1 for a in run.attempts if a.viable)
+        counts["attempts"] = sum(1 for a in run.attempts if a.viable and not a.interrupted)
         # ... of them partly hidden leaves, tried for want of a leaf (do_select)
         counts["fallback"] = sum(1 for t in run.queue.seen if t.tried and t.promoted)
         return TrialSummary(
@@ -823,6 +868,7 @@ class Orchestrator:
             perception_s=run.perception_s,
             ended_because=run.ended_because,
             not_viable=run.queue.not_viable(),
+            times_s=attempt_times(run.attempts),
         )
 
     # --- the loop -----------------------------------------------------------------------
@@ -844,6 +890,7 @@ class Orchestrator:
             auto = False
             if not self._start.wait(0.1):
                 self._expire_provisional()
+                self._expire_resumable()
                 with self._lock:
                     if not self._auto_resume_due():
                         continue
@@ -906,6 +953,10 @@ class Orchestrator:
             except Stopped as why:
                 kind = str(why)
                 if self.machine.state_id == "estop":
+                    # the e-stop made the robot safe, but a command of this step may have
+                    # gone out between the step's last look and the e-stop's own stop and
+                    # disarm, and reached the arm or the cutter after them: once more
+                    self._safe_stop()
                     return
                 self._safe_stop()
                 if kind == "pause":
@@ -929,6 +980,7 @@ class Orchestrator:
                     # an e-stop came during the step, and the step's own transition lost
                     # the race (TransitionNotAllowed): the e-stop has made the robot safe
                     log.info("step %s ended by the e-stop (%r)", state, exc)
+                    self._safe_stop()  # (as above: a command may have followed the e-stop's)
                     return
                 log.exception("step %s failed", state)
                 self._safe_stop()
@@ -942,7 +994,9 @@ class Orchestrator:
         if run is None or run.target is None:
             return
         if state in UNDER_WAY:
-            self._record_attempt(viable=True, reason=f"interrupted in {state}: {why}")
+            self._record_attempt(
+                viable=True, reason=f"interrupted in {state}: {why}", interrupted=True
+            )
         elif state == "check":  # its check was cut short: not checked, not tried
             run.target.checked = False
         else:
@@ -1008,7 +1062,28 @@ class Orchestrator:
             self.cfg.lost_grace_s,
         )
         if self.run is not None:
-            self.trial_pub.put(self.summary())
+            self._publish_summary()
+
+    def _expire_resumable(self) -> None:
+        """A resumable fault whose services have not all come back within `resume_wait_s`
+        (0: no limit): the trial ends here, and its summary goes out (nothing waits for
+        ever; a `reset` then readies the robot for the next trial)."""
+        limit = self.cfg.resume_wait_s
+        with self._lock:
+            since = self._resumable_since
+            if not (limit > 0 and self._resumable_fault and since is not None):
+                return
+            if time.monotonic() - since <= limit:
+                return
+            self._resumable_fault = False
+            self._loss_deadline = None
+            self._awaiting_link = False
+        missing = self.missing()
+        log.warning("not resumed within %.0f s (still gone: %s): the trial ends", limit, missing)
+        if self.run is not None:
+            gone = f" ({', '.join(missing)} still gone)" if missing else ""
+            self.run.ended_because += f"; not resumed within {limit:.0f} s{gone}"
+            self._publish_summary()
 
     def _fault(self, why: str, resumable: bool = False, provisional: bool = False) -> None:
         """To FAULT. A resumable fault (a lost service, with `resume_after_fault`) keeps
@@ -1028,6 +1103,7 @@ class Orchestrator:
                 self.send("fail", why + ("; resumes when all are back" if resumable else ""))
                 resumable = resumable and not self._estopped
                 self._resumable_fault = resumable
+                self._resumable_since = time.monotonic() if resumable else None
             else:  # an e-stop got there first
                 resumable = False
             if not provisional or not resumable:
@@ -1035,7 +1111,7 @@ class Orchestrator:
             if not resumable:
                 self._awaiting_link = False
         if run is not None and not resumable:
-            self.trial_pub.put(self.summary())
+            self._publish_summary()
 
 
 LOST = "lost "  # the interrupt kind of a lost service: "lost arm"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import statistics
 from collections.abc import Iterable, Sequence
+from typing import Any
 
 COUNT_KEYS = (
     "potential",
@@ -49,6 +50,22 @@ def describe(values: Iterable[float]) -> dict[str, float | None]:
         "std": statistics.pstdev(v) if len(v) > 1 else 0.0,
         "n": len(v),
     }
+
+
+def attempt_times(attempts: Iterable[Any]) -> dict[str, dict[str, float | None]]:
+    """`describe` of the perception, actuation and overall times (s) of the attempts the
+    robot made (viable, not interrupted: an interrupted one's times are only what it had
+    spent by then); each attempt an `AttemptRecord` or its dict."""
+
+    def get(a: Any, name: str) -> Any:
+        return a[name] if isinstance(a, dict) else getattr(a, name)
+
+    made = [a for a in attempts if get(a, "viable") and not _get_or(a, "interrupted", False)]
+    return {k: describe(get(a, f"{k}_s") for a in made) for k in TIME_KEYS}
+
+
+def _get_or(a: Any, name: str, default: Any) -> Any:
+    return a.get(name, default) if isinstance(a, dict) else getattr(a, name, default)
 
 
 def rates(counts: dict[str, int]) -> dict[str, float | None]:

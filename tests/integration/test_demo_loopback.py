@@ -416,13 +416,15 @@ def test_leafbot_trial_starts_follows_and_stops_trials_from_a_terminal(tmp_path:
             if follower.poll() is None:
                 follower.kill()
                 follower.wait(10)
-        # (its summary, "fault: estop", where the e-stop came between steps; none, where it
-        # came during a motion: the follower sees the E-STOP)
+        # (its summary: "fault: estop", where the step saw the e-stop before the e-stop's
+        # own transition; "e-stop: ...", where the transition came first, and the follower
+        # saw the E-STOP)
         assert follower.returncode == 1 and "trial 8: E-STOP" in err, err
         if "trial 8 ended: fault: estop" in err:
             assert json.loads(out)["ended_because"] == "fault: estop"
         else:
-            assert "trial 8 ended: e-stop" in err and out == "", err
+            assert "trial 8 ended: e-stop" in err, err
+            assert json.loads(out)["ended_because"] == "e-stop: e-stop command", out
         _wait(lambda: (s := run.conductor.state.get()) and s.state == "E-STOP", 5, "E-STOP")
         refused = _trial_cli(run.endpoint, "resume")
         assert refused.returncode == 1 and "e-stopped: reset first" in refused.stderr

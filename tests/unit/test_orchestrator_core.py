@@ -207,10 +207,30 @@ def test_counts_are_the_first_view_plus_what_was_attempted() -> None:
     q.targets[0].tried = True
     picked = q.next(np.zeros(3))
     assert picked is not None
+    # selected only (the check may yet find it not viable): not counted
+    assert q.counts() == {"potential": 1, "candidate": 1, "viable": 1}
+    q.attempting(picked)  # the robot goes for it: it counts
     assert q.counts() == {"potential": 2, "candidate": 2, "viable": 2}
+    q.attempting(picked)
+    assert q.counts()["potential"] == 2
 
 
-def test_ranking_prefers_leaves_that_look_whole_then_the_nearest() -> None:
+def test_two_leaves_of_one_view_stay_two_however_close() -> None:
+    q = CandidateQueue(match_tolerance_m=0.02)
+    q.refresh([leaf(1, (0.5, 0, 0.3)), leaf(2, (0.515, 0, 0.3))])  # 15 mm apart
+    assert [t.candidate.candidate_id for t in q.targets] == [1, 2]
+    assert q.counts()["potential"] == 2
+    a, b = q.targets
+    # the next view sees them again, each a little moved and in the other order: each
+    # keeps its own target (the nearest pairs first), and nothing is new
+    q.refresh([leaf(8, (0.517, 0, 0.3)), leaf(9, (0.502, 0, 0.3))])
+    assert q.targets == [b, a] and len(q.seen) == 2
+    # one leaf where two were: it is the nearer one; the other vanished from the view
+    q.refresh([leaf(10, (0.514, 0, 0.3))])
+    assert q.targets == [b] and len(q.seen) == 2
+
+
+def test_ranking_prefers_leaves_that_look_whole_then_clear_and_quick_then_the_nearest() -> None:
     from leafbot.services.orchestrator.retrieval import Target, rank_key
 
     home = np.array([0.0, 0.0, 0.0])
@@ -225,6 +245,14 @@ def test_ranking_prefers_leaves_that_look_whole_then_the_nearest() -> None:
         target(3, 0.40, 0.110),  # nearer and whole
         target(4, 0.20, 0.100, score=0.4),  # whole but unsure
     ]
+    order = [t.candidate.candidate_id for t in sorted(ts, key=lambda t: rank_key(t, home))]
+    assert order == [3, 2, 1, 4]
+    # checked by the arm: within a confidence step, the clearer path, then the quicker one
+    for t, in_path, reach_s in ((ts[1], 0, 2.0), (ts[2], 3, 1.0)):
+        t.checked, t.detail = True, {"cloud_points_in_path": in_path, "approach_s": reach_s}
+    order = [t.candidate.candidate_id for t in sorted(ts, key=lambda t: rank_key(t, home))]
+    assert order == [2, 3, 1, 4]
+    ts[2].detail["cloud_points_in_path"] = 0
     order = [t.candidate.candidate_id for t in sorted(ts, key=lambda t: rank_key(t, home))]
     assert order == [3, 2, 1, 4]
 
@@ -659,7 +687,64 @@ def test_an_unanswered_command_is_sent_again_with_its_id_then_the_step_fails():
         orch.arm("move_linear", pose=Pose(position=(0.4, 0.0, 0.3)))
     assert sent == []
     orch._safe_stop()  # a stop and a disarm, each once, both unanswered: no exception
-    assert [c.kind for c in sent] == ["stop", "disarm"]
+    assert sorted(c.kind for c in sent) == ["disarm", "stop"]
+
+
+def test_a_safe_stop_disarms_while_the_arm_has_not_answered_its_stop():
+    """The e-stop's stop and disarm go out side by side: an arm that does not answer (its
+    process hung, its link gone) must not hold back the cutter's disarm by its timeout."""
+    import threading
+
+    from leafbot.schemas import Header
+
+    orch = _offline_orchestrator()
+    del orch._safe_stop
+    disarmed = threading.Event()
+    seen_by_the_arm: list[bool] = []
+    h = Header(stamp_ns=0, seq=1, frame_id="base", source="t")
+
+    def request(key, cmd, reply_type, timeout_s):
+        if cmd.kind == "stop":  # the arm answers only once the disarm has gone out, if ever
+            seen_by_the_arm.append(disarmed.wait(2.0))
+        else:
+            disarmed.set()
+        return reply_type(header=h, command_id=cmd.command_id, accepted=True)
+
+    orch.ctx.bus.request = request
+    orch._safe_stop()
+    assert seen_by_the_arm == [True]
+
+
+def test_a_command_that_follows_the_estops_own_stop_is_made_safe_again():
+    """A step's command that went out after the e-stop's stop and disarm (it passed its
+    look at the e-stop just before it came) reaches the cutter last and would leave it
+    armed: the step, stopped by the e-stop, makes the robot safe once more."""
+    from leafbot.schemas import Header
+    from leafbot.services.orchestrator.service import Orchestrator, TrialRun
+
+    orch = _offline_orchestrator()
+    del orch._safe_stop
+    orch.run = TrialRun(trial=1, queue=CandidateQueue())
+    orch.machine.current_state_value = "approach"
+    sent: list[str] = []
+    h = Header(stamp_ns=0, seq=1, frame_id="base", source="t")
+
+    def request(key, cmd, reply_type, timeout_s):
+        sent.append(cmd.kind)
+        if cmd.kind == "arm" and "disarm" not in sent:
+            orch.emergency_stop("e-stop command")  # lands while the arm command is out
+        return reply_type(header=h, command_id=cmd.command_id, accepted=True)
+
+    orch.ctx.bus.request = request
+
+    def approach(self) -> None:
+        self.cutter("arm")
+
+    orch.ACTIONS = {**Orchestrator.ACTIONS, "approach": approach}
+    orch._run_until_rest()
+    assert orch.machine.state_id == "estop"
+    assert sent[0] == "arm" and sent[-1] in ("stop", "disarm")
+    assert sent.count("disarm") == 2  # the e-stop's, and once more after the arm
 
 
 def raise_(exc: Exception):
@@ -944,3 +1029,170 @@ def test_a_second_start_before_the_loop_takes_the_first_is_refused() -> None:
     assert orch._requested_trial == 7
     orch._start.clear()  # the worker took it
     assert start(9).accepted and orch._requested_trial == 9
+
+
+def _command(orch, kind: str):
+    from types import SimpleNamespace
+
+    from leafbot.schemas import Header, OrchestratorCommand
+
+    orch.state_pub = SimpleNamespace(
+        header=lambda f="": Header(stamp_ns=0, seq=0, frame_id=f, source="orchestrator"),
+        put=lambda m: None,
+    )
+    return orch.handle_command(
+        OrchestratorCommand(
+            header=Header(stamp_ns=0, seq=1, frame_id="", source="test"),
+            command_id=f"c-{kind}",
+            kind=kind,
+        )
+    )
+
+
+def _attempt(n: int, *, perception_s: float = 0.3, actuation_s: float = 6.0, **kw):
+    from leafbot.schemas import AttemptRecord
+
+    return AttemptRecord(
+        attempt=n,
+        candidate_id=n,
+        viable=True,
+        perception_s=perception_s,
+        actuation_s=actuation_s,
+        overall_s=perception_s + actuation_s,
+        **kw,
+    )
+
+
+def test_an_estop_ends_the_trial_under_way_with_one_summary():
+    """An e-stop mid-trial ends it, and its summary goes out (a follower prints it); a
+    fault the stopped step raises next, racing the e-stop, sends no second one."""
+    from leafbot.schemas import TrialSummary
+    from leafbot.services.orchestrator.service import TrialRun
+
+    published: list[object] = []
+    orch = _offline_orchestrator(published)
+    orch.run = TrialRun(trial=4, queue=CandidateQueue())
+    orch.run.attempts.append(_attempt(1))
+    orch.machine.current_state_value = "offset"
+    orch.emergency_stop("e-stop command")
+    orch._fault("estop")  # the step's own view of the same e-stop, a moment later
+    summaries = [m for m in published if isinstance(m, TrialSummary)]
+    assert orch.machine.state_id == "estop"
+    assert [(s.trial, s.ended_because) for s in summaries] == [(4, "e-stop: e-stop command")]
+    assert summaries[0].times_s["overall"]["n"] == 1
+
+
+def test_a_resume_is_refused_after_a_fault_that_ended_the_trial():
+    from leafbot.services.orchestrator.service import TrialRun
+
+    published: list[object] = []
+    orch = _offline_orchestrator(published, all_alive=True)
+    orch.run = TrialRun(trial=2, queue=CandidateQueue())
+    orch.machine.current_state_value = "check"
+    orch._fault("arm check: no reply")  # not resumable: the trial ends, its summary out
+    assert orch.machine.state_id == "fault"
+    reply = _command(orch, "resume")
+    assert not reply.accepted and "ended the trial" in reply.reason
+    assert not orch._start.is_set()
+    assert _command(orch, "reset").accepted
+
+
+def test_interrupted_attempts_stay_out_of_the_times_and_the_attempt_count():
+    from leafbot.services.orchestrator import stats
+    from leafbot.services.orchestrator.service import TrialRun
+
+    orch = _offline_orchestrator()
+    orch.run = TrialRun(trial=1, queue=CandidateQueue())
+    orch.run.attempts += [
+        _attempt(1, actuation_s=6.0),
+        _attempt(2, actuation_s=0.4, interrupted=True, reason="interrupted in offset: lost arm"),
+        _attempt(3, actuation_s=7.0),
+    ]
+    s = orch.summary()
+    assert s.counts["attempts"] == 2
+    assert s.times_s["actuation"]["n"] == 2 and s.times_s["actuation"]["min"] == 6.0
+    as_dicts = [{"viable": True, "interrupted": a.interrupted, "perception_s": a.perception_s,
+                 "actuation_s": a.actuation_s, "overall_s": a.overall_s}
+                for a in orch.run.attempts]  # fmt: skip
+    assert stats.attempt_times(as_dicts) == s.times_s  # (the demo's summary.json: the same)
+
+
+def test_the_attempt_limit_is_the_trials_end_reason():
+    import msgspec
+
+    from leafbot.services.orchestrator.service import TrialRun
+
+    published: list[object] = []
+    orch = _offline_orchestrator(published)
+    orch.cfg = msgspec.structs.replace(orch.cfg, max_attempts=2)
+    orch.run = TrialRun(trial=1, queue=CandidateQueue())
+    orch.run.attempts += [_attempt(1), _attempt(2, interrupted=True), _attempt(3)]
+    orch.machine.current_state_value = "select"
+    orch.do_select()
+    assert orch.machine.state_id == "done"
+    assert orch.run.ended_because == "attempt limit 2 reached"
+    # the interrupted one is no attempt of its own: a limit of 3 is not reached
+    orch.cfg = msgspec.structs.replace(orch.cfg, max_attempts=3)
+    orch.run.ended_because = ""
+    orch.machine.current_state_value = "select"
+    orch.do_select()
+    assert orch.run.ended_because == "queue empty"
+
+
+@pytest.mark.parametrize("verify", [True, False])
+def test_every_attempt_carries_the_one_view_its_leaf_was_chosen_from(verify: bool):
+    """The view after an attempt is taken whether or not it verifies the cut (the next
+    leaf is chosen from it, not from the stale queue), and its time is the next
+    attempt's: each attempt's perception time is one perception's, the first's too."""
+    from types import SimpleNamespace
+
+    import msgspec
+
+    from leafbot.services.orchestrator.service import TrialRun
+
+    orch = _offline_orchestrator()
+    orch.cfg = msgspec.structs.replace(orch.cfg, verify=verify)
+    q = CandidateQueue()
+    q.refresh([leaf(1, (0.5, 0, 0.3)), leaf(2, (0.7, 0, 0.3))])
+    orch.run = TrialRun(trial=1, queue=q)
+    orch.run.target = q.next(np.zeros(3))
+    orch.run.gates_closed_on_target = True
+    orch.run.attempt_perception_s = 0.3  # the first view's
+
+    def perceive_fresh():
+        orch.run.attempt_perception_s += 0.25
+        return SimpleNamespace(candidates=[leaf(7, (0.7, 0, 0.3))], frame_seq=42)
+
+    orch.perceive_fresh = perceive_fresh
+    orch.cutter = lambda kind, **kw: None
+    orch.machine.current_state_value = "verify"
+    orch.do_verify()
+    (made,) = orch.run.attempts
+    assert made.perception_s == pytest.approx(0.3)
+    assert orch.run.attempt_perception_s == pytest.approx(0.25)  # the next attempt's view
+    assert orch.run.frame_seq == 42 and [t.candidate.candidate_id for t in q.targets] == [7]
+    # leaf 1 is gone from the fresh view: believed cut, verified or on the cutter's word
+    assert made.believed_cut
+
+
+def test_a_resumable_fault_that_is_not_resumed_in_time_ends_the_trial():
+    """A lost service that never comes back: the fault does not hold the trial open for
+    ever; after `resume_wait_s` its summary goes out, and a resume is refused."""
+    from leafbot.schemas import TrialSummary
+    from leafbot.services.orchestrator.service import TrialRun
+
+    published: list[object] = []
+    orch = _offline_orchestrator(published, all_alive=True)
+    orch.run = TrialRun(trial=3, queue=CandidateQueue())
+    orch.machine.current_state_value = "offset"
+    orch.on_alive("arm", False)
+    orch._fault("lost arm", resumable=True)
+    assert orch._resumable_fault
+    orch._expire_resumable()  # not yet
+    assert not [m for m in published if isinstance(m, TrialSummary)]
+    orch._resumable_since -= orch.cfg.resume_wait_s + 1.0
+    orch._expire_resumable()
+    (summary,) = [m for m in published if isinstance(m, TrialSummary)]
+    assert summary.ended_because == "fault: lost arm; not resumed within 300 s (arm still gone)"
+    assert not orch._resumable_fault
+    assert not _command(orch, "resume").accepted
