@@ -88,9 +88,13 @@ def _status_message(pub, status: CoreStatus | None, version: str, command_id: st
 def make_backend(ctx: ServiceContext) -> CutterBackend:
     c = ctx.config.cutter
     if c.backend == "emulator":
+        # The firmware logic runs on the robot clock, but the host's heartbeat (`poll`, at
+        # 100 Hz) comes on the real one, as the serial driver's does: its timeout is the
+        # configured real time, in robot seconds, so that the same process stall (not a
+        # K times shorter one) trips it at any time scale
         core = CutterCore(
             ServoConfig(close_time_s=c.close_time_s),
-            heartbeat_timeout_s=c.heartbeat_timeout_s,
+            heartbeat_timeout_s=c.heartbeat_timeout_s * ctx.clock.time_scale,
             switch_armed=c.switch_armed,
             now_s=ctx.clock.robot_s(),
         )

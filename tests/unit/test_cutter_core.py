@@ -73,3 +73,28 @@ def test_estop_faults_and_latches() -> None:
     assert not core.command("arm", 0.1)[0]  # latched until cleared
     assert core.command("clear_fault", 0.1)[0]
     assert core.command("arm", 0.1)[0]
+
+
+def test_the_emulators_heartbeat_timeout_is_real_time_at_any_time_scale() -> None:
+    """The emulated firmware runs on the robot clock, the host's heartbeat on the real one
+    (the service polls at 100 Hz): at 50x, a command 20 ms after the last poll is a
+    heartbeat 1 robot second old, and must still find it live; a command after a 0.4 s
+    stall of the polls must not."""
+    from types import SimpleNamespace
+
+    from leafbot import config
+    from leafbot.runtime import SimClock
+    from leafbot.services.cutter.service import make_backend
+
+    real = [0.0]
+    ctx = SimpleNamespace(
+        config=config.load(overrides=["sim.time_scale=50"], environ={}),
+        clock=SimClock(50.0, now=lambda: real[0]),
+    )
+    backend = make_backend(ctx)  # type: ignore[arg-type]
+    backend.poll()  # a heartbeat
+    real[0] += 0.4  # the polls stalled past the configured 0.3 s
+    assert backend.command("arm") == (False, "no live heartbeat")
+    backend.poll()
+    real[0] += 0.02
+    assert backend.command("arm") == (True, "")
