@@ -148,12 +148,11 @@ class Setup(NamedTuple):
 
 def setup(cfg: Config, bound: bool = False) -> Setup:
     from leafbot.services.arm.service import Planner
-    from leafbot.services.perception.service import make_detector
+    from leafbot.services.perception.service import make_detector, service_params
     from leafbot.services.world.layout import arm_model
 
     model = arm_model(cfg)
-    p = cfg.perception
-    detector = make_detector(p.method, p.params() or None)
+    detector = make_detector(cfg.perception.method, service_params(cfg))  # as the service runs it
     return Setup(cfg, model, Planner.from_config(model, cfg.arm), detector, bound)
 
 

@@ -23,6 +23,18 @@ def register(subparsers: argparse._SubParsersAction, mcap_subparsers: object) ->
         metavar="KEY=VALUE",
         help="a parameter of the method, e.g. --set min_score=0.5 (repeatable)",
     )
+    p.add_argument(
+        "--service-params",
+        action="store_true",
+        help="start from the parameters the perception service runs the method with "
+        "(perception.max_points and [perception.<method>] of the configuration) instead of "
+        "the detector's own defaults; --set goes over them",
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="the configuration for --service-params (default: the shipped one)",
+    )
     p.add_argument("--out", metavar="DIR", help="write <input stem>.json (and .png) here")
     p.add_argument("--image", action="store_true", help="also write <stem>.png (needs --out)")
     p.set_defaults(func=run)
@@ -34,8 +46,22 @@ def run(args: argparse.Namespace) -> int:
     from leafbot.services.perception.leafseg import parse_params
     from leafbot.services.perception.service import make_detector
 
+    if args.config and not args.service_params:
+        print("leafbot detect: --config is for --service-params", file=sys.stderr)
+        return 2
     try:
-        detector = make_detector(args.method, parse_params(args.params))
+        params = parse_params(args.params)
+        if args.service_params:
+            from leafbot.config import ConfigError, load
+            from leafbot.services.perception.service import service_params
+
+            try:
+                cfg = load(args.config)
+            except ConfigError as exc:
+                print(f"leafbot detect: {exc}", file=sys.stderr)
+                return 2
+            params = {**service_params(cfg, args.method), **params}
+        detector = make_detector(args.method, params)
     except PerceptionError as exc:
         print(f"leafbot detect: {exc}", file=sys.stderr)
         return 2
@@ -47,6 +73,14 @@ def run(args: argparse.Namespace) -> int:
         print("leafbot detect: --image needs --out DIR", file=sys.stderr)
         return 2
     if out is not None:
+        stems: dict[str, str] = {}
+        for name in args.inputs:  # (an .mcap's frames are <stem>_NNNNN: a stem of its own)
+            stem = Path(name).stem
+            if stem in stems and stems[stem] != name:
+                print(f"leafbot detect: {stems[stem]} and {name} would both write "
+                      f"{out / stem}.json; give them different names", file=sys.stderr)  # fmt: skip
+                return 2
+            stems[stem] = name
         out.mkdir(parents=True, exist_ok=True)
     failures = 0
     for name in args.inputs:

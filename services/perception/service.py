@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -160,17 +161,24 @@ def blade_mask_bits(
 def check_config(config: Config) -> None:
     """Raise `ConfigError` if either method's parameters cannot be used, the other one's too
     (called before the service opens its session: a bad parameter stops it at start-up)."""
-    cfg = config.perception
-    for method, params in (("default", cfg.default), ("paper", cfg.paper)):
+    for method in ("default", "paper"):
         try:
-            make_detector(method, dict(params) or None)
+            make_detector(method, service_params(config, method))
         except PerceptionError as exc:
             raise ConfigError(f"perception.{method}: {exc}") from exc
 
 
+def service_params(config: Config, method: str | None = None) -> dict[str, Any]:
+    """The parameters the service runs a method's detector with (default: the configured
+    method): `perception.max_points`, under `[perception.<method>]`."""
+    cfg = config.perception
+    method = method or cfg.method
+    return {"max_points": cfg.max_points, **(cfg.paper if method == "paper" else cfg.default)}
+
+
 def run(ctx: ServiceContext) -> None:
     cfg = ctx.config.perception
-    detector = make_detector(cfg.method, cfg.params() or None)
+    detector = make_detector(cfg.method, service_params(ctx.config))
     pub = ctx.bus.publisher(keys.PERCEPTION_CANDIDATES)
     slot: list[DepthFrame | None] = [None]
     cond = threading.Condition()

@@ -83,6 +83,27 @@ def test_bad_inputs_are_reported_not_crashed(leafbot_cmd, inputs, tmp_path) -> N
     assert proc.returncode == 2 and "nonsense" in proc.stderr
 
 
+def test_two_inputs_of_one_name_and_the_services_parameters(leafbot_cmd, inputs, tmp_path) -> None:
+    """Two inputs that would write the same <stem>.json are refused before anything runs;
+    --service-params takes the service's parameters (perception.max_points too), and
+    --set goes over them."""
+    (tmp_path / "b").mkdir()
+    twin = tmp_path / "b" / "frame.npz"
+    twin.write_bytes((inputs / "frame.npz").read_bytes())
+    proc = run(leafbot_cmd, str(inputs / "frame.npz"), str(twin), "--out", str(tmp_path / "o"))
+    assert proc.returncode == 2 and "would both write" in proc.stderr
+    assert not (tmp_path / "o").exists()
+    proc = run(leafbot_cmd, str(inputs / "frame.npz"), "--service-params",
+               "--set", "max_points=1000")  # fmt: skip
+    assert proc.returncode == 1 and "exceed max_points=1000" in proc.stderr, proc.stderr
+    config = tmp_path / "robot.toml"
+    config.write_text("[perception]\nmax_points = 2000\n")
+    proc = run(leafbot_cmd, str(inputs / "frame.npz"), "--service-params", "--config", str(config))
+    assert proc.returncode == 1 and "exceed max_points=2000" in proc.stderr, proc.stderr
+    proc = run(leafbot_cmd, str(inputs / "frame.npz"), "--config", str(config))
+    assert proc.returncode == 2 and "--config is for --service-params" in proc.stderr
+
+
 def test_mcap_frames(leafbot_cmd, scene, tmp_path) -> None:
     pytest.importorskip("mcap")
     from mcap.writer import Writer
