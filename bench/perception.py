@@ -56,12 +56,17 @@ DEFAULT_RANGES = ("indoor", "outdoor")
 REPORT_SEEDS = range(1000, 1010)
 TUNE_SEEDS = range(0, 100)
 # The paper retuned for distance: a farther background cut, coarser voxels, larger eps,
-# fewer MinPoints (*unverified* values, chosen for 0.5-1.6 m).
+# fewer MinPoints (*unverified*: the paper gives no values). Chosen on the outdoor tuning
+# scenes 0-7 (`/work/diag35/paper_grid.py`), recall of leaves seen half or more /
+# precision over voxel 4-12 mm, eps 6-20 mm, MinPoints 3-6: 10 mm, 9 mm, 3 gave
+# 0.641 / 0.346, the best recall and F1; eps must stay just under the voxel (10 mm, 10 mm:
+# 0.374; 11 mm: 0.135), and the values used before (8 mm, 20 mm, 6), which merged the
+# canopy into a few clusters of too many points, found 0.006.
 PAPER_OUTDOOR = {
     "max_distance_m": 2.0,
-    "voxel_m": 0.008,
-    "eps_m": 0.02,
-    "min_points": 6,
+    "voxel_m": 0.010,
+    "eps_m": 0.009,
+    "min_points": 3,
     "min_cluster_points": 10,
 }
 
