@@ -54,6 +54,7 @@ RANGES_M: dict[str, tuple[float, float]] = {
 }
 DEFAULT_RANGES = ("indoor", "outdoor")
 REPORT_SEEDS = range(1000, 1010)
+SCENE_BATCH = 10  # frames made at a time, each method then timed over them in turn
 TUNE_SEEDS = range(0, 100)
 # The paper retuned for distance: a farther background cut, coarser voxels, larger eps,
 # fewer MinPoints (*unverified*: the paper gives no values). Chosen on the outdoor tuning
@@ -161,25 +162,35 @@ def run_bench(
         }
         scores = {m: Score() for m in methods}
         times: dict[str, list[float]] = {m: [] for m in methods}
-        for seed in seeds:
-            scene = make_scene(seed, range_name, sunlight_factor=sunlight_factor)
+        # Each method runs over a batch of frames in a pass of its own, the frames made
+        # first, as a robot runs one method frame after frame. Timed one after the other
+        # on each frame, each ran just after the other's and the scene's rendering had
+        # churned the memory: held out, outdoors, one core, six runs each, the default's
+        # median 60.5-76.6 ms a frame (51.8 and 52.4 alone), in passes 47.4-76.0 (median 51.5);
+        # the paper's 596-779, in passes 453-658
+        for i in range(0, len(seeds), SCENE_BATCH):
+            batch = list(seeds[i : i + SCENE_BATCH])
+            scenes = [make_scene(s, range_name, sunlight_factor=sunlight_factor) for s in batch]
             for m, det in detectors.items():
-                for _ in range(repeats):
-                    t0 = time.perf_counter()
-                    result = det.detect(scene.depth_m, scene.intrinsics)
-                    times[m].append((time.perf_counter() - t0) * 1e3)
-                frame = score_frame(result.detections, scene.leaves, leaf_id_image=scene.leaf_id)
-                scores[m].add(frame)
-                if images is not None:
-                    name = f"{range_name}-{seed}-{m}.png"
-                    scored_picture(scene, result.detections, frame, m).save(images / name)
-                if progress:
-                    print(
-                        f"  {range_name} seed {seed} {m}: {frame.found_visible}/"
-                        f"{frame.visible_leaves} found, {frame.correct_detections}/"
-                        f"{frame.detections} right, {times[m][-1]:.0f} ms",
-                        flush=True,
+                for seed, scene in zip(batch, scenes, strict=True):
+                    for _ in range(repeats):
+                        t0 = time.perf_counter()
+                        result = det.detect(scene.depth_m, scene.intrinsics)
+                        times[m].append((time.perf_counter() - t0) * 1e3)
+                    frame = score_frame(
+                        result.detections, scene.leaves, leaf_id_image=scene.leaf_id
                     )
+                    scores[m].add(frame)
+                    if images is not None:
+                        name = f"{range_name}-{seed}-{m}.png"
+                        scored_picture(scene, result.detections, frame, m).save(images / name)
+                    if progress:
+                        print(
+                            f"  {range_name} seed {seed} {m}: {frame.found_visible}/"
+                            f"{frame.visible_leaves} found, {frame.correct_detections}/"
+                            f"{frame.detections} right, {times[m][-1]:.0f} ms",
+                            flush=True,
+                        )
         for m in methods:
             summary = scores[m].summary()
             summary["median_ms"] = float(np.median(times[m]))
