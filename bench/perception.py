@@ -58,7 +58,8 @@ SCENE_BATCH = 10  # frames made at a time, each method then timed over them in t
 TUNE_SEEDS = range(0, 100)
 # The paper retuned for distance: a farther background cut, coarser voxels, larger eps,
 # fewer MinPoints (*unverified*: the paper gives no values). Chosen on the outdoor tuning
-# scenes 0-7 (`/work/diag35/paper_grid.py`), recall of leaves seen half or more /
+# scenes 0-7 (`run_bench` of the paper method on them per value), recall of leaves seen
+# half or more /
 # precision over voxel 4-12 mm, eps 6-20 mm, MinPoints 3-6: 10 mm, 9 mm, 3 gave
 # 0.641 / 0.346, the best recall and F1; eps must stay just under the voxel (10 mm, 10 mm:
 # 0.374; 11 mm: 0.135), and the values used before (8 mm, 20 mm, 6), which merged the

@@ -225,6 +225,9 @@ def score_trial(
         "cut": int(c.get("believed_cut", 0)),
         "attempts": int(c.get("attempts", 0)),
         "fallback": int(c.get("fallback", 0)),
+        # attempts cut short by a fault, a pause or an e-stop (their cuts, if any, are in
+        # the world's outcomes all the same)
+        "interrupted": sum(1 for a in summary.attempts if a.interrupted),
     }
     return {
         "trial": summary.trial,
@@ -288,6 +291,7 @@ def build_summary(trials: list[dict], config: Config) -> dict:
         "cut": sum(t["believed"]["cut"] for t in trials),
         "attempts": sum(t["believed"]["attempts"] for t in trials),
         "fallback": sum(t["believed"].get("fallback", 0) for t in trials),
+        "interrupted": sum(t["believed"].get("interrupted", 0) for t in trials),
     }
     not_viable: dict[str, int] = {}
     for t in trials:
@@ -297,9 +301,9 @@ def build_summary(trials: list[dict], config: Config) -> dict:
     # The paper's viable leaves were all attempted (about one a trial); here a scene holds
     # several and a trial ends at the first leaf the robot believes cut, so captured of
     # attempted is the rate that does not depend on how many viable leaves were left over.
-    rates["captured_of_attempted"] = (
-        counts.get("captured", 0) / believed["attempts"] if believed["attempts"] else None
-    )
+    # (an interrupted attempt may have cut: it is in the denominator too)
+    went = believed["attempts"] + believed["interrupted"]
+    rates["captured_of_attempted"] = counts.get("captured", 0) / went if went else None
     return {
         "counts": counts,
         "rates": rates,
@@ -656,6 +660,7 @@ def _run(
     print(
         f"\nattempted {b['attempts']} viable leaves"
         + (f" ({b['fallback']} partly hidden, in trials with no leaf yet)" if b["fallback"] else "")
+        + (f", and {b['interrupted']} attempts cut short" if b["interrupted"] else "")
         + f": captured {summary['counts']['captured']}"
         + ("" if r is None else f" ({100 * r:.1f} % of attempted)")
         + f"; the robot believed {b['cut']} cut; a leaf captured in "

@@ -73,15 +73,8 @@ def run(args: argparse.Namespace) -> int:
         print("leafbot detect: --image needs --out DIR", file=sys.stderr)
         return 2
     if out is not None:
-        stems: dict[str, str] = {}
-        for name in args.inputs:  # (an .mcap's frames are <stem>_NNNNN: a stem of its own)
-            stem = Path(name).stem
-            if stem in stems and stems[stem] != name:
-                print(f"leafbot detect: {stems[stem]} and {name} would both write "
-                      f"{out / stem}.json; give them different names", file=sys.stderr)  # fmt: skip
-                return 2
-            stems[stem] = name
         out.mkdir(parents=True, exist_ok=True)
+    written: dict[str, Path] = {}  # output stem -> the input that wrote it
     failures = 0
     for name in args.inputs:
         try:
@@ -95,7 +88,15 @@ def run(args: argparse.Namespace) -> int:
                   file=sys.stderr)  # fmt: skip
             failures += 1
             continue
+        source = Path(name).resolve()
         for frame in frames:
+            if out is not None and written.setdefault(frame.name, source) != source:
+                # (an .mcap's frames are <stem>_NNNNN: another input's stem may be one)
+                print(f"leafbot detect: {name}: not written: {written[frame.name]} wrote "
+                      f"{out / frame.name}.json already; give them different names",
+                      file=sys.stderr)  # fmt: skip
+                failures += 1
+                continue
             try:
                 if frame.depth_m is not None:
                     result = detector.detect(frame.depth_m, frame.intrinsics)

@@ -118,6 +118,7 @@ class Orchestrator:
         # before this deadline (monotonic s)
         self._loss_deadline: float | None = None
         self._resumable_since: float | None = None  # when the resumable fault began
+        self._estop_from = ""  # the state the latest e-stop stopped
         # required services seen gone since the last step began (cleared only there, before
         # the step's requests go out, so no loss is forgotten in a race with a failing
         # request): a step blocked in a request (a viability check waits up to
@@ -272,11 +273,23 @@ class Orchestrator:
         with self._lock:
             state = self.machine.state_id
             if state != "estop":
+                self._estop_from = state
                 self.send("emergency_stop", why)
-            open_trial = state in RetrievalMachineActive or state == "paused"
-        if open_trial and self.run is not None:
-            self.run.ended_because = f"e-stop: {why}"
+            if self.run is not None and (state in RetrievalMachineActive or state == "paused"):
+                self.run.ended_because = f"e-stop: {why}"
+        # A trial under way: the worker, stopped by the e-stop, keeps the attempt it cut
+        # short and sends the summary (`_estop_ended`); a paused one has no step to do it.
+        if state == "paused":
             self._publish_summary()
+
+    def _estop_ended(self) -> None:
+        """The worker's end of a trial the e-stop stopped: its summary (once)."""
+        run = self.run
+        if run is None:
+            return
+        if not run.ended_because:
+            run.ended_because = "e-stop"
+        self._publish_summary()
 
     def _safe_stop(self) -> None:
         """Stop the arm and disarm the cutter: both requests go out at once, side by side
@@ -378,6 +391,7 @@ class Orchestrator:
         since = self._all_back_since
         return (
             self._resumable_fault
+            and self.cfg.resume_after_fault
             and not self._estopped
             and (self._loss_deadline is None or bool(self._lost_in_step) or self._awaiting_link)
             and (not self._awaiting_link or self._link_settled())
@@ -925,11 +939,16 @@ class Orchestrator:
             self.send("start", f"trial {self._requested_trial}")
         elif state in ("paused", "fault"):
             with self._lock:
+                if state == "fault" and not resume_only and not self._resumable_fault:
+                    return  # the trial ended (its summary out) since the resume was taken
                 self._resumable_fault = False
                 self._loss_deadline = None  # a `resume` out of a provisional fault
                 self._awaiting_link = False
             if self.run is not None:
                 self.run.ended_because = ""
+                # the view before the stop chose no attempt that will be made: the view
+                # after HOME is the next attempt's one perception
+                self.run.attempt_perception_s = 0.0
             self.send(
                 "resume",
                 "resumed: every required service is back" if resume_only else "resume command",
@@ -943,6 +962,9 @@ class Orchestrator:
             state = self.machine.state_id
             action = self.ACTIONS.get(state)
             if action is None:  # idle, fault, paused, estop: wait for a command
+                if state == "estop":  # (it came between two steps: the state it stopped)
+                    self._interrupted(self._estop_from, "e-stop")
+                    self._estop_ended()
                 return
             try:
                 self._lost_in_step.clear()  # not a new set: on_alive adds to this one
@@ -957,9 +979,12 @@ class Orchestrator:
                     # gone out between the step's last look and the e-stop's own stop and
                     # disarm, and reached the arm or the cutter after them: once more
                     self._safe_stop()
+                    self._interrupted(state, "e-stop")
+                    self._estop_ended()
                     return
                 self._safe_stop()
                 if kind == "pause":
+                    self._interrupted(state, "pause")  # (tried again after the resume)
                     self.send("pause", "pause command")
                 else:
                     self._interrupted(state, kind)
@@ -981,6 +1006,8 @@ class Orchestrator:
                     # the race (TransitionNotAllowed): the e-stop has made the robot safe
                     log.info("step %s ended by the e-stop (%r)", state, exc)
                     self._safe_stop()  # (as above: a command may have followed the e-stop's)
+                    self._interrupted(state, "e-stop")
+                    self._estop_ended()
                     return
                 log.exception("step %s failed", state)
                 self._safe_stop()
@@ -1075,6 +1102,8 @@ class Orchestrator:
                 return
             if time.monotonic() - since <= limit:
                 return
+            if self._all_back_since is not None and not self.missing():
+                return  # all back: settling, or waiting for a `resume` by hand
             self._resumable_fault = False
             self._loss_deadline = None
             self._awaiting_link = False
@@ -1092,7 +1121,9 @@ class Orchestrator:
         `_loss_deadline` (resumable only if a service is seen gone by then); any other
         fault clears a deadline an earlier fault left."""
         run = self.run
-        resumable = resumable and self.cfg.resume_after_fault and run is not None
+        # (with resume_after_fault off a lost service's fault stays open too, for a
+        # `resume` by hand once all are back: `_auto_resume_due` does not take it)
+        resumable = resumable and run is not None
         if resumable and run is not None and run.auto_resumes >= self.cfg.max_resumes:
             why += f" (resumed {run.auto_resumes} times this trial: no more)"
             resumable = False
@@ -1100,7 +1131,13 @@ class Orchestrator:
             run.ended_because = f"fault: {why}"  # cleared if it resumes
         with self._lock:
             if self.machine.state_id in RetrievalMachineActive or self.machine.state_id == "paused":
-                self.send("fail", why + ("; resumes when all are back" if resumable else ""))
+                if not resumable:
+                    after = ""
+                elif self.cfg.resume_after_fault:
+                    after = "; resumes when all are back"
+                else:
+                    after = "; `resume` once all are back"
+                self.send("fail", why + after)
                 resumable = resumable and not self._estopped
                 self._resumable_fault = resumable
                 self._resumable_since = time.monotonic() if resumable else None

@@ -128,7 +128,7 @@ def cloud_header(path: Path) -> tuple[int | None, str]:
             return None, "a PLY file with no end_header"
         body_at = head.index(b"\n", end) + 1 if b"\n" in head[end:] else len(head)
         lines = head[:end].decode("ascii", "replace").splitlines()
-        fmt, vertices, record, elements, in_vertex = "", None, 0, 0, False
+        fmt, vertices, record, in_vertex = "", None, 0, False
         for line in lines:
             words = line.split()
             if not words:
@@ -136,7 +136,6 @@ def cloud_header(path: Path) -> tuple[int | None, str]:
             if words[0] == "format" and len(words) > 1:
                 fmt = words[1]
             elif words[0] == "element" and len(words) == 3:
-                elements += 1
                 in_vertex = words[1] == "vertex"
                 if in_vertex:
                     try:
@@ -150,13 +149,15 @@ def cloud_header(path: Path) -> tuple[int | None, str]:
                     record += _PLY_SIZES[words[1]]
         if vertices is None:
             return None, "a PLY file with no vertex element"
-        binary = fmt.startswith("binary") and record > 0 and elements == 1
+        # (the vertices' bytes, or rows, are a lower bound of the body whatever other
+        # elements follow: faces, a camera)
+        binary = fmt.startswith("binary") and record > 0
         if binary and size - body_at < vertices * record:
             return vertices, (
                 f"its header says {vertices} points of {record} bytes, the file holds "
                 f"{max(size - body_at, 0)} bytes after it: truncated"
             )
-        if fmt == "ascii" and elements == 1:
+        if fmt == "ascii":
             problem = _ascii_rows_short(path, body_at, vertices)
             if problem:
                 return vertices, problem

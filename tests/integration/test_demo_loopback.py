@@ -86,8 +86,9 @@ def test_demo_runs_a_trial_and_records_every_key(
     total = sum(d["mean"] for d in phases.values())
     assert total == pytest.approx(summary["times_s"]["actuation"]["mean"], abs=1e-6)
     attempted = summary["believed"]["attempts"]
-    assert counts["captured"] <= attempted and f"attempted {attempted} viable leaves" in proc.stdout
-    assert summary["rates"]["captured_of_attempted"] == counts["captured"] / attempted
+    went = attempted + summary["believed"]["interrupted"]  # (none, in a run with no fault)
+    assert counts["captured"] <= went and f"attempted {attempted} viable leaves" in proc.stdout
+    assert summary["rates"]["captured_of_attempted"] == counts["captured"] / went
     with_capture = sum(1 for t in summary["trials"] if t["counts"]["captured"] > 0)
     assert summary["trials_with_a_capture"] == with_capture
     assert f"a leaf captured in {with_capture} of {len(summary['trials'])} trials" in proc.stdout
@@ -204,11 +205,23 @@ class _Cluster:
             assert p.popen.poll() is not None, f"{p.name} outlived the test"
 
 
-def test_killing_the_arm_faults_safely_and_without_resume_the_trial_ends(tmp_path: Path) -> None:
+def test_killing_the_arm_faults_safely_and_without_resume_the_fault_holds(tmp_path: Path) -> None:
+    """orchestrator.resume_after_fault = false: the lost arm's fault holds the trial open
+    (no summary), the arm back restarts nothing, and a `reset` ends the trial: its summary
+    then goes out, with the attempt the fault cut short."""
     run = _Cluster(tmp_path, "orchestrator.resume_after_fault=false")
     try:
-        run.start_and_kill_the_arm()
-        # (the safe stop's requests to the dead arm time out first; a loaded machine is slow)
+        fault = run.start_and_kill_the_arm()
+        assert "`resume` once all are back" in fault.reason, fault.reason
+        assert not run.cutter_armed()
+        assert run.conductor.summaries.wait_for(lambda s: s.trial == 1, 2.0) is None
+        # the arm back does not restart anything: FAULT holds until a command
+        run.cluster.start("arm")
+        run.conductor.wait_alive(("arm",), run.cluster, 60)
+        time.sleep(3.0)
+        assert run.conductor.state.get().state == "FAULT"
+        assert not run.command("start", "t2", trial=2).accepted
+        assert run.command("reset", "x1").accepted
         summary = run.conductor.summaries.wait_for(lambda s: s.trial == 1, 15.0)
         # "fault: lost arm", or, where the kill fell on a request to the arm (the move's, sent
         # as the trial reaches the motion), "fault: arm move_joints: ... no reply ...; lost arm"
@@ -216,14 +229,8 @@ def test_killing_the_arm_faults_safely_and_without_resume_the_trial_ends(tmp_pat
         why = summary.ended_because
         assert why.startswith("fault: ") and why.endswith("lost arm"), why
         # the motion that was under way is in the statistics, marked as interrupted
-        assert any(a.reason.startswith("interrupted in ") for a in summary.attempts)
-        assert not run.cutter_armed()
-        # the arm back does not restart anything: FAULT holds until a command
-        run.cluster.start("arm")
-        run.conductor.wait_alive(("arm",), run.cluster, 60)
-        time.sleep(3.0)
-        assert run.conductor.state.get().state == "FAULT"
-        assert not run.command("start", "t2", trial=2).accepted
+        assert any(a.interrupted and a.reason.startswith("interrupted in ")
+                   for a in summary.attempts)  # fmt: skip
     finally:
         run.close()
 
@@ -422,9 +429,9 @@ def test_leafbot_trial_starts_follows_and_stops_trials_from_a_terminal(tmp_path:
         assert follower.returncode == 1 and "trial 8: E-STOP" in err, err
         if "trial 8 ended: fault: estop" in err:
             assert json.loads(out)["ended_because"] == "fault: estop"
-        else:
+        else:  # (where FAULT and E-STOP came together, the summary is the fault's)
             assert "trial 8 ended: e-stop" in err, err
-            assert json.loads(out)["ended_because"] == "e-stop: e-stop command", out
+            assert json.loads(out)["ended_because"] in ("e-stop: e-stop command", "fault: estop")
         _wait(lambda: (s := run.conductor.state.get()) and s.state == "E-STOP", 5, "E-STOP")
         refused = _trial_cli(run.endpoint, "resume")
         assert refused.returncode == 1 and "e-stopped: reset first" in refused.stderr

@@ -84,15 +84,18 @@ def test_bad_inputs_are_reported_not_crashed(leafbot_cmd, inputs, tmp_path) -> N
 
 
 def test_two_inputs_of_one_name_and_the_services_parameters(leafbot_cmd, inputs, tmp_path) -> None:
-    """Two inputs that would write the same <stem>.json are refused before anything runs;
+    """A second input that would write a <stem>.json another wrote is not written (said);
     --service-params takes the service's parameters (perception.max_points too), and
     --set goes over them."""
     (tmp_path / "b").mkdir()
     twin = tmp_path / "b" / "frame.npz"
     twin.write_bytes((inputs / "frame.npz").read_bytes())
     proc = run(leafbot_cmd, str(inputs / "frame.npz"), str(twin), "--out", str(tmp_path / "o"))
-    assert proc.returncode == 2 and "would both write" in proc.stderr
-    assert not (tmp_path / "o").exists()
+    assert proc.returncode == 1 and f"{twin}: not written" in proc.stderr, proc.stderr
+    assert "wrote" in proc.stderr and [p.name for p in (tmp_path / "o").iterdir()] == ["frame.json"]
+    same = inputs / ".." / inputs.name / "frame.npz"  # one file named twice: one output
+    again = run(leafbot_cmd, str(inputs / "frame.npz"), str(same), "--out", str(tmp_path / "o2"))
+    assert again.returncode == 0, again.stderr
     proc = run(leafbot_cmd, str(inputs / "frame.npz"), "--service-params",
                "--set", "max_points=1000")  # fmt: skip
     assert proc.returncode == 1 and "exceed max_points=1000" in proc.stderr, proc.stderr

@@ -1064,22 +1064,37 @@ def _attempt(n: int, *, perception_s: float = 0.3, actuation_s: float = 6.0, **k
 
 
 def test_an_estop_ends_the_trial_under_way_with_one_summary():
-    """An e-stop mid-trial ends it, and its summary goes out (a follower prints it); a
-    fault the stopped step raises next, racing the e-stop, sends no second one."""
+    """An e-stop mid-trial ends it: the worker, stopped by it, keeps the attempt it cut
+    short (interrupted) and sends the summary; a fault the stopped step raises next,
+    racing the e-stop, sends no second one. A paused trial's e-stop sends it at once."""
     from leafbot.schemas import TrialSummary
     from leafbot.services.orchestrator.service import TrialRun
 
     published: list[object] = []
     orch = _offline_orchestrator(published)
-    orch.run = TrialRun(trial=4, queue=CandidateQueue())
+    q = CandidateQueue()
+    q.refresh([leaf(1, (0.5, 0, 0.3))])
+    orch.run = TrialRun(trial=4, queue=q)
     orch.run.attempts.append(_attempt(1))
+    orch.run.target = q.next(np.zeros(3))
     orch.machine.current_state_value = "offset"
     orch.emergency_stop("e-stop command")
+    assert orch.machine.state_id == "estop"
+    orch._run_until_rest()  # the worker's next look: E-STOP, between two steps
     orch._fault("estop")  # the step's own view of the same e-stop, a moment later
     summaries = [m for m in published if isinstance(m, TrialSummary)]
-    assert orch.machine.state_id == "estop"
     assert [(s.trial, s.ended_because) for s in summaries] == [(4, "e-stop: e-stop command")]
+    made, cut_short = summaries[0].attempts
+    assert not made.interrupted and cut_short.interrupted and "e-stop" in cut_short.reason
     assert summaries[0].times_s["overall"]["n"] == 1
+    paused: list[object] = []
+    orch = _offline_orchestrator(paused)
+    orch.run = TrialRun(trial=5, queue=CandidateQueue())
+    orch.machine.current_state_value = "paused"
+    orch.emergency_stop("e-stop command")
+    assert [s.ended_because for s in paused if isinstance(s, TrialSummary)] == [
+        "e-stop: e-stop command"
+    ]
 
 
 def test_a_resume_is_refused_after_a_fault_that_ended_the_trial():
@@ -1196,3 +1211,67 @@ def test_a_resumable_fault_that_is_not_resumed_in_time_ends_the_trial():
     assert summary.ended_because == "fault: lost arm; not resumed within 300 s (arm still gone)"
     assert not orch._resumable_fault
     assert not _command(orch, "resume").accepted
+
+
+def test_a_pause_keeps_the_attempt_it_cut_short_and_the_leaf_is_tried_again():
+    from leafbot.services.orchestrator.service import TrialRun
+
+    orch = _offline_orchestrator()
+    q = CandidateQueue()
+    q.refresh([leaf(1, (0.5, 0, 0.3))])
+    orch.run = TrialRun(trial=1, queue=q)
+    orch.run.target = q.next(np.zeros(3))
+    orch.run.attempt_perception_s = 0.3
+    orch.machine.current_state_value = "retreat"
+    orch._interrupt_kind = "pause"
+    orch._interrupt.set()
+    orch._run_until_rest()
+    assert orch.machine.state_id == "paused"
+    (cut_short,) = orch.run.attempts
+    assert cut_short.interrupted and "pause" in cut_short.reason
+    assert orch.run.target is None and len(q) == 1  # untried again: chosen after the resume
+
+
+def test_with_resume_after_fault_off_a_lost_services_fault_waits_for_a_resume_by_hand():
+    """`orchestrator.resume_after_fault = false`: the trial stays open in FAULT (no
+    summary), does not resume by itself once all are back, and takes a `resume`; the
+    wait's limit does not end it while all are back."""
+    import msgspec
+
+    from leafbot.schemas import TrialSummary
+    from leafbot.services.orchestrator.service import TrialRun
+
+    published: list[object] = []
+    orch = _offline_orchestrator(published, all_alive=True)
+    orch.cfg = msgspec.structs.replace(orch.cfg, resume_after_fault=False)
+    orch.run = TrialRun(trial=6, queue=CandidateQueue())
+    orch.machine.current_state_value = "approach"
+    orch.on_alive("arm", False)
+    orch._fault("lost arm", resumable=True)
+    assert orch.machine.state_id == "fault" and orch._resumable_fault
+    orch.on_alive("arm", True)
+    orch._all_back_since -= 60.0  # back, and settled long since
+    assert not orch._auto_resume_due()
+    orch._resumable_since -= orch.cfg.resume_wait_s + 1.0
+    orch._expire_resumable()  # all back: the trial waits for the operator
+    assert orch._resumable_fault
+    assert not [m for m in published if isinstance(m, TrialSummary)]
+    assert _command(orch, "resume").accepted
+
+
+def test_a_resume_taken_as_the_trial_expires_does_not_go_on_with_it():
+    """A `resume` accepted, then the fault's wait ran out before the worker took it (the
+    summary is out): the worker does not go on with a trial that has ended."""
+    from leafbot.services.orchestrator.service import TrialRun
+
+    orch = _offline_orchestrator(all_alive=True)
+    orch.run = TrialRun(trial=7, queue=CandidateQueue())
+    orch.machine.current_state_value = "offset"
+    orch.on_alive("camera", False)
+    orch._fault("lost camera", resumable=True)
+    assert _command(orch, "resume").accepted
+    orch._resumable_since -= orch.cfg.resume_wait_s + 1.0
+    orch._expire_resumable()  # the camera is still gone: the trial ends
+    assert orch.run.summary_sent
+    orch._begin()
+    assert orch.machine.state_id == "fault"

@@ -115,3 +115,18 @@ def test_a_recording_without_depth_frames_says_so(tmp_path) -> None:
     _recording(tmp_path / "arm.mcap", 2, with_depth=False)
     with pytest.raises(InputFileError, match="no depth frames on leafbot/\\*/camera/depth"):
         io.read_input(tmp_path / "arm.mcap")
+
+
+def test_a_cut_short_cloud_with_more_elements_than_its_points_is_refused(tmp_path) -> None:
+    """MeshLab and PCL write `element face 0` or `element camera 1` after the vertices:
+    the vertices' bytes (or rows) are still a lower bound of the body."""
+    pytest.importorskip("open3d")
+    for ascii_ in (False, True):
+        whole = _ply(100, ascii_=ascii_).replace(b"end_header", b"element face 0\n"
+                                                  b"property list uchar int vertex_indices\n"
+                                                  b"end_header")  # fmt: skip
+        (tmp_path / "whole.ply").write_bytes(whole)
+        assert io.read_input(tmp_path / "whole.ply")[0].points_m.shape == (100, 3)
+        (tmp_path / "cut.ply").write_bytes(whole[: len(whole) - 10 * (12 if not ascii_ else 20)])
+        with pytest.raises(InputFileError, match="truncated"):
+            io.read_input(tmp_path / "cut.ply")
