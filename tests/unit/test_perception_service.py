@@ -110,3 +110,72 @@ def test_frame_watch_renews_the_subscription_at_doubling_waits_until_a_frame_com
     off = FrameWatch(0.0)
     off.arrived(1, 0.0)
     assert not off.renew_due(1e6)
+
+
+def test_the_service_takes_the_newest_frame_and_says_how_many_it_dropped(monkeypatch) -> None:
+    """Frames come faster than the detector takes them: each result is for the newest
+    frame that had come, the ones it replaced are dropped and counted in every result
+    after, and the last frame is processed."""
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    from leafbot import config
+    from leafbot.schemas import DepthFrame, Header, Intrinsics, NDArray, Pose
+    from leafbot.services.perception import service
+    from leafbot.services.perception.types import DetectionResult
+
+    started, release = threading.Event(), threading.Event()
+
+    class Slow:  # takes a frame, then waits until the test has sent more
+        name = "slow"
+
+        def detect(self, depth_m, intrinsics) -> DetectionResult:
+            started.set()
+            release.wait(5.0)
+            return DetectionResult([], {"total": 1.0})
+
+    monkeypatch.setattr(service, "make_detector", lambda method, params=None: Slow())
+    published: list = []
+    callbacks: list = []
+    stop = threading.Event()
+    bus = SimpleNamespace(
+        subscribe=lambda key, kind, cb: callbacks.append(cb),
+        declare_alive=lambda: None,
+        renew=lambda key: 0,
+        publisher=lambda key: SimpleNamespace(
+            put=published.append,
+            header=lambda f="": Header(stamp_ns=0, seq=0, frame_id=f, source="perception"),
+        ),
+    )
+    ctx = SimpleNamespace(config=config.load(environ={}), bus=bus, stop=stop)
+
+    def frame(seq: int) -> DepthFrame:
+        return DepthFrame(
+            header=Header(stamp_ns=seq, seq=seq, frame_id="camera", source="test"),
+            depth=NDArray.from_numpy(np.full((48, 64), 300, np.uint16)),
+            intrinsics=Intrinsics(fx=40.0, fy=40.0, cx=32.0, cy=24.0, width=64, height=48),
+            camera_pose=Pose.from_arrays(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0])),
+        )
+
+    worker = threading.Thread(target=service.run, args=(ctx,), daemon=True)
+    worker.start()
+    try:
+        deadline = time.monotonic() + 5.0
+        while not callbacks and time.monotonic() < deadline:
+            time.sleep(0.01)
+        (on_frame,) = callbacks
+        on_frame(frame(1))
+        assert started.wait(5.0)  # frame 1 is in the detector
+        for seq in (2, 3, 4, 5):  # 2-4 are replaced before the detector is free
+            on_frame(frame(seq))
+        started.clear()
+        release.set()
+        deadline = time.monotonic() + 5.0
+        while len(published) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        stop.set()
+        release.set()
+        worker.join(5.0)
+    assert [(m.frame_seq, m.dropped_frames) for m in published] == [(1, 0), (5, 3)]
