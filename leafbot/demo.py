@@ -604,6 +604,8 @@ def _run(
     bus = None
     interrupted = False
     trials: list[dict] = []
+    conductor: Conductor | None = None
+    current: tuple[int, int] | None = None  # the trial under way, and its scene
     try:
         bus = Bus.open(ZenohSettings(mode="client", connect=(endpoint,)), cfg.robot, "demo")
         conductor = Conductor(bus, ctrl_c)
@@ -617,6 +619,7 @@ def _run(
             scene = args.seed + i - 1
             print(f"trial {i}/{args.trials}: scene {scene}", flush=True)
             conductor.reset_world(scene, cluster)
+            current = (i, scene)
             summary = conductor.run_trial(i, cluster, timeout_s=600.0, scene=str(scene))
             if summary.ended_because.startswith("fault"):
                 print(f"  trial {i} faulted ({summary.ended_because}); resetting", flush=True)
@@ -628,6 +631,7 @@ def _run(
             back = {r.cut_index for r in retreats if r.collision}
             scored["picture"] = _trial_picture(run_dir, i, conductor, outcomes, summary, back)
             trials.append(scored)
+            current = None
             c = scored["counts"]
             print(
                 f"trial {i}/{args.trials} done: {summary.ended_because}; "
@@ -639,6 +643,10 @@ def _run(
         interrupted = True
         print("\ninterrupted: e-stop, then stopping every service", flush=True)
         ctrl_c.send_estop()  # sent already by the handler; `_finish` waits for its answer
+        if conductor is not None and current is not None:
+            partial = _stopped_trial(conductor, ctrl_c, *current)
+            if partial is not None:
+                trials.append(partial)
     except (DemoError, BusError) as exc:  # a service died or would not answer
         print(f"leafbot demo: {exc}", file=sys.stderr, flush=True)
         if ctrl_c.estop is not None:  # (set once the conductor is there)
@@ -706,6 +714,21 @@ def _trial_picture(
         log.warning("trial %d picture: %s", trial, exc)
         return None
     return path.name
+
+
+def _stopped_trial(conductor: Conductor, ctrl_c: CtrlC, trial: int, scene: int) -> dict | None:
+    """The trial a Ctrl-C e-stopped, scored as far as it went (`"interrupted": true`): the
+    orchestrator's summary of it, if it comes within 2 s of the e-stop, with the world's
+    judgement of the cuts made so far (the ways back not waited for); None without it."""
+    ctrl_c.wait_sent(2.0)
+    s = conductor.summaries.wait_for(lambda s: s.trial == trial, 2.0)
+    if s is None:
+        return None
+    scored = score_trial(s, conductor.take_outcomes())
+    scored["scene_seed"] = scene
+    scored["interrupted"] = True
+    scored["picture"] = None
+    return scored
 
 
 def _finish(cluster: Cluster, bus: Bus | None, router, ctrl_c: CtrlC) -> None:

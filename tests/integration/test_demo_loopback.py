@@ -369,6 +369,12 @@ def test_ctrl_c_of_the_demo_stops_the_arm_and_disarms_then_stops_every_service(
     assert "interrupted: e-stop" in "".join(lines)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] is True
+    # the trial the Ctrl-C stopped is there, as far as it went: its approach cut short
+    # ("fault: estop" where the step saw the e-stop before the e-stop's own transition)
+    stopped = summary["trials"][-1]
+    why = stopped["ended_because"]
+    assert stopped["interrupted"] is True and (why.startswith("e-stop") or why == "fault: estop")
+    assert any(a["interrupted"] for a in stopped["attempts"]), stopped["attempts"]
     with (out / "session.mcap").open("rb") as f:  # finished: the reader gets to its end
         topics = {channel.topic for _, channel, _ in make_reader(f).iter_messages()}
     assert keys.key("r1", keys.ARM_STATE) in topics
