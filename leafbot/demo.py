@@ -228,6 +228,7 @@ def score_trial(
         # attempts cut short by a fault, a pause or an e-stop (their cuts, if any, are in
         # the world's outcomes all the same)
         "interrupted": sum(1 for a in summary.attempts if a.interrupted),
+        "interrupted_at_cut": sum(1 for a in summary.attempts if a.interrupted and a.reached_cut),
     }
     return {
         "trial": summary.trial,
@@ -292,6 +293,7 @@ def build_summary(trials: list[dict], config: Config) -> dict:
         "attempts": sum(t["believed"]["attempts"] for t in trials),
         "fallback": sum(t["believed"].get("fallback", 0) for t in trials),
         "interrupted": sum(t["believed"].get("interrupted", 0) for t in trials),
+        "interrupted_at_cut": sum(t["believed"].get("interrupted_at_cut", 0) for t in trials),
     }
     not_viable: dict[str, int] = {}
     for t in trials:
@@ -301,8 +303,9 @@ def build_summary(trials: list[dict], config: Config) -> dict:
     # The paper's viable leaves were all attempted (about one a trial); here a scene holds
     # several and a trial ends at the first leaf the robot believes cut, so captured of
     # attempted is the rate that does not depend on how many viable leaves were left over.
-    # (an interrupted attempt may have cut: it is in the denominator too)
-    went = believed["attempts"] + believed["interrupted"]
+    # (an attempt interrupted once it got to CUT may have cut: it is in the denominator
+    # too; one interrupted before is no try at the leaf, which is tried again)
+    went = believed["attempts"] + believed["interrupted_at_cut"]
     rates["captured_of_attempted"] = counts.get("captured", 0) / went if went else None
     return {
         "counts": counts,

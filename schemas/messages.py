@@ -216,6 +216,9 @@ class AttemptRecord(msgspec.Struct, frozen=True, kw_only=True):
     # what was spent before, so it is left out of the time statistics and the attempt
     # count; after a resume the leaf may be tried again as an attempt of its own
     interrupted: bool = False
+    # it got to CUT (the cut may have happened): every attempt that was not interrupted
+    # before it. An interrupted one that did not is no try at the leaf
+    reached_cut: bool = True
 
 
 class TrialSummary(Message, frozen=True, kw_only=True):

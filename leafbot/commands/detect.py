@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
             continue
         source = Path(name).resolve()
         for frame in frames:
-            if out is not None and written.setdefault(frame.name, source) != source:
+            if out is not None and written.get(frame.name, source) != source:
                 # (an .mcap's frames are <stem>_NNNNN: another input's stem may be one)
                 print(f"leafbot detect: {name}: not written: {written[frame.name]} wrote "
                       f"{out / frame.name}.json already; give them different names",
@@ -111,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
                 print(json.dumps(data, indent=2))
                 continue
             io.write_json(out / f"{frame.name}.json", data)
+            written[frame.name] = source
             if args.image:
                 io.write_png(out / f"{frame.name}.png", frame, result)
     return 1 if failures else 0

@@ -119,6 +119,7 @@ class Orchestrator:
         self._loss_deadline: float | None = None
         self._resumable_since: float | None = None  # when the resumable fault began
         self._estop_from = ""  # the state the latest e-stop stopped
+        self._start_intent = ""  # what set `_start`: "start" or "resume"
         # required services seen gone since the last step began (cleared only there, before
         # the step's requests go out, so no loss is forgotten in a race with a failing
         # request): a step blocked in a request (a viability check waits up to
@@ -228,6 +229,7 @@ class Orchestrator:
                     return reply(False, "a start is pending")
                 self._requested_trial = cmd.trial
                 self._interrupt.clear()
+                self._start_intent = "start"
                 self._start.set()
             return reply(True)
         if cmd.kind == "estop":
@@ -245,11 +247,13 @@ class Orchestrator:
                 return reply(False, "e-stopped: reset first")
             if state not in ("paused", "fault"):
                 return reply(False, f"nothing to resume in {self.machine.state_name}")
-            if state == "fault" and not self._resumable_fault:
-                # its summary is out: going on would make a second trial of the same number
-                return reply(False, "the fault ended the trial: reset, then start a new one")
-            self._interrupt.clear()
-            self._start.set()
+            with self._lock:
+                if self.machine.state_id == "fault" and not self._resumable_fault:
+                    # its summary is out: going on would make a second trial of that number
+                    return reply(False, "the fault ended the trial: reset, then start a new one")
+                self._interrupt.clear()
+                self._start_intent = "resume"
+                self._start.set()
             return reply(True)
         if cmd.kind == "reset":
             if state not in ("estop", "fault", "paused"):
@@ -263,10 +267,16 @@ class Orchestrator:
 
     def emergency_stop(self, why: str) -> None:
         """Stop the arm and disarm the cutter now, from whichever thread. A trial under
-        way or paused ends here, and its summary goes out (a fault's trial has sent its
-        own, or sends it when its resumable fault ends: `_end_resumable_fault`)."""
+        way or paused ends here, and its summary goes out: at once where no attempt was
+        under way; where one was, from the worker, once it has kept that attempt
+        (`_estop_ended`). A fault's trial has sent its own, or sends it when its
+        resumable fault ends (`_end_resumable_fault`)."""
         with self._lock:
             self._estopped = True
+            state = self.machine.state_id
+            open_trial = state in RetrievalMachineActive or state == "paused"
+            if self.run is not None and open_trial and not self.run.summary_sent:
+                self.run.ended_because = f"e-stop: {why}"
         self._interrupt_kind = "estop"
         self._interrupt.set()
         self._safe_stop()
@@ -275,11 +285,7 @@ class Orchestrator:
             if state != "estop":
                 self._estop_from = state
                 self.send("emergency_stop", why)
-            if self.run is not None and (state in RetrievalMachineActive or state == "paused"):
-                self.run.ended_because = f"e-stop: {why}"
-        # A trial under way: the worker, stopped by the e-stop, keeps the attempt it cut
-        # short and sends the summary (`_estop_ended`); a paused one has no step to do it.
-        if state == "paused":
+        if open_trial and self._estop_from not in UNDER_WAY:
             self._publish_summary()
 
     def _estop_ended(self) -> None:
@@ -831,7 +837,12 @@ class Orchestrator:
         run.attempt_phases_s[phase] = run.attempt_phases_s.get(phase, 0.0) + dur_s
 
     def _record_attempt(
-        self, viable: bool, reason: str, believed_cut: bool = False, interrupted: bool = False
+        self,
+        viable: bool,
+        reason: str,
+        believed_cut: bool = False,
+        interrupted: bool = False,
+        reached_cut: bool = True,
     ) -> None:
         run = self.run
         assert run is not None and run.target is not None
@@ -850,6 +861,7 @@ class Orchestrator:
                 start_ns=run.attempt_start_ns,
                 end_ns=time.time_ns(),
                 interrupted=interrupted,
+                reached_cut=reached_cut and viable,
             )
         )
         run.attempt_perception_s = 0.0
@@ -925,8 +937,15 @@ class Orchestrator:
     def _begin(self, resume_only: bool = False) -> None:
         with self._lock:
             state = self.machine.state_id
-            if self._estopped or (resume_only and state != "fault"):
-                return  # an e-stop or a reset came in between
+            intent, self._start_intent = self._start_intent, ""
+            stale = resume_only and state != "fault"
+            # (a resume that found its trial gone by now: an auto-resume went first)
+            stale = stale or (not resume_only and intent == "resume" and state in ("idle", "done"))
+            if self._estopped or stale:
+                # an e-stop or a reset came in between: a trial left open ends here
+                if self.run is not None and state in ("fault", "estop", "idle"):
+                    self._publish_summary()
+                return
         if state in ("idle", "done"):
             self.attempt = 0
             self.run = TrialRun(
@@ -938,21 +957,23 @@ class Orchestrator:
             )
             self.send("start", f"trial {self._requested_trial}")
         elif state in ("paused", "fault"):
-            with self._lock:
+            with self._lock:  # (an e-stop's transition waits for this one)
+                if self._estopped or self.machine.state_id != state:
+                    return  # an e-stop came in between; it ends the trial
                 if state == "fault" and not resume_only and not self._resumable_fault:
                     return  # the trial ended (its summary out) since the resume was taken
                 self._resumable_fault = False
                 self._loss_deadline = None  # a `resume` out of a provisional fault
                 self._awaiting_link = False
-            if self.run is not None:
-                self.run.ended_because = ""
-                # the view before the stop chose no attempt that will be made: the view
-                # after HOME is the next attempt's one perception
-                self.run.attempt_perception_s = 0.0
-            self.send(
-                "resume",
-                "resumed: every required service is back" if resume_only else "resume command",
-            )
+                if self.run is not None:
+                    self.run.ended_because = ""
+                    # the view before the stop chose no attempt that will be made: the view
+                    # after HOME is the next attempt's one perception
+                    self.run.attempt_perception_s = 0.0
+                self.send(
+                    "resume",
+                    "resumed: every required service is back" if resume_only else "resume command",
+                )
         else:
             return
         self._run_until_rest()
@@ -974,18 +995,22 @@ class Orchestrator:
                 action(self)
             except Stopped as why:
                 kind = str(why)
-                if self.machine.state_id == "estop":
-                    # the e-stop made the robot safe, but a command of this step may have
-                    # gone out between the step's last look and the e-stop's own stop and
-                    # disarm, and reached the arm or the cutter after them: once more
-                    self._safe_stop()
-                    self._interrupted(state, "e-stop")
-                    self._estop_ended()
+                if self._estopped:
+                    self._step_estopped(state)
                     return
+                if self.machine.state_id == "done":
+                    # a pause or a lost service seen only as the trial reached DONE: the
+                    # trial is over, and DONE's step moves nothing; it ends as it was
+                    self._interrupt.clear()
+                    continue
                 self._safe_stop()
                 if kind == "pause":
                     self._interrupted(state, "pause")  # (tried again after the resume)
-                    self.send("pause", "pause command")
+                    with self._lock:
+                        if self._estopped:  # (an e-stop between the two: it ends the trial)
+                            self._estop_ended()
+                            return
+                        self.send("pause", "pause command")
                 else:
                     self._interrupted(state, kind)
                     if kind.startswith(LOST):  # name every one gone by now, not the first
@@ -996,18 +1021,19 @@ class Orchestrator:
                 self._interrupt.clear()
                 return
             except StepFailed as why:
+                if self._estopped:  # (e.g. the e-stop's own stop aborted the motion)
+                    self._step_estopped(state)
+                    return
                 self._safe_stop()
                 self._interrupted(state, str(why))
                 self._fault_maybe_lost(str(why), why.request_failed, why.link_lost)
                 return
             except Exception as exc:  # a bug must still leave the robot safe
-                if self._estopped and self.machine.state_id == "estop":
+                if self._estopped:
                     # an e-stop came during the step, and the step's own transition lost
                     # the race (TransitionNotAllowed): the e-stop has made the robot safe
                     log.info("step %s ended by the e-stop (%r)", state, exc)
-                    self._safe_stop()  # (as above: a command may have followed the e-stop's)
-                    self._interrupted(state, "e-stop")
-                    self._estop_ended()
+                    self._step_estopped(state)
                     return
                 log.exception("step %s failed", state)
                 self._safe_stop()
@@ -1015,20 +1041,39 @@ class Orchestrator:
                 self._fault(f"internal error in {state}: {exc!r}")
                 return
 
+    def _step_estopped(self, state: str) -> None:
+        """The step in `state` ended by an e-stop: whatever the step saw of it (its look
+        at the e-stop, a motion the e-stop's stop aborted, a transition refused), the trial
+        ends as e-stopped, its attempt kept, and its summary goes out. The e-stop made the
+        robot safe, but a command of this step may have gone out between the step's last
+        look and the e-stop's own stop and disarm, and reached the arm or the cutter after
+        them: once more."""
+        self._interrupted(state, "e-stop")
+        self._estop_ended()
+        self._safe_stop()
+
     def _interrupted(self, state: str, why: str) -> None:
         """An attempt under way when a fault stopped it is kept in the statistics."""
         run = self.run
         if run is None or run.target is None:
             return
         if state in UNDER_WAY:
+            # the gates closed on it before the stop (the cutter said so): it may well be
+            # cut, and is not tried again; the fresh view after a resume tells
+            closed = run.gates_closed_on_target
             self._record_attempt(
-                viable=True, reason=f"interrupted in {state}: {why}", interrupted=True
+                viable=True,
+                reason=f"interrupted in {state}: {why}",
+                believed_cut=closed,
+                interrupted=True,
+                reached_cut=state in ("cut", "retreat", "verify"),
             )
+            run.target.tried = closed
         elif state == "check":  # its check was cut short: not checked, not tried
             run.target.checked = False
+            run.target.tried = False
         else:
             return
-        run.target.tried = False  # not its own failure: after a resume it may be retried
         run.target = None
 
     def _fault_maybe_lost(self, why: str, request_failed: bool, link_lost: bool = False) -> None:
@@ -1102,8 +1147,9 @@ class Orchestrator:
                 return
             if time.monotonic() - since <= limit:
                 return
-            if self._all_back_since is not None and not self.missing():
-                return  # all back: settling, or waiting for a `resume` by hand
+            by_hand = not self.cfg.resume_after_fault and not self._awaiting_link
+            if by_hand and self._all_back_since is not None and not self.missing():
+                return  # all back, and waiting for a `resume` by hand
             self._resumable_fault = False
             self._loss_deadline = None
             self._awaiting_link = False

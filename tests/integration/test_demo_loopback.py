@@ -86,7 +86,7 @@ def test_demo_runs_a_trial_and_records_every_key(
     total = sum(d["mean"] for d in phases.values())
     assert total == pytest.approx(summary["times_s"]["actuation"]["mean"], abs=1e-6)
     attempted = summary["believed"]["attempts"]
-    went = attempted + summary["believed"]["interrupted"]  # (none, in a run with no fault)
+    went = attempted + summary["believed"]["interrupted_at_cut"]  # (none: a run with no fault)
     assert counts["captured"] <= went and f"attempted {attempted} viable leaves" in proc.stdout
     assert summary["rates"]["captured_of_attempted"] == counts["captured"] / went
     with_capture = sum(1 for t in summary["trials"] if t["counts"]["captured"] > 0)

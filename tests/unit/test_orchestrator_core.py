@@ -1264,7 +1264,8 @@ def test_a_resume_taken_as_the_trial_expires_does_not_go_on_with_it():
     summary is out): the worker does not go on with a trial that has ended."""
     from leafbot.services.orchestrator.service import TrialRun
 
-    orch = _offline_orchestrator(all_alive=True)
+    published: list[object] = []
+    orch = _offline_orchestrator(published, all_alive=True)
     orch.run = TrialRun(trial=7, queue=CandidateQueue())
     orch.machine.current_state_value = "offset"
     orch.on_alive("camera", False)
@@ -1275,3 +1276,99 @@ def test_a_resume_taken_as_the_trial_expires_does_not_go_on_with_it():
     assert orch.run.summary_sent
     orch._begin()
     assert orch.machine.state_id == "fault"
+    left = [e for e in published if getattr(e, "from_state", "") == "FAULT"]
+    assert left == []  # (without the check, FAULT -> HOME "resume command")
+
+
+def _estop_case(action, state: str = "offset", gates_closed: bool = False):
+    """An offline orchestrator in `state` with a target, its step replaced by `action`
+    (given the orchestrator), run once; (the summaries it sent, the orchestrator)."""
+    from leafbot.schemas import TrialSummary
+    from leafbot.services.orchestrator.service import Orchestrator, TrialRun
+
+    published: list[object] = []
+    orch = _offline_orchestrator(published)
+    q = CandidateQueue()
+    q.refresh([leaf(1, (0.5, 0, 0.3))])
+    orch.run = TrialRun(trial=3, queue=q)
+    orch.run.target = q.next(np.zeros(3))
+    orch.run.gates_closed_on_target = gates_closed
+    orch.machine.current_state_value = state
+    orch.ACTIONS = {**Orchestrator.ACTIONS, state: action}
+    orch._run_until_rest()
+    return [m for m in published if isinstance(m, TrialSummary)], orch
+
+
+def test_an_estop_seen_by_the_step_ends_the_trial_as_an_estop_with_its_attempt():
+    """Whatever the step saw of the e-stop (its look at it, the motion its stop aborted,
+    a pause that came just before it), the trial ends as e-stopped, not as a fault, with
+    the attempt it cut short, and its summary goes out once."""
+    from leafbot.services.orchestrator.service import StepFailed, Stopped
+
+    def looks(self) -> None:
+        self.emergency_stop("e-stop command")
+        self.check_interrupt()
+
+    def aborted(self) -> None:  # the e-stop's stop aborted the move home
+        self.emergency_stop("e-stop command")
+        raise StepFailed("cannot return home: arm home aborted: stop command")
+
+    def paused_first(self) -> None:
+        self._interrupt_kind = "pause"
+        self._interrupt.set()
+        self.emergency_stop("e-stop command")
+        raise Stopped("pause")
+
+    for action, state in ((looks, "offset"), (aborted, "retreat"), (paused_first, "approach")):
+        summaries, orch = _estop_case(action, state)
+        assert orch.machine.state_id == "estop", action.__name__
+        assert [s.ended_because for s in summaries] == ["e-stop: e-stop command"], action
+        (cut_short,) = summaries[0].attempts
+        assert cut_short.interrupted and cut_short.reason == f"interrupted in {state}: e-stop"
+
+
+def test_an_attempt_interrupted_after_the_gates_closed_keeps_its_cut():
+    from leafbot.services.orchestrator.service import Stopped
+
+    def stopped(self) -> None:
+        self.on_alive("arm", False)
+        raise Stopped("lost arm")
+
+    for state, closed in (("retreat", True), ("offset", False)):
+        _, orch = _estop_case(stopped, state, gates_closed=closed)
+        (a,) = orch.run.attempts
+        assert a.interrupted and a.believed_cut is closed and a.reached_cut is closed
+        assert orch.run.queue.seen[0].tried is closed  # a leaf it cut is not tried again
+
+
+def test_a_pause_seen_as_the_trial_reaches_done_lets_it_end():
+    from leafbot.schemas import TrialSummary
+    from leafbot.services.orchestrator.service import Orchestrator, TrialRun
+
+    published: list[object] = []
+    orch = _offline_orchestrator(published)
+    orch.run = TrialRun(trial=8, queue=CandidateQueue())
+    orch.machine.current_state_value = "select"
+
+    def select_then_pause(self) -> None:
+        Orchestrator.do_select(self)  # the queue is empty: DONE
+        self._interrupt_kind = "pause"  # a pause that came meanwhile
+        self._interrupt.set()
+
+    orch.ACTIONS = {**Orchestrator.ACTIONS, "select": select_then_pause}
+    orch._run_until_rest()
+    assert orch.machine.state_id == "idle"
+    assert [s.ended_because for s in published if isinstance(s, TrialSummary)] == ["queue empty"]
+
+
+def test_a_resume_charges_the_next_attempt_with_the_view_after_home_only():
+    from leafbot.services.orchestrator.service import TrialRun
+
+    orch = _offline_orchestrator(all_alive=True)
+    orch.run = TrialRun(trial=2, queue=CandidateQueue())
+    orch.run.attempt_perception_s = 0.3  # the view before the pause
+    orch.machine.current_state_value = "paused"
+    orch._run_until_rest = lambda: None
+    assert _command(orch, "resume").accepted
+    orch._begin()
+    assert orch.machine.state_id == "home" and orch.run.attempt_perception_s == 0.0
