@@ -84,6 +84,7 @@ class TrialRun:
     ended_because: str = ""
     auto_resumes: int = 0  # faults this trial resumed from by itself
     summary_sent: bool = False  # a trial's summary goes out once (`_publish_summary`)
+    cut_sent: bool = False  # this attempt got to CUT (its cut may have happened)
 
 
 class Orchestrator:
@@ -675,6 +676,7 @@ class Orchestrator:
             run.attempt_phases_s = {}
             run.target_cut = False
             run.gates_closed_on_target = False
+            run.cut_sent = False
             run.reached_offset = False
             c = run.target.candidate
             self.send("selected", f"leaf {c.candidate_id} (score {c.score:.2f}){note}")
@@ -732,6 +734,7 @@ class Orchestrator:
         self.send("at_leaf", "cutter around the leaf")
 
     def do_cut(self) -> None:
+        self.run.cut_sent = True  # type: ignore[union-attr]  # (from here on the cut may happen)
         before = self.cutter_status.get()
         count0 = before.cut_count if before else 0
         r = self.cutter("cut")
@@ -1066,7 +1069,7 @@ class Orchestrator:
                 reason=f"interrupted in {state}: {why}",
                 believed_cut=closed,
                 interrupted=True,
-                reached_cut=state in ("cut", "retreat", "verify"),
+                reached_cut=run.cut_sent,
             )
             run.target.tried = closed
         elif state == "check":  # its check was cut short: not checked, not tried
@@ -1147,9 +1150,17 @@ class Orchestrator:
                 return
             if time.monotonic() - since <= limit:
                 return
-            by_hand = not self.cfg.resume_after_fault and not self._awaiting_link
-            if by_hand and self._all_back_since is not None and not self.missing():
+            now = time.monotonic()
+            back = self._all_back_since is not None and not self.missing()
+            if back and not self.cfg.resume_after_fault:
                 return  # all back, and waiting for a `resume` by hand
+            if back and now - self._all_back_since < self.cfg.resume_settle_s + 1.0:
+                if not self._awaiting_link:
+                    return  # back just now: settling, about to resume
+                with self._arm_lock:
+                    arm_back = self._arm_back_since
+                if arm_back is not None and now - arm_back < self.cfg.resume_settle_s + 1.0:
+                    return  # (a lost link's: the arm's states have just come again)
             self._resumable_fault = False
             self._loss_deadline = None
             self._awaiting_link = False

@@ -1280,7 +1280,7 @@ def test_a_resume_taken_as_the_trial_expires_does_not_go_on_with_it():
     assert left == []  # (without the check, FAULT -> HOME "resume command")
 
 
-def _estop_case(action, state: str = "offset", gates_closed: bool = False):
+def _estop_case(action, state: str = "offset", gates_closed: bool = False, cut_sent=None):
     """An offline orchestrator in `state` with a target, its step replaced by `action`
     (given the orchestrator), run once; (the summaries it sent, the orchestrator)."""
     from leafbot.schemas import TrialSummary
@@ -1293,6 +1293,7 @@ def _estop_case(action, state: str = "offset", gates_closed: bool = False):
     orch.run = TrialRun(trial=3, queue=q)
     orch.run.target = q.next(np.zeros(3))
     orch.run.gates_closed_on_target = gates_closed
+    orch.run.cut_sent = gates_closed if cut_sent is None else cut_sent
     orch.machine.current_state_value = state
     orch.ACTIONS = {**Orchestrator.ACTIONS, state: action}
     orch._run_until_rest()
@@ -1334,10 +1335,12 @@ def test_an_attempt_interrupted_after_the_gates_closed_keeps_its_cut():
         self.on_alive("arm", False)
         raise Stopped("lost arm")
 
-    for state, closed in (("retreat", True), ("offset", False)):
-        _, orch = _estop_case(stopped, state, gates_closed=closed)
+    # (retreat, no cut sent: the offset or approach motion was refused, FAILED to RETREAT)
+    for state, closed, sent in (("retreat", True, True), ("offset", False, False),
+                                ("retreat", False, False), ("verify", False, True)):  # fmt: skip
+        _, orch = _estop_case(stopped, state, gates_closed=closed, cut_sent=sent)
         (a,) = orch.run.attempts
-        assert a.interrupted and a.believed_cut is closed and a.reached_cut is closed
+        assert a.interrupted and a.believed_cut is closed and a.reached_cut is sent, state
         assert orch.run.queue.seen[0].tried is closed  # a leaf it cut is not tried again
 
 
@@ -1372,3 +1375,28 @@ def test_a_resume_charges_the_next_attempt_with_the_view_after_home_only():
     assert _command(orch, "resume").accepted
     orch._begin()
     assert orch.machine.state_id == "home" and orch.run.attempt_perception_s == 0.0
+
+
+def test_a_resumable_fault_whose_services_are_back_is_not_ended_by_its_wait():
+    """At `resume_wait_s`: a fault waiting for a resume by hand with all back stays open
+    (a lost link's too); an auto-resume still settling (all back just now) is let resume;
+    one whose services have been back long since and that has not resumed (a flapping
+    link) ends."""
+    import time
+
+    import msgspec
+
+    from leafbot.services.orchestrator.service import TrialRun
+
+    for by_hand, link, back_s, ends in ((True, True, 100.0, False), (False, False, 0.5, False),
+                                        (False, False, 100.0, True)):  # fmt: skip
+        orch = _offline_orchestrator(all_alive=True)
+        orch.cfg = msgspec.structs.replace(orch.cfg, resume_after_fault=not by_hand)
+        orch.run = TrialRun(trial=1, queue=CandidateQueue())
+        orch.machine.current_state_value = "offset"
+        orch._fault("lost link", resumable=True)
+        orch._awaiting_link = link
+        orch._resumable_since -= orch.cfg.resume_wait_s + 1.0
+        orch._all_back_since = time.monotonic() - back_s
+        orch._expire_resumable()
+        assert orch._resumable_fault is not ends, (by_hand, link, back_s)
