@@ -276,11 +276,8 @@ def _phase_order(phase: str) -> tuple[int, str]:
 
 def build_summary(trials: list[dict], config: Config) -> dict:
     counts = stats.sum_counts([t["counts"] for t in trials])
-    # (an attempt a fault, a pause or an e-stop cut short is left out: its times are only
-    # what it had spent by then)
-    attempts = [
-        a for t in trials for a in t["attempts"] if a["viable"] and not a.get("interrupted")
-    ]
+    # (an attempt a fault, a pause or an e-stop cut short is left out: `made_attempt`)
+    attempts = [a for t in trials for a in t["attempts"] if stats.made_attempt(a)]
     times = stats.attempt_times(attempts)
     # an attempt that never reached a phase spent 0 s in it: the phases' means add up to
     # the actuation's mean

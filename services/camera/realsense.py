@@ -170,8 +170,8 @@ class RealSenseCamera:
             self._quiet(now)
             return None
         if self._silent:
-            since = self._last_frame_t if self._last_frame_t is not None else now
-            log.info("RealSense frames again after %.1f s", now - since)
+            # (`_quiet`, which made it silent, had a frame time: the first read sets one)
+            log.info("RealSense frames again after %.1f s", now - self._last_frame_t)
             self._silent = False
         self._last_frame_t = now
         for f in self._filters:

@@ -41,7 +41,7 @@ from leafbot.services.bus import Latest, RequestError, RequestTimeout
 
 from .machine import RetrievalMachine
 from .retrieval import CandidateQueue, Target, plan_retrieval, reachable_verdict, size_ok
-from .stats import attempt_times
+from .stats import attempt_times, made_attempt
 
 log = logging.getLogger("leafbot.orchestrator")
 
@@ -647,7 +647,7 @@ class Orchestrator:
     def do_select(self) -> None:
         run = self.run
         assert run is not None
-        if sum(1 for a in run.attempts if a.viable and not a.interrupted) >= self.cfg.max_attempts:
+        if sum(map(made_attempt, run.attempts)) >= self.cfg.max_attempts:
             run.target = None
             run.ended_because = f"attempt limit {self.cfg.max_attempts} reached"
             self.send("selected", run.ended_because)
@@ -864,7 +864,7 @@ class Orchestrator:
                 start_ns=run.attempt_start_ns,
                 end_ns=time.time_ns(),
                 interrupted=interrupted,
-                reached_cut=reached_cut and viable,
+                reached_cut=reached_cut,
             )
         )
         run.attempt_perception_s = 0.0
@@ -886,7 +886,7 @@ class Orchestrator:
         assert run is not None
         counts = run.queue.counts()
         counts["believed_cut"] = sum(1 for a in run.attempts if a.believed_cut)
-        counts["attempts"] = sum(1 for a in run.attempts if a.viable and not a.interrupted)
+        counts["attempts"] = sum(map(made_attempt, run.attempts))
         # ... of them partly hidden leaves, tried for want of a leaf (do_select)
         counts["fallback"] = sum(1 for t in run.queue.seen if t.tried and t.promoted)
         return TrialSummary(

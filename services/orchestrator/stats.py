@@ -52,19 +52,20 @@ def describe(values: Iterable[float]) -> dict[str, float | None]:
     }
 
 
+def made_attempt(a: Any) -> bool:
+    """Whether an attempt (an `AttemptRecord` or its dict) is one the robot made: viable,
+    and not interrupted (an interrupted one's times are only what it had spent by then)."""
+    return bool(_field(a, "viable")) and not _field(a, "interrupted", False)
+
+
 def attempt_times(attempts: Iterable[Any]) -> dict[str, dict[str, float | None]]:
     """`describe` of the perception, actuation and overall times (s) of the attempts the
-    robot made (viable, not interrupted: an interrupted one's times are only what it had
-    spent by then); each attempt an `AttemptRecord` or its dict."""
-
-    def get(a: Any, name: str) -> Any:
-        return a[name] if isinstance(a, dict) else getattr(a, name)
-
-    made = [a for a in attempts if get(a, "viable") and not _get_or(a, "interrupted", False)]
-    return {k: describe(get(a, f"{k}_s") for a in made) for k in TIME_KEYS}
+    robot made (`made_attempt`); each attempt an `AttemptRecord` or its dict."""
+    made = [a for a in attempts if made_attempt(a)]
+    return {k: describe(_field(a, f"{k}_s") for a in made) for k in TIME_KEYS}
 
 
-def _get_or(a: Any, name: str, default: Any) -> Any:
+def _field(a: Any, name: str, default: Any = None) -> Any:
     return a.get(name, default) if isinstance(a, dict) else getattr(a, name, default)
 
 

@@ -219,6 +219,8 @@ def read_mcap(path: Path) -> Iterator[Frame]:
         from leafbot.schemas import DecodeError, DepthFrame, decode, keys
         from leafbot.services.recorder.errors import RecordingError
         from leafbot.services.recorder.reading import Recording
+
+        from .service import frame_depth_m
     except ImportError as exc:
         raise InputFileError(path, f"reading recordings needs mcap and zenoh ({exc})") from exc
     count = 0  # depth frames met, read or not (their names keep their place)
@@ -229,8 +231,7 @@ def read_mcap(path: Path) -> Iterator[Frame]:
                 count += 1
                 try:
                     frame = decode(r.data, DepthFrame, r.key)
-                    depth = frame.depth.to_numpy().astype(np.float32)
-                    depth *= np.float32(frame.depth_scale_m)
+                    depth = frame_depth_m(frame)
                     k = Intrinsics(*frame.intrinsics.as_tuple())
                 except (DecodeError, ValueError, TypeError) as exc:  # this frame, not the file
                     log.warning("%s: skipped depth frame %s: %s", path, name, exc)

@@ -200,9 +200,10 @@ def diff_command(
         return 2
     for note in notes:  # (a part of either that could not be read: the runs differ)
         print(f"leafbot mcap diff: warning: {note}", file=sys.stderr)
+    same = all(d.same for d in diffs) and not notes
     if as_json:
         print(json.dumps([asdict(d) | {"same": d.same} for d in diffs], indent=2))
-        return 0 if all(d.same for d in diffs) and not notes else 1
+        return 0 if same else 1
     print(f"A: {a}\nB: {b}")
     print(
         f"{'key':<36}{'A':>7}{'B':>7}{'paired':>8}{'same':>7}{'differ':>8}"
@@ -226,6 +227,5 @@ def diff_command(
                     f"max {p['max']:.2f}; orientation deg: mean {q['mean']:.2f}, "
                     f"max {q['max']:.2f}"
                 )
-    same = all(d.same for d in diffs) and not notes
     print("no differences" if same else "the recordings differ")
     return 0 if same else 1

@@ -61,7 +61,6 @@ def test_a_slow_restart_still_gets_its_time_for_frames() -> None:
     """A pipeline start that takes 2.5 s (a replug's enumeration): the next restart is
     2 s after it returned, not at once on the next read."""
     src = Source()
-    src.restarts = 1  # (every restart succeeds)
 
     def slow_restart() -> None:
         src.t += 2.5

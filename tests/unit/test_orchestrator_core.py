@@ -1063,11 +1063,33 @@ def _attempt(n: int, *, perception_s: float = 0.3, actuation_s: float = 6.0, **k
     )
 
 
+def _summaries(published: list) -> list:
+    from leafbot.schemas import TrialSummary
+
+    return [m for m in published if isinstance(m, TrialSummary)]
+
+
+def _lost_service_fault(published: list, service: str, state: str, trial: int, **cfg):
+    """An offline orchestrator (every service seen alive, then `service` lost) whose trial
+    was in `state` when the resumable fault came; `cfg` replaces orchestrator settings."""
+    import msgspec
+
+    from leafbot.services.orchestrator.service import TrialRun
+
+    orch = _offline_orchestrator(published, all_alive=True)
+    if cfg:
+        orch.cfg = msgspec.structs.replace(orch.cfg, **cfg)
+    orch.run = TrialRun(trial=trial, queue=CandidateQueue())
+    orch.machine.current_state_value = state
+    orch.on_alive(service, False)
+    orch._fault(f"lost {service}", resumable=True)
+    return orch
+
+
 def test_an_estop_ends_the_trial_under_way_with_one_summary():
     """An e-stop mid-trial ends it: the worker, stopped by it, keeps the attempt it cut
     short (interrupted) and sends the summary; a fault the stopped step raises next,
     racing the e-stop, sends no second one. A paused trial's e-stop sends it at once."""
-    from leafbot.schemas import TrialSummary
     from leafbot.services.orchestrator.service import TrialRun
 
     published: list[object] = []
@@ -1082,7 +1104,7 @@ def test_an_estop_ends_the_trial_under_way_with_one_summary():
     assert orch.machine.state_id == "estop"
     orch._run_until_rest()  # the worker's next look: E-STOP, between two steps
     orch._fault("estop")  # the step's own view of the same e-stop, a moment later
-    summaries = [m for m in published if isinstance(m, TrialSummary)]
+    summaries = _summaries(published)
     assert [(s.trial, s.ended_because) for s in summaries] == [(4, "e-stop: e-stop command")]
     made, cut_short = summaries[0].attempts
     assert not made.interrupted and cut_short.interrupted and "e-stop" in cut_short.reason
@@ -1092,9 +1114,7 @@ def test_an_estop_ends_the_trial_under_way_with_one_summary():
     orch.run = TrialRun(trial=5, queue=CandidateQueue())
     orch.machine.current_state_value = "paused"
     orch.emergency_stop("e-stop command")
-    assert [s.ended_because for s in paused if isinstance(s, TrialSummary)] == [
-        "e-stop: e-stop command"
-    ]
+    assert [s.ended_because for s in _summaries(paused)] == ["e-stop: e-stop command"]
 
 
 def test_a_resume_is_refused_after_a_fault_that_ended_the_trial():
@@ -1193,21 +1213,14 @@ def test_every_attempt_carries_the_one_view_its_leaf_was_chosen_from(verify: boo
 def test_a_resumable_fault_that_is_not_resumed_in_time_ends_the_trial():
     """A lost service that never comes back: the fault does not hold the trial open for
     ever; after `resume_wait_s` its summary goes out, and a resume is refused."""
-    from leafbot.schemas import TrialSummary
-    from leafbot.services.orchestrator.service import TrialRun
-
     published: list[object] = []
-    orch = _offline_orchestrator(published, all_alive=True)
-    orch.run = TrialRun(trial=3, queue=CandidateQueue())
-    orch.machine.current_state_value = "offset"
-    orch.on_alive("arm", False)
-    orch._fault("lost arm", resumable=True)
+    orch = _lost_service_fault(published, "arm", "offset", trial=3)
     assert orch._resumable_fault
     orch._expire_resumable()  # not yet
-    assert not [m for m in published if isinstance(m, TrialSummary)]
+    assert not _summaries(published)
     orch._resumable_since -= orch.cfg.resume_wait_s + 1.0
     orch._expire_resumable()
-    (summary,) = [m for m in published if isinstance(m, TrialSummary)]
+    (summary,) = _summaries(published)
     assert summary.ended_because == "fault: lost arm; not resumed within 300 s (arm still gone)"
     assert not orch._resumable_fault
     assert not _command(orch, "resume").accepted
@@ -1236,18 +1249,8 @@ def test_with_resume_after_fault_off_a_lost_services_fault_waits_for_a_resume_by
     """`orchestrator.resume_after_fault = false`: the trial stays open in FAULT (no
     summary), does not resume by itself once all are back, and takes a `resume`; the
     wait's limit does not end it while all are back."""
-    import msgspec
-
-    from leafbot.schemas import TrialSummary
-    from leafbot.services.orchestrator.service import TrialRun
-
     published: list[object] = []
-    orch = _offline_orchestrator(published, all_alive=True)
-    orch.cfg = msgspec.structs.replace(orch.cfg, resume_after_fault=False)
-    orch.run = TrialRun(trial=6, queue=CandidateQueue())
-    orch.machine.current_state_value = "approach"
-    orch.on_alive("arm", False)
-    orch._fault("lost arm", resumable=True)
+    orch = _lost_service_fault(published, "arm", "approach", trial=6, resume_after_fault=False)
     assert orch.machine.state_id == "fault" and orch._resumable_fault
     orch.on_alive("arm", True)
     orch._all_back_since -= 60.0  # back, and settled long since
@@ -1255,21 +1258,15 @@ def test_with_resume_after_fault_off_a_lost_services_fault_waits_for_a_resume_by
     orch._resumable_since -= orch.cfg.resume_wait_s + 1.0
     orch._expire_resumable()  # all back: the trial waits for the operator
     assert orch._resumable_fault
-    assert not [m for m in published if isinstance(m, TrialSummary)]
+    assert not _summaries(published)
     assert _command(orch, "resume").accepted
 
 
 def test_a_resume_taken_as_the_trial_expires_does_not_go_on_with_it():
     """A `resume` accepted, then the fault's wait ran out before the worker took it (the
     summary is out): the worker does not go on with a trial that has ended."""
-    from leafbot.services.orchestrator.service import TrialRun
-
     published: list[object] = []
-    orch = _offline_orchestrator(published, all_alive=True)
-    orch.run = TrialRun(trial=7, queue=CandidateQueue())
-    orch.machine.current_state_value = "offset"
-    orch.on_alive("camera", False)
-    orch._fault("lost camera", resumable=True)
+    orch = _lost_service_fault(published, "camera", "offset", trial=7)
     assert _command(orch, "resume").accepted
     orch._resumable_since -= orch.cfg.resume_wait_s + 1.0
     orch._expire_resumable()  # the camera is still gone: the trial ends
@@ -1283,7 +1280,6 @@ def test_a_resume_taken_as_the_trial_expires_does_not_go_on_with_it():
 def _estop_case(action, state: str = "offset", gates_closed: bool = False, cut_sent=None):
     """An offline orchestrator in `state` with a target, its step replaced by `action`
     (given the orchestrator), run once; (the summaries it sent, the orchestrator)."""
-    from leafbot.schemas import TrialSummary
     from leafbot.services.orchestrator.service import Orchestrator, TrialRun
 
     published: list[object] = []
@@ -1297,7 +1293,7 @@ def _estop_case(action, state: str = "offset", gates_closed: bool = False, cut_s
     orch.machine.current_state_value = state
     orch.ACTIONS = {**Orchestrator.ACTIONS, state: action}
     orch._run_until_rest()
-    return [m for m in published if isinstance(m, TrialSummary)], orch
+    return _summaries(published), orch
 
 
 def test_an_estop_seen_by_the_step_ends_the_trial_as_an_estop_with_its_attempt():
@@ -1345,7 +1341,6 @@ def test_an_attempt_interrupted_after_the_gates_closed_keeps_its_cut():
 
 
 def test_a_pause_seen_as_the_trial_reaches_done_lets_it_end():
-    from leafbot.schemas import TrialSummary
     from leafbot.services.orchestrator.service import Orchestrator, TrialRun
 
     published: list[object] = []
@@ -1361,7 +1356,7 @@ def test_a_pause_seen_as_the_trial_reaches_done_lets_it_end():
     orch.ACTIONS = {**Orchestrator.ACTIONS, "select": select_then_pause}
     orch._run_until_rest()
     assert orch.machine.state_id == "idle"
-    assert [s.ended_because for s in published if isinstance(s, TrialSummary)] == ["queue empty"]
+    assert [s.ended_because for s in _summaries(published)] == ["queue empty"]
 
 
 def test_a_resume_charges_the_next_attempt_with_the_view_after_home_only():
